@@ -1,0 +1,41 @@
+"""Atomic writes: a half-written file is never left behind as if whole."""
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Iterator
+
+from .errors import GablError
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, overwrite: bool = True) -> Iterator[Path]:
+    """Yield a temporary sibling of `path` (file or folder) to write; rename it over `path` on success.
+
+    On any exception the temporary is removed and `path` is untouched.
+    """
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise GablError(f"{path} exists", "pass --overwrite to replace it, or choose another --out")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        probe = tempfile.NamedTemporaryFile(dir=path.parent, prefix=".probe-", delete=True)
+        probe.close()
+    except OSError as e:
+        raise GablError(f"cannot write to {path.parent} ({e.strerror})",
+                        "choose a writable output location") from None
+    tmp = path.parent / f".{path.name}.partial-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp) if tmp.is_dir() else tmp.unlink()
+    try:
+        yield tmp
+        if path.is_dir() and tmp.is_dir():
+            shutil.rmtree(path)
+        os.replace(tmp, path)
+    except BaseException:
+        if tmp.exists():
+            shutil.rmtree(tmp) if tmp.is_dir() else tmp.unlink()
+        raise

@@ -1,0 +1,121 @@
+"""The prior bundle: one self-describing, versioned file per patient (numpy .npz, no pickle).
+
+Loadable without torch. Holds the centerline tree, the K anchors (positions, 4x4 poses T_ct_cam,
+roll, tree adjacency), the K anchor depth maps (mm, 0 where no surface is hit), the intrinsics they
+were rendered with, the canonical airway frame, and optional anchor embeddings cached per model hash.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..airway.tree import CenterlineTree
+from ..camera import Intrinsics
+from ..errors import BundleError
+from ..fileio import atomic_path
+
+BUNDLE_FORMAT = "gabl-prior"
+BUNDLE_VERSION = 1
+
+
+@dataclass
+class PriorBundle:
+    """anchor_positions: [K, 3] mm; anchor_poses: [K, 4, 4] T_ct_cam (REP-103 optical);
+    anchor_roll: [K] rad; anchor_node: [K] index of the anchor's centerline node;
+    anchor_edges: [K-1, 2] (parent, child) anchor indices, a tree rooted at the trachea;
+    anchor_depths: [K, h, w] float32 mm; canonical_from_ct: [4, 4] rigid transform to the
+    patient-independent airway frame the network sees (origin at the carina, see docs/architecture.md)."""
+    tree: CenterlineTree
+    anchor_positions: np.ndarray
+    anchor_poses: np.ndarray
+    anchor_roll: np.ndarray
+    anchor_node: np.ndarray
+    anchor_edges: np.ndarray
+    anchor_depths: np.ndarray
+    intrinsics: Intrinsics
+    canonical_from_ct: np.ndarray
+    source: dict = field(default_factory=dict)   # {"name", "sha256" (of the mesh), "frame": RAS|LPS|unknown, "units": "mm"}
+    embeddings: dict[str, np.ndarray] = field(default_factory=dict)  # model hash -> [K, d]
+    version: int = BUNDLE_VERSION
+
+    @property
+    def num_anchors(self) -> int:
+        return len(self.anchor_positions)
+
+    def anchor_adjacency(self) -> np.ndarray:
+        """[K, K] symmetric 0/1 adjacency of the anchor tree (no self loops)."""
+        K = self.num_anchors
+        A = np.zeros((K, K), dtype=np.float32)
+        A[self.anchor_edges[:, 0], self.anchor_edges[:, 1]] = 1
+        A[self.anchor_edges[:, 1], self.anchor_edges[:, 0]] = 1
+        return A
+
+    # --- file io ------------------------------------------------------------------
+    def save(self, path: str | Path, overwrite: bool = True) -> Path:
+        path = Path(path)
+        meta = {"format": BUNDLE_FORMAT, "version": self.version, "source": self.source,
+                "intrinsics": self.intrinsics.to_dict(), "tree": self.tree.meta(),
+                "embeddings": sorted(self.embeddings)}
+        arrays = dict(self.tree.to_arrays())
+        arrays.update(anchor_positions=self.anchor_positions.astype(np.float64),
+                      anchor_poses=self.anchor_poses.astype(np.float64),
+                      anchor_roll=self.anchor_roll.astype(np.float64),
+                      anchor_node=self.anchor_node.astype(np.int64),
+                      anchor_edges=self.anchor_edges.astype(np.int64),
+                      anchor_depths=self.anchor_depths.astype(np.float32),
+                      canonical_from_ct=self.canonical_from_ct.astype(np.float64))
+        for i, key in enumerate(sorted(self.embeddings)):
+            arrays[f"embedding_{i}"] = self.embeddings[key].astype(np.float32)
+        arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+        with atomic_path(path, overwrite=overwrite) as tmp:
+            with open(tmp, "wb") as f:
+                np.savez_compressed(f, **arrays)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> "PriorBundle":
+        path = Path(path)
+        if not path.is_file():
+            raise BundleError(f"prior bundle {path} does not exist",
+                              "build one with `gabl prior build AIRWAY --out FILE`")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+            meta = json.loads(arrays.pop("meta").tobytes().decode())
+        except Exception as e:  # noqa: BLE001 - any decoding failure means the same thing
+            raise BundleError(f"{path} is not a readable prior bundle ({type(e).__name__}: {e})",
+                              "rebuild it with `gabl prior build`") from None
+        if meta.get("format") != BUNDLE_FORMAT:
+            raise BundleError(f"{path} is not a GABL prior bundle", "build one with `gabl prior build`")
+        if meta.get("version") != BUNDLE_VERSION:
+            raise BundleError(f"{path} is prior bundle version {meta.get('version')}, this gabl reads "
+                              f"version {BUNDLE_VERSION}", "rebuild it with this version's `gabl prior build`")
+        return cls(tree=CenterlineTree.from_arrays(arrays, meta["tree"]),
+                   anchor_positions=arrays["anchor_positions"], anchor_poses=arrays["anchor_poses"],
+                   anchor_roll=arrays["anchor_roll"], anchor_node=arrays["anchor_node"],
+                   anchor_edges=arrays["anchor_edges"], anchor_depths=arrays["anchor_depths"],
+                   intrinsics=Intrinsics.from_dict(meta["intrinsics"]),
+                   canonical_from_ct=arrays["canonical_from_ct"], source=meta["source"],
+                   embeddings={k: arrays[f"embedding_{i}"] for i, k in enumerate(meta["embeddings"])},
+                   version=meta["version"])
+
+    def check_compatible(self, depth_size: tuple[int, int], intrinsics: Intrinsics, what: str = "the model") -> None:
+        """Raise BundleError unless the anchor depth maps have the size and intrinsics `what` expects."""
+        h, w = self.anchor_depths.shape[1:]
+        if (h, w) != tuple(depth_size) or not self.intrinsics.close_to(intrinsics):
+            raise BundleError(
+                f"prior bundle depth maps are {w}x{h} with {self.intrinsics}, but {what} expects "
+                f"{depth_size[1]}x{depth_size[0]} with {intrinsics}",
+                "rebuild the prior for this model: `gabl prior build AIRWAY --model MODEL.onnx --out FILE`")
+
+
+def mesh_sha256(vertices: np.ndarray, faces: np.ndarray) -> str:
+    """A content hash of a mesh, to tie priors and datasets to the airway they came from."""
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(np.round(vertices, 4), dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(faces, dtype=np.int64).tobytes())
+    return h.hexdigest()

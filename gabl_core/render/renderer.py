@@ -1,0 +1,60 @@
+"""Offscreen pyrender renderer: z-buffer depth in mm and lit RGB from a pose T_ct_cam (REP-103)."""
+from __future__ import annotations
+
+
+import numpy as np
+import pyrender
+import trimesh
+
+from ..camera import Intrinsics
+
+# pyrender cameras look down -z with y up (OpenGL); ours look down +z with y down (REP-103).
+_GL_FROM_OPTICAL = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+class Renderer:
+    """Renders one airway mesh from many poses. Not thread-safe: one per process.
+
+    mesh: a trimesh (its visual is used for RGB) or a ready pyrender.Mesh.
+    light_intensity: of a point light at the tip (pyrender point lights fall off as 1/d^2).
+    """
+
+    def __init__(self, mesh: trimesh.Trimesh | pyrender.Mesh, intrinsics: Intrinsics,
+                 znear: float = 0.2, zfar: float = 1000.0, light_intensity: float = 30.0,
+                 ambient: float = 0.0, smooth: bool = False):
+        self.intrinsics = intrinsics
+        self.scene = pyrender.Scene(bg_color=[0, 0, 0, 255], ambient_light=[ambient] * 3)
+        pm = mesh if isinstance(mesh, pyrender.Mesh) else pyrender.Mesh.from_trimesh(mesh, smooth=smooth)
+        self.mesh_node = self.scene.add(pm)
+        cam = pyrender.IntrinsicsCamera(intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy,
+                                        znear=znear, zfar=zfar)
+        self.cam_node = self.scene.add(cam, pose=np.eye(4))
+        self.light = pyrender.PointLight(color=np.ones(3), intensity=light_intensity)
+        self.light_node = self.scene.add(self.light, pose=np.eye(4))
+        self._r = pyrender.OffscreenRenderer(intrinsics.width, intrinsics.height)
+
+    def _place(self, T_ct_cam: np.ndarray) -> None:
+        T_gl = np.asarray(T_ct_cam, dtype=np.float64) @ _GL_FROM_OPTICAL
+        self.scene.set_pose(self.cam_node, T_gl)
+        self.scene.set_pose(self.light_node, T_gl)
+
+    def render_depth(self, T_ct_cam: np.ndarray) -> np.ndarray:
+        """-> depth [H, W] float32, z-buffer depth along the optical axis in mm, 0 where nothing is hit."""
+        self._place(T_ct_cam)
+        depth = self._r.render(self.scene, flags=pyrender.RenderFlags.DEPTH_ONLY)
+        return depth.astype(np.float32)
+
+    def render(self, T_ct_cam: np.ndarray, flags: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """-> (rgb [H, W, 3] uint8, depth [H, W] float32 mm)."""
+        self._place(T_ct_cam)
+        rgb, depth = self._r.render(self.scene, flags=flags)
+        return rgb[..., :3].copy(), depth.astype(np.float32)
+
+    def close(self) -> None:
+        self._r.delete()
+
+    def __enter__(self) -> "Renderer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
