@@ -52,7 +52,7 @@ def look_at(eye: np.ndarray, target: np.ndarray, roll: float | np.ndarray = 0.0,
     y = np.cross(z, x)
     R0 = np.stack([x, y, z], axis=-1)
     roll = np.broadcast_to(np.asarray(roll, dtype=np.float64), z.shape[:-1])
-    Rz = Rotation.from_euler("z", roll.reshape(-1)).as_matrix().reshape(roll.shape + (3, 3))
+    Rz = Rotation.from_euler("z", roll.reshape(-1, 1)).as_matrix().reshape(roll.shape + (3, 3))
     return make_pose(R0 @ Rz, eye)
 
 

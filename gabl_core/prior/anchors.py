@@ -1,0 +1,170 @@
+"""Anchors on the centerline: farthest point sampling, the anchor tree, and look-at poses.
+
+The paper (sec. 3.1, 4): 512 anchors by farthest point sampling on the airway skeleton, a graph
+that follows the bronchial tree's topology, and per anchor a camera at the anchor looking at its
+adjacent node distally (two rotation angles from the local tangent) with a random roll.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import networkx as nx
+import numpy as np
+
+from ..airway.tree import CenterlineTree
+from ..errors import AirwayError
+from ..geometry import look_at
+
+
+@dataclass(frozen=True)
+class AnchorConf:
+    num_anchors: int = 512      # K, anchors per airway (paper: 512)
+    look_ahead_mm: float = 3.0  # the camera looks at the centerline point this far distally (local tangent)
+    min_ahead_mm: float = 1.0   # nearer a tip than this, look along the last tangent instead
+    seed: int = 0               # roll angles (and an FPS start where no root is given)
+
+
+def farthest_point_sampling(points: np.ndarray, k: int, seed: int = 0, start: int | None = None) -> np.ndarray:
+    """Greedy farthest point sampling (Euclidean).
+
+    points: [N, 3]; k <= N; start: the first index (the trachea root, for determinism; drawn
+    from `seed` when None) -> idx: [k] int64, distinct, in sampling order.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    n = len(points)
+    if not 0 < k <= n:
+        raise AirwayError(f"cannot sample {k} anchors from a centerline of {n} nodes",
+                          f"ask for at most {n} anchors (--anchors {n})")
+    first = int(np.random.default_rng(seed).integers(n)) if start is None else int(start)
+    idx = np.empty(k, dtype=np.int64)
+    idx[0] = first
+    dist = np.linalg.norm(points - points[first], axis=1)
+    for i in range(1, k):
+        idx[i] = int(np.argmax(dist))
+        np.minimum(dist, np.linalg.norm(points - points[idx[i]], axis=1), out=dist)
+    return idx
+
+
+def _topological_parents(tree: CenterlineTree) -> tuple[list[int], np.ndarray]:
+    """Nodes in breadth-first order from the root, and [N] parent node (-1 at the root)."""
+    g = tree.digraph()
+    if not nx.is_arborescence(g.subgraph(nx.descendants(g, tree.root) | {tree.root})):
+        raise AirwayError("the centerline is not a tree rooted at the trachea",
+                          "re-extract it with `gabl airway centerline`")
+    order = [tree.root] + [v for _, v in nx.bfs_edges(g, tree.root)]
+    return order, tree.parent_of()
+
+
+def anchor_tree(tree: CenterlineTree, anchor_nodes: np.ndarray) -> np.ndarray:
+    """The anchor graph, a tree that follows the bronchial tree.
+
+    anchor_nodes: [K] centerline node per anchor -> edges: [K-1, 2] (parent, child) anchor indices.
+    The parent of anchor b is the nearest anchor on the centerline path from b towards the root;
+    anchors with none above them hang from the root anchor (the one nearest the trachea root).
+    """
+    anchor_nodes = np.asarray(anchor_nodes, dtype=np.int64)
+    order, parent = _topological_parents(tree)
+    anchor_of = np.full(len(tree.points), -1, dtype=np.int64)
+    anchor_of[anchor_nodes] = np.arange(len(anchor_nodes))
+    # above[v]: the nearest anchor at v or proximal to it (-1 if none); BFS order visits parents first.
+    above = np.full(len(tree.points), -1, dtype=np.int64)
+    for v in order:
+        above[v] = anchor_of[v] if anchor_of[v] >= 0 else (above[parent[v]] if parent[v] >= 0 else -1)
+    reached = above[anchor_nodes] >= 0
+    if not reached.all():
+        raise AirwayError(f"{int((~reached).sum())} anchors are not reachable from the trachea root",
+                          "sample anchors on the centerline tree's nodes only")
+    # Arc length from the root; the nearest anchor has no anchor above it.
+    depth = np.zeros(len(tree.points))
+    for v in order[1:]:
+        depth[v] = depth[parent[v]] + np.linalg.norm(tree.points[v] - tree.points[parent[v]])
+    root_anchor = int(np.argmin(depth[anchor_nodes]))
+    edges = []
+    for b, node in enumerate(anchor_nodes):
+        if b == root_anchor:
+            continue
+        a = above[parent[node]] if parent[node] >= 0 else -1
+        edges.append((root_anchor if a < 0 else int(a), b))
+    return np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+
+
+def _walk(tree: CenterlineTree, node: int, dist_mm: float, children: dict[int, list[int]],
+          parent: np.ndarray, listed: dict[int, set[int]], distal: bool) -> tuple[int, float]:
+    """Walk from `node` along the tree (distally or proximally) until `dist_mm` of arc length.
+
+    Distally, at a bifurcation the walk keeps to the anchor's own branch, else the child branch
+    that lists the node, else the child that best continues the incoming tangent.
+    -> (the node reached, the arc length walked).
+    """
+    branch = tree.node_branch[node]
+    walked, cur = 0.0, node
+    while walked < dist_mm:
+        if distal:
+            kids = children.get(cur, [])
+            if not kids:
+                break
+            if len(kids) == 1:
+                nxt = kids[0]
+            else:
+                same = [c for c in kids if tree.node_branch[c] == branch]
+                owner = [c for c in kids if cur in listed.get(int(tree.node_branch[c]), ())]
+                if same or owner:
+                    nxt = (same or owner)[0]
+                else:
+                    back = parent[cur] if parent[cur] >= 0 else cur
+                    t_in = tree.points[cur] - tree.points[back]
+                    dirs = tree.points[kids] - tree.points[cur]
+                    cos = dirs @ t_in / (np.linalg.norm(dirs, axis=1) * max(np.linalg.norm(t_in), 1e-9))
+                    nxt = kids[int(np.argmax(cos))]
+        else:
+            if parent[cur] < 0:
+                break
+            nxt = int(parent[cur])
+        walked += float(np.linalg.norm(tree.points[nxt] - tree.points[cur]))
+        cur = int(nxt)
+    return cur, walked
+
+
+def anchor_poses(tree: CenterlineTree, anchor_nodes: np.ndarray, anchor_edges: np.ndarray | None = None,
+                 seed: int = 0, conf: AnchorConf = AnchorConf()) -> tuple[np.ndarray, np.ndarray]:
+    """Look-at camera poses at the anchors.
+
+    anchor_nodes: [K] centerline nodes; anchor_edges: [K-1, 2] (unused: the viewing direction comes
+    from the centerline itself, which is finer than the anchor graph; kept for the paper's signature)
+    -> (poses [K, 4, 4] T_ct_cam with optical z towards the centerline `look_ahead_mm` distally,
+    roll [K] radians, uniform in [0, 2pi) from `seed`).
+    """
+    del anchor_edges
+    anchor_nodes = np.asarray(anchor_nodes, dtype=np.int64)
+    parent = tree.parent_of()
+    children: dict[int, list[int]] = {}
+    for p, c in tree.edges.tolist():
+        children.setdefault(p, []).append(c)
+    listed = {b.id: set(b.nodes) for b in tree.branches}
+    eye = tree.points[anchor_nodes].astype(np.float64)
+    target = np.empty_like(eye)
+    for i, node in enumerate(anchor_nodes.tolist()):
+        ahead, walked = _walk(tree, node, conf.look_ahead_mm, children, parent, listed, distal=True)
+        if walked >= conf.min_ahead_mm:
+            target[i] = tree.points[ahead]
+            continue
+        # At (or next to) a tip: continue the last tangent, measured from proximal.
+        behind, back = _walk(tree, ahead, conf.look_ahead_mm, children, parent, listed, distal=False)
+        if back <= 0:
+            raise AirwayError(f"anchor {i} lies on a centerline without length",
+                              "check the centerline tree (it has a single node)")
+        target[i] = eye[i] + (tree.points[ahead] - tree.points[behind])
+    roll = np.random.default_rng(seed).uniform(0.0, 2.0 * np.pi, len(anchor_nodes))
+    return look_at(eye, target, roll), roll
+
+
+def make_anchors(tree: CenterlineTree, conf: AnchorConf = AnchorConf()
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """FPS from the trachea root, anchor tree, look-at poses.
+
+    -> (anchor_nodes [K], anchor_edges [K-1, 2], poses [K, 4, 4], roll [K]).
+    """
+    nodes = farthest_point_sampling(tree.points, conf.num_anchors, conf.seed, start=tree.root)
+    edges = anchor_tree(tree, nodes)
+    poses, roll = anchor_poses(tree, nodes, edges, conf.seed, conf)
+    return nodes, edges, poses, roll

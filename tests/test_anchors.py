@@ -1,0 +1,107 @@
+"""Anchors: FPS spacing, the anchor tree, look-at poses (on a hand-built Y airway, see conftest)."""
+from __future__ import annotations
+
+import networkx as nx
+import numpy as np
+import pytest
+from scipy.spatial.distance import cdist, pdist
+
+from gabl_core.errors import AirwayError
+from gabl_core.geometry import look_at
+from gabl_core.prior.anchors import AnchorConf, anchor_poses, anchor_tree, farthest_point_sampling, make_anchors
+
+
+def _coverage(points, idx):
+    return cdist(points, points[idx]).min(axis=1).max()
+
+
+def test_fps_spacing_beats_random(y_airway):
+    _, tree = y_airway
+    k = 32
+    idx = farthest_point_sampling(tree.points, k, seed=0, start=tree.root)
+    assert idx[0] == tree.root and len(set(idx.tolist())) == k
+    d_fps = pdist(tree.points[idx]).min()
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        rand = rng.choice(len(tree.points), k, replace=False)
+        assert d_fps >= pdist(tree.points[rand]).min()
+        assert _coverage(tree.points, idx) <= _coverage(tree.points, rand)
+    # Greedy FPS: the coverage radius is at most the smallest spacing (the 2-approximation bound).
+    assert _coverage(tree.points, idx) <= d_fps + 1e-9
+    np.testing.assert_array_equal(idx, farthest_point_sampling(tree.points, k, seed=5, start=tree.root))
+
+
+def test_fps_too_many_points_is_a_clear_error(y_airway):
+    _, tree = y_airway
+    with pytest.raises(AirwayError, match="--anchors"):
+        farthest_point_sampling(tree.points, len(tree.points) + 1, seed=0)
+
+
+def test_anchor_graph_is_a_tree_rooted_at_the_trachea(y_airway):
+    _, tree = y_airway
+    nodes = farthest_point_sampling(tree.points, 40, seed=0, start=tree.root)
+    # Move the root anchor off the trachea root: the root anchor must be the most proximal one.
+    nodes = nodes[1:]
+    edges = anchor_tree(tree, nodes)
+    K = len(nodes)
+    assert edges.shape == (K - 1, 2)
+    g = nx.DiGraph(edges.tolist())
+    g.add_nodes_from(range(K))
+    assert nx.is_arborescence(g)
+    root_anchor = next(n for n, d in g.in_degree() if d == 0)
+    cl = tree.digraph()
+    depth = nx.shortest_path_length(cl, tree.root)
+    assert depth[int(nodes[root_anchor])] == min(depth[int(n)] for n in nodes)
+    anchored = set(nodes.tolist())
+    for a, b in edges:
+        na, nb = int(nodes[a]), int(nodes[b])
+        assert nx.has_path(cl, na, nb), "the parent anchor lies proximal to its child"
+        between = nx.shortest_path(cl, na, nb)[1:-1]
+        assert not anchored.intersection(between), "the parent is the nearest anchor towards the root"
+
+
+def test_look_at_poses_rep103(y_airway):
+    _, tree = y_airway
+    conf = AnchorConf(num_anchors=48, look_ahead_mm=3.0, seed=3)
+    nodes, edges, poses, roll = make_anchors(tree, conf)
+    R = poses[:, :3, :3]
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-9)
+    np.testing.assert_allclose(R.transpose(0, 2, 1) @ R, np.broadcast_to(np.eye(3), R.shape), atol=1e-9)
+    np.testing.assert_allclose(poses[:, :3, 3], tree.points[nodes])
+    assert np.all((roll >= 0) & (roll < 2 * np.pi)) and np.std(roll) > 1.0
+    np.testing.assert_array_equal(roll, make_anchors(tree, conf)[3])
+    assert not np.array_equal(roll, make_anchors(tree, AnchorConf(num_anchors=48, seed=4))[3])
+
+    # Optical z points along the branch the anchor is on, distally; at the tips along the last tangent.
+    trachea_dir = np.array([0.0, 0.0, -1.0])
+    parent = tree.parent_of()
+    for i, n in enumerate(nodes):
+        z = R[i, :, 2]
+        b = tree.node_branch[n]
+        if b == 0 and tree.points[n, 2] > 40.0 + conf.look_ahead_mm:
+            np.testing.assert_allclose(z, trachea_dir, atol=1e-9)
+        elif b > 0:
+            tip = tree.points[tree.branches[b].nodes[-1]]
+            d = (tip - tree.points[tree.branches[b].nodes[0]])
+            np.testing.assert_allclose(z, d / np.linalg.norm(d), atol=1e-9)
+        if len(tree.edges[tree.edges[:, 0] == n]) == 0:  # a tip: the last tangent
+            t = tree.points[n] - tree.points[parent[n]]
+            assert z @ t / np.linalg.norm(t) > 0.999
+    # The roll is the angle about z from the roll-0 look-at frame (x right, y down).
+    R0 = look_at(poses[:, :3, 3], poses[:, :3, 3] + R[:, :, 2])[:, :3, :3]
+    ang = np.arctan2(np.einsum("kj,kj->k", R[:, :, 0], R0[:, :, 1]), np.einsum("kj,kj->k", R[:, :, 0], R0[:, :, 0]))
+    np.testing.assert_allclose(np.mod(ang, 2 * np.pi), roll, atol=1e-9)
+
+
+def test_anchor_poses_at_tip_and_bifurcation(y_airway):
+    _, tree = y_airway
+    tips = tree.tips()
+    carina = tree.branches[0].nodes[-1]
+    poses, _ = anchor_poses(tree, np.array([tips[0], carina, tree.root]), None, seed=0)
+    z = poses[:, :3, 2]
+    assert np.all(np.isfinite(poses))
+    t = tree.points[tips[0]] - tree.points[tree.parent_of()[tips[0]]]
+    assert z[0] @ (t / np.linalg.norm(t)) > 0.999
+    # The carina looks into one of its child bronchi, not back up the trachea.
+    assert z[1] @ np.array([0.0, 0.0, -1.0]) > 0.5 and abs(z[1][0]) > 0.5
+    np.testing.assert_allclose(z[2], [0.0, 0.0, -1.0], atol=1e-9)
