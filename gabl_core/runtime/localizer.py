@@ -1,0 +1,146 @@
+"""The streaming localizer: the two ONNX graphs + a prior bundle + the fusion rule, frame by frame.
+
+Used by the ROS node and by `gabl evaluate`. numpy + onnxruntime only (no torch).
+
+    loc = Localizer(model_dir, bundle, threads=2)
+    out = loc.step(prepare_image(frame, loc.input_size))   # -> StepResult
+    loc.reset()                                             # new video / time jumped back
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..camera import Intrinsics
+from ..errors import ModelError
+from ..geometry import make_pose, matrix_from_rot6d, rot6d_from_matrix
+from ..prior.bundle import PriorBundle
+from .fusion import Fusion, FusionConfig
+from .onnx_model import ModelInfo, load_model, zeros_state
+from .preprocess import ImageError, to_model_input
+
+
+@dataclass
+class StepResult:
+    """One frame's output. Poses are T_ct_cam [4, 4] in mm; covariance [6, 6] over (x y z rx ry rz)
+    in mm^2 / rad^2 (the ROS boundary converts to m^2)."""
+    T_ct_cam: np.ndarray
+    mode: str                 # "detect" | "track": which pose the fusion rule output
+    threshold_mm: float       # the fusion threshold tau this frame was decided with
+    covariance: np.ndarray
+    anchor: int               # selected anchor index k
+    branch: int               # branch id of the output camera centre (nearest centerline node)
+    branch_name: str
+    T_detect: np.ndarray      # T_anchor[k] @ fine
+    T_track: np.ndarray       # T_prev_output @ track (the detected pose on the first frame after a reset)
+    position: int             # frames seen since reset, as fed to the model
+    latency_ms: float         # model + decode + fusion time of this step
+
+
+def pose_from_vec(v: np.ndarray, scale_mm: float) -> np.ndarray:
+    """v: [9] (translation / scale, 6D rotation) -> [4, 4] mm."""
+    v = np.asarray(v, np.float64).reshape(9)
+    return make_pose(matrix_from_rot6d(v[3:]), v[:3] * scale_mm)
+
+
+def vec_from_pose(T: np.ndarray, scale_mm: float) -> np.ndarray:
+    """T: [..., 4, 4] mm -> [..., 9] (translation / scale, 6D rotation)."""
+    return np.concatenate([T[..., :3, 3] / scale_mm, rot6d_from_matrix(T[..., :3, :3])], axis=-1)
+
+
+def covariance_from_logvar(logvar: float, scale_mm: float) -> np.ndarray:
+    """[6, 6] diagonal covariance from a head's scalar log-variance over its 9-d pose vector.
+
+    The variance sigma^2 = exp(logvar) is per normalised unit: translation components are in units of
+    scale_mm (-> sigma^2 scale^2 mm^2); a small rotation by theta moves the 6D columns by about theta,
+    so the rotation variance is sigma^2 rad^2.
+    """
+    var = float(np.exp(np.clip(logvar, -30.0, 30.0)))
+    return np.diag([var * scale_mm ** 2] * 3 + [var] * 3)
+
+
+class Localizer:
+    def __init__(self, model_dir: str | Path | None, bundle: PriorBundle, threads: int = 2,
+                 fusion: FusionConfig = FusionConfig()):
+        """model_dir: folder with anchor_encoder.onnx + frame_step.onnx (None: the shipped model).
+        Raises ModelError (missing / corrupt model) or BundleError (bundle made for another model)."""
+        self.anchor_sess, self.frame_sess, self.info = load_model(model_dir, threads)
+        info: ModelInfo = self.info
+        bundle.check_compatible(info.depth_size, info.depth_intrinsics)
+        self.bundle = bundle
+        self.fusion = Fusion(fusion)
+        self._branches = {b.id: b for b in bundle.tree.branches}
+        self.embedding = self._anchor_embedding()
+        self.reset()
+
+    @property
+    def input_size(self) -> tuple[int, int]:
+        """(H, W) of the RGB frames step() takes."""
+        return self.info.input_size
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        """The camera the model was trained for, at input_size."""
+        return self.info.intrinsics
+
+    def _anchor_embedding(self) -> np.ndarray:
+        """[K, D]: from the bundle's cache for this model hash, else from the anchor encoder (cached)."""
+        b, info = self.bundle, self.info
+        cached = b.embeddings.get(info.model_hash)
+        if cached is not None and cached.shape == (b.num_anchors, info.embed_dim):
+            return np.ascontiguousarray(cached, np.float32)
+        T_can = b.canonical_from_ct[None] @ b.anchor_poses            # [K, 4, 4] in the canonical airway frame
+        feeds = {"anchor_depth": b.anchor_depths[:, None].astype(np.float32),
+                 "anchor_pose": vec_from_pose(T_can, info.anchor_scale_mm).astype(np.float32),
+                 "adjacency": b.anchor_adjacency()}
+        emb = self.anchor_sess.run(["anchor_embedding"], feeds)[0]
+        if emb.shape != (b.num_anchors, info.embed_dim) or not np.all(np.isfinite(emb)):
+            raise ModelError(f"the anchor encoder returned {list(emb.shape)} (finite: {np.all(np.isfinite(emb))}), "
+                             f"expected [{b.num_anchors}, {info.embed_dim}] finite values", "re-export the model")
+        b.embeddings[info.model_hash] = emb
+        return emb
+
+    def reset(self) -> None:
+        """Forget the video: empty KV cache, position 0, fusion threshold at base, no previous pose."""
+        self.past_key, self.past_value = zeros_state(self.info)
+        self.position = 0
+        self.fusion.reset()
+        self.T_prev: np.ndarray | None = None
+        self.cov_prev: np.ndarray | None = None
+
+    def step(self, rgb: np.ndarray) -> StepResult:
+        """rgb: [H, W, 3] uint8 RGB at input_size, FoV-masked (see prepare_image) -> StepResult."""
+        t0 = time.perf_counter()
+        if rgb.shape != (*self.input_size, 3) or rgb.dtype != np.uint8:
+            raise ImageError(f"step() takes [{self.input_size[0]}, {self.input_size[1]}, 3] uint8 RGB, "
+                             f"got {rgb.dtype} {list(rgb.shape)}", "pass prepare_image(img, loc.input_size)")
+        info = self.info
+        feeds = {"rgb": to_model_input(rgb), "anchor_embedding": self.embedding,
+                 "past_key": self.past_key, "past_value": self.past_value,
+                 "position": np.array([self.position], np.int64)}
+        out = dict(zip([o.name for o in self.frame_sess.get_outputs()], self.frame_sess.run(None, feeds)))
+        self.past_key, self.past_value = out["present_key"], out["present_value"]
+        position = self.position
+        self.position += 1
+
+        k = int(out["anchor_index"].reshape(-1)[0])
+        T_detect = self.bundle.anchor_poses[k] @ pose_from_vec(out["fine_pose"], info.fine_scale_mm)
+        cov_detect = covariance_from_logvar(float(out["fine_logvar"].reshape(-1)[0]), info.fine_scale_mm)
+        cov_offset = covariance_from_logvar(float(out["track_logvar"].reshape(-1)[0]), info.track_scale_mm)
+        if self.T_prev is None:
+            T_track = T_detect
+        else:
+            T_track = self.T_prev @ pose_from_vec(out["track_pose"], info.track_scale_mm)
+        T_out, mode, tau = self.fusion.update(T_detect, None if self.T_prev is None else T_track)
+        # Tracking composes the previous output with an offset: their (isotropic) variances add.
+        cov = cov_detect if mode == "detect" else self.cov_prev + cov_offset
+        self.T_prev, self.cov_prev = T_out, cov
+        branch = int(self.bundle.tree.nearest_branch(T_out[:3, 3])[0])
+        b = self._branches.get(branch)
+        name = (b.name if b and b.name else f"branch {branch}" + (f" (generation {b.generation})" if b else ""))
+        return StepResult(T_ct_cam=T_out, mode=mode, threshold_mm=float(tau), covariance=cov, anchor=k,
+                          branch=branch, branch_name=name, T_detect=T_detect, T_track=T_track, position=position,
+                          latency_ms=1e3 * (time.perf_counter() - t0))

@@ -1,0 +1,128 @@
+"""Loading the two exported ONNX graphs (docs/architecture.md, "ONNX split") and their metadata.
+
+Needs onnxruntime and numpy only (no torch): this is what the ROS node loads.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..camera import Intrinsics
+from ..errors import ModelError
+
+ANCHOR_ENCODER = "anchor_encoder.onnx"
+FRAME_STEP = "frame_step.onnx"
+REQUIRED_META = ("gabl_version", "preset", "input_size", "depth_size", "intrinsics", "depth_intrinsics",
+                 "embed_dim", "window", "num_layers", "kv_heads", "head_dim", "model_hash", "pose_scale")
+ANCHOR_INPUTS = ("anchor_depth", "anchor_pose", "adjacency")
+FRAME_INPUTS = ("rgb", "anchor_embedding", "past_key", "past_value", "position")
+FRAME_OUTPUTS = ("anchor_logits", "anchor_index", "fine_pose", "fine_logvar", "track_pose", "track_logvar",
+                 "present_key", "present_value")
+EXPORT_FIX = "export one with `gabl export CHECKPOINT --out MODEL_DIR` (or pass --model with the folder of both graphs)"
+
+
+def default_model_dir() -> Path:
+    """The shipped real-time model, gabl_core/models/realtime/."""
+    return Path(__file__).resolve().parents[1] / "models" / "realtime"
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """The metadata both graphs carry. Sizes are (h, w) px; pose scales are mm per unit."""
+    gabl_version: str
+    preset: str
+    input_size: tuple[int, int]
+    depth_size: tuple[int, int]
+    intrinsics: Intrinsics
+    depth_intrinsics: Intrinsics
+    embed_dim: int
+    window: int
+    num_layers: int
+    kv_heads: int
+    head_dim: int
+    model_hash: str
+    anchor_scale_mm: float
+    fine_scale_mm: float
+    track_scale_mm: float
+
+    @property
+    def kv_shape(self) -> tuple[int, int, int, int]:
+        """[L, Hkv, W, dh] of past_key / past_value."""
+        return (self.num_layers, self.kv_heads, self.window, self.head_dim)
+
+    @classmethod
+    def from_meta(cls, meta: dict[str, str], where: str) -> "ModelInfo":
+        missing = [k for k in REQUIRED_META if k not in meta]
+        if missing:
+            raise ModelError(f"{where} lacks the metadata {', '.join(missing)} (not a gabl export?)", EXPORT_FIX)
+        try:
+            hw = lambda s: tuple(int(v) for v in s.split(","))  # noqa: E731
+            scale = json.loads(meta["pose_scale"])
+            return cls(gabl_version=meta["gabl_version"], preset=meta["preset"], input_size=hw(meta["input_size"]),
+                       depth_size=hw(meta["depth_size"]),
+                       intrinsics=Intrinsics.from_dict(json.loads(meta["intrinsics"])),
+                       depth_intrinsics=Intrinsics.from_dict(json.loads(meta["depth_intrinsics"])),
+                       embed_dim=int(meta["embed_dim"]), window=int(meta["window"]),
+                       num_layers=int(meta["num_layers"]), kv_heads=int(meta["kv_heads"]),
+                       head_dim=int(meta["head_dim"]), model_hash=meta["model_hash"],
+                       anchor_scale_mm=float(scale["anchor"]), fine_scale_mm=float(scale["fine"]),
+                       track_scale_mm=float(scale["track"]))
+        except (ValueError, KeyError, TypeError) as e:
+            raise ModelError(f"{where} has unreadable metadata ({type(e).__name__}: {e})", EXPORT_FIX) from None
+
+
+def open_session(path: Path, threads: int = 2):
+    """An onnxruntime session: `threads` intra-op threads, one inter-op, sequential (batch 1, low latency)."""
+    import onnxruntime as ort
+    if not path.is_file():
+        raise ModelError(f"model graph {path} does not exist", EXPORT_FIX)
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = int(threads)
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.log_severity_level = 3
+    try:
+        return ort.InferenceSession(str(path), sess_options=so, providers=["CPUExecutionProvider"])
+    except Exception as e:  # noqa: BLE001 - onnxruntime raises several types for a bad file
+        raise ModelError(f"{path} is not a loadable ONNX graph ({type(e).__name__}: {str(e).splitlines()[0][:200]})",
+                         EXPORT_FIX) from None
+
+
+def _check_io(sess, path: Path, inputs: tuple[str, ...], outputs: tuple[str, ...]) -> None:
+    have_in = {i.name for i in sess.get_inputs()}
+    have_out = {o.name for o in sess.get_outputs()}
+    missing = [n for n in inputs if n not in have_in] + [n for n in outputs if n not in have_out]
+    if missing:
+        raise ModelError(f"{path} lacks the inputs/outputs {', '.join(missing)} of the gabl contract "
+                         "(docs/architecture.md)", EXPORT_FIX)
+
+
+def load_model(model_dir: str | Path | None, threads: int = 2):
+    """model_dir (None: the shipped model) -> (anchor session, frame session, ModelInfo).
+
+    Raises ModelError naming the problem when a graph is missing or corrupt, lacks the contract's
+    names or metadata, or when the two graphs come from different exports.
+    """
+    model_dir = default_model_dir() if model_dir is None else Path(model_dir)
+    if not model_dir.is_dir():
+        hint = " (the shipped model is not in this checkout yet)" if model_dir == default_model_dir() else ""
+        raise ModelError(f"model folder {model_dir} does not exist{hint}", EXPORT_FIX)
+    anchor = open_session(model_dir / ANCHOR_ENCODER, threads)
+    frame = open_session(model_dir / FRAME_STEP, threads)
+    _check_io(anchor, model_dir / ANCHOR_ENCODER, ANCHOR_INPUTS, ("anchor_embedding",))
+    _check_io(frame, model_dir / FRAME_STEP, FRAME_INPUTS, FRAME_OUTPUTS)
+    info_a = ModelInfo.from_meta(anchor.get_modelmeta().custom_metadata_map, str(model_dir / ANCHOR_ENCODER))
+    info = ModelInfo.from_meta(frame.get_modelmeta().custom_metadata_map, str(model_dir / FRAME_STEP))
+    if info_a.model_hash != info.model_hash:
+        raise ModelError(f"{model_dir}: {ANCHOR_ENCODER} (model {info_a.model_hash}) and {FRAME_STEP} "
+                         f"(model {info.model_hash}) come from different exports", "export both again into one folder")
+    return anchor, frame, info
+
+
+def zeros_state(info: ModelInfo) -> tuple[np.ndarray, np.ndarray]:
+    """Empty KV cache: (past_key, past_value), each [L, Hkv, W, dh] float32."""
+    return np.zeros(info.kv_shape, np.float32), np.zeros(info.kv_shape, np.float32)
