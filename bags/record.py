@@ -1,0 +1,117 @@
+"""`gabl record TOPIC... --out BAG` / `ros2 run gabl_ros record ...`: record topics to a rosbag2 MCAP.
+
+Subscriptions are raw (CDR bytes straight into the bag, log time = receipt time). The QoS of each
+subscription follows its publishers, as rosbag2 does (best effort if any publisher is; transient
+local if all are, so latched markers are recorded). On SIGINT / SIGTERM, `--duration` or
+`--max-messages`, the bag is closed properly; it only appears under its name once closed.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from gabl_core.errors import GablError
+
+from .io import BagWriter
+
+
+def _adapted_qos(node, topic: str, default_rel: str):
+    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+
+    from gabl_ros.conversions import qos
+    infos = node.get_publishers_info_by_topic(topic)
+    if not infos:
+        return qos(default_rel, 100)
+    rel = "best_effort" if any(i.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT for i in infos) else "reliable"
+    dur = ("transient_local" if all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos)
+           else "volatile")
+    return qos(rel, 100, dur)
+
+
+def record(out: str | Path, topics: list[str], duration_s: float = 0.0, max_messages: int = 0,
+           overwrite: bool = False, stop=None, log=None) -> dict:
+    """Record `topics` into the bag `out` until stopped. -> {"messages": {topic: n}, "path"}."""
+    from gabl_ros.conversions import IMAGE_TYPES, KNOWN_TOPIC_TYPES, msg_class
+    from gabl_ros.entry import StopFlag, init_rclpy
+
+    if not topics:
+        raise GablError("no topics to record", "name them, e.g. `record /bronchoscope/pose --out BAG`")
+    stop = StopFlag() if stop is None else stop
+    log = log or (lambda s: print(s, flush=True))
+    counts = {t: 0 for t in topics}
+    bag = BagWriter(out, overwrite=overwrite)   # checks the path before anything starts
+    rclpy = init_rclpy()
+    node = rclpy.create_node("gabl_record")
+    subs = {}
+    try:
+        bag.open()
+
+        def on_msg(topic, msgtype):
+            def cb(data: bytes):
+                bag.write_raw(topic, msgtype, data, time.time_ns())
+                counts[topic] += 1
+                if max_messages and sum(counts.values()) >= max_messages:
+                    stop.event.set()
+            return cb
+
+        def subscribe_new():
+            graph = dict(node.get_topic_names_and_types())
+            for t in topics:
+                if t in subs:
+                    continue
+                types = graph.get(t) or ([KNOWN_TOPIC_TYPES[t]] if t in KNOWN_TOPIC_TYPES else [])
+                if not types:
+                    continue
+                msgtype = types[0]
+                default_rel = "best_effort" if msgtype in IMAGE_TYPES else "reliable"
+                subs[t] = node.create_subscription(msg_class(msgtype), t, on_msg(t, msgtype),
+                                                   _adapted_qos(node, t, default_rel), raw=True)
+
+        subscribe_new()
+        log(f"record: recording {', '.join(topics)} -> {out}")
+        t_end = time.monotonic() + duration_s if duration_s > 0 else None
+        t_graph = 0.0
+        while not stop and (t_end is None or time.monotonic() < t_end):
+            rclpy.spin_once(node, timeout_sec=0.05)
+            if len(subs) < len(topics) and time.monotonic() - t_graph > 0.5:
+                subscribe_new()
+                t_graph = time.monotonic()
+        for _ in range(20):   # drain what already arrived
+            rclpy.spin_once(node, timeout_sec=0.0)
+        path = bag.close()
+        log(f"record: wrote {sum(counts.values())} messages to {path} "
+            f"({', '.join(f'{t}: {n}' for t, n in counts.items())})")
+        return {"messages": counts, "path": str(path)}
+    except BaseException:
+        bag.abort()
+        raise
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def parser(prog: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    p.add_argument("topics", nargs="+", help="topics to record")
+    p.add_argument("--out", "-o", required=True, help="output rosbag2 folder (created when closed)")
+    p.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S seconds (default: on Ctrl-C)")
+    p.add_argument("--max-messages", type=int, default=0, help="stop after this many messages in all")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing bag")
+    return p
+
+
+def main(argv: list[str], prog: str = "gabl record") -> int:
+    a = parser(prog).parse_args(argv)
+    record(a.out, a.topics, duration_s=a.duration, max_messages=a.max_messages, overwrite=a.overwrite)
+    return 0
+
+
+def ros_main() -> int:
+    from gabl_ros.entry import ros_entry
+    return ros_entry(main, "record")
+
+
+if __name__ == "__main__":
+    sys.exit(ros_main())

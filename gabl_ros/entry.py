@@ -1,0 +1,61 @@
+"""What every executable of the package shares: ROS argument stripping, one-line errors, and a
+stop flag set by SIGINT/SIGTERM (so bags are closed and nodes destroyed in `finally`)."""
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+from typing import Callable
+
+from gabl_core.errors import GablError
+
+
+def ros_entry(main: Callable[[list[str], str], int | None], prog: str) -> int:
+    """Run `main(argv_without_ros_args, prog)` for a console script; GablError -> one line, exit 2."""
+    try:
+        from rclpy.utilities import remove_ros_args
+        argv = remove_ros_args(sys.argv)[1:]
+    except ImportError:
+        argv = sys.argv[1:]
+    try:
+        return int(main(argv, prog) or 0)
+    except GablError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+class StopFlag:
+    """SIGINT / SIGTERM set an Event instead of raising inside rclpy or a bag write."""
+
+    def __init__(self):
+        self.event = threading.Event()
+        self.signal: int | None = None
+        self._old = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handle)
+
+    def _handle(self, signum, frame) -> None:
+        self.signal = signum
+        self.event.set()
+
+    def __bool__(self) -> bool:
+        return self.event.is_set()
+
+    def wait(self, seconds: float) -> bool:
+        return self.event.wait(seconds)
+
+    def restore(self) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old = {}
+
+
+def init_rclpy(args: list[str] | None = None):
+    """rclpy.init without rclpy's own signal handlers (StopFlag handles them) -> context."""
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    return rclpy
