@@ -110,7 +110,7 @@ class PriorBundle:
             raise BundleError(
                 f"prior bundle depth maps are {w}x{h} with {self.intrinsics}, but {what} expects "
                 f"{depth_size[1]}x{depth_size[0]} with {intrinsics}",
-                "rebuild the prior for this model: `gabl prior build AIRWAY --model MODEL.onnx --out FILE`")
+                "rebuild the prior for this model: `gabl prior build AIRWAY --model MODEL_DIR --out FILE --overwrite`")
 
 
 def mesh_sha256(vertices: np.ndarray, faces: np.ndarray) -> str:

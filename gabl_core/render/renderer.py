@@ -17,13 +17,19 @@ class Renderer:
 
     mesh: a trimesh (its visual is used for RGB) or a ready pyrender.Mesh.
     light_intensity: of a point light at the tip (pyrender point lights fall off as 1/d^2).
+    inside: the camera is inside the lumen. Airway meshes are oriented outwards (airway.io), so the
+    wall the camera sees is back-facing: pyrender would cull it and light it from behind. With
+    inside=True a trimesh is rendered with its faces flipped (copy; the caller's mesh is untouched).
     """
 
     def __init__(self, mesh: trimesh.Trimesh | pyrender.Mesh, intrinsics: Intrinsics,
                  znear: float = 0.2, zfar: float = 1000.0, light_intensity: float = 30.0,
-                 ambient: float = 0.0, smooth: bool = False):
+                 ambient: float = 0.0, smooth: bool = False, inside: bool = True):
         self.intrinsics = intrinsics
         self.scene = pyrender.Scene(bg_color=[0, 0, 0, 255], ambient_light=[ambient] * 3)
+        if isinstance(mesh, trimesh.Trimesh) and inside:
+            mesh = mesh.copy()
+            mesh.invert()
         pm = mesh if isinstance(mesh, pyrender.Mesh) else pyrender.Mesh.from_trimesh(mesh, smooth=smooth)
         self.mesh_node = self.scene.add(pm)
         cam = pyrender.IntrinsicsCamera(intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy,
@@ -41,7 +47,8 @@ class Renderer:
     def render_depth(self, T_ct_cam: np.ndarray) -> np.ndarray:
         """-> depth [H, W] float32, z-buffer depth along the optical axis in mm, 0 where nothing is hit."""
         self._place(T_ct_cam)
-        depth = self._r.render(self.scene, flags=pyrender.RenderFlags.DEPTH_ONLY)
+        # Depth ignores orientation: the nearest surface either way (robust to inconsistent winding).
+        depth = self._r.render(self.scene, flags=pyrender.RenderFlags.DEPTH_ONLY | pyrender.RenderFlags.SKIP_CULL_FACES)
         return depth.astype(np.float32)
 
     def render(self, T_ct_cam: np.ndarray, flags: int = 0) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,137 @@
+"""`gabl prior build|info|show`: build a prior bundle from an airway, describe it, draw it."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import GablError
+
+
+def load_source(path: str | Path, units: str = "mm"):
+    """AIRWAY argument -> (Airway or mesh, exact CenterlineTree or None, source overrides).
+
+    A folder is a procedural airway (as `gabl airway generate --out DIR` writes it), with its exact
+    centerline; anything else is a mask or mesh file for `load_airway`.
+    """
+    path = Path(path)
+    if path.is_dir():
+        from ..airway.procedural import load_generated
+        mesh, tree, meta = load_generated(path)
+        return mesh, tree, {"name": path.name, "kind": "procedural", "frame": meta.get("frame", "unknown"),
+                            "seed": meta.get("seed")}
+    from ..airway.io import load_airway
+    return load_airway(path, units=units), None, {"kind": "file", "path": str(path)}
+
+
+def _build(args: argparse.Namespace) -> int:
+    from .anchors import AnchorConf
+    from .build import DEFAULT_DEPTH_SIZE, PriorConf, build_prior, depth_camera_from_model
+
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:  # before minutes of work, not after
+        raise GablError(f"{out} exists", "pass --overwrite to replace it, or choose another --out")
+    if args.model:
+        size, intr = depth_camera_from_model(args.model)
+        if args.size is not None and (args.size, args.size) != size:
+            raise GablError(f"--size {args.size} differs from the model's depth size {size[1]}x{size[0]}",
+                            "leave out --size when passing --model")
+    else:
+        s = DEFAULT_DEPTH_SIZE if args.size is None else args.size
+        if not 8 <= s <= 1024:
+            raise GablError(f"--size {s} is out of range", "use a depth size between 8 and 1024 pixels")
+        size, intr = (s, s), None
+    conf = PriorConf(anchors=AnchorConf(num_anchors=args.anchors, seed=args.seed), depth_size=size,
+                     intrinsics=intr, progress=not args.quiet)
+    if args.anchors < 2:
+        raise GablError(f"--anchors {args.anchors} is too few", "use at least 2 anchors (the paper uses 512)")
+    airway, tree, source = load_source(args.airway, args.units)
+    timings: dict[str, float] = {}
+    bundle = build_prior(airway, conf, tree=tree, timings=timings, source=source)
+    bundle.save(out, overwrite=args.overwrite)
+    print(f"wrote {out}: {bundle.num_anchors} anchors, depth {size[1]}x{size[0]}, "
+          f"{len(bundle.tree.points)} centerline nodes, {len(bundle.tree.tips())} tips; "
+          + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()))
+    return 0
+
+
+def describe(bundle) -> dict:
+    """The facts `gabl prior info` prints, as a JSON-able dict."""
+    tree, d = bundle.tree, bundle.anchor_depths
+    hit = d > 0
+    return {
+        "version": bundle.version, "source": bundle.source,
+        "tree": {"nodes": len(tree.points), "branches": len(tree.branches), "tips": len(tree.tips()),
+                 "generations": tree.max_generation(), "length_mm": round(tree.total_length(), 1),
+                 "named": [b.name for b in tree.branches if b.name]},
+        "anchors": {"count": bundle.num_anchors, "edges": len(bundle.anchor_edges)},
+        "depth": {"size": list(d.shape[1:]), "hit_share": round(float(hit.mean()), 4),
+                  "median_mm": round(float(np.median(d[hit])), 2) if hit.any() else None},
+        "intrinsics": bundle.intrinsics.to_dict(),
+        "canonical_from_ct": np.round(bundle.canonical_from_ct, 4).tolist(),
+        "embeddings": {k: list(v.shape) for k, v in bundle.embeddings.items()},
+    }
+
+
+def _info(args: argparse.Namespace) -> int:
+    from .bundle import PriorBundle
+
+    info = describe(PriorBundle.load(args.file))
+    if args.json:
+        print(json.dumps(info))
+        return 0
+    t, a, d = info["tree"], info["anchors"], info["depth"]
+    src = info["source"]
+    print(f"{args.file}: prior bundle version {info['version']}")
+    print(f"  source      {src.get('name', '?')}  sha256 {str(src.get('sha256', '?'))[:16]}…  "
+          f"frame {src.get('frame', '?')}  units {src.get('units', '?')}")
+    print(f"  tree        {t['nodes']} nodes, {t['branches']} branches, {t['tips']} tips, "
+          f"{t['generations']} generations, {t['length_mm']} mm")
+    print(f"  named       {', '.join(t['named']) or '(none)'}")
+    print(f"  anchors     {a['count']} ({a['edges']} tree edges)")
+    print(f"  depth maps  {d['size'][1]}x{d['size'][0]}, {100 * d['hit_share']:.1f}% pixels hit, "
+          f"median {d['median_mm']} mm")
+    print(f"  intrinsics  {info['intrinsics']}")
+    print(f"  embeddings  {', '.join(f'{k} {v}' for k, v in info['embeddings'].items()) or '(none cached)'}")
+    return 0
+
+
+def _show(args: argparse.Namespace) -> int:
+    from .bundle import PriorBundle
+    from .show import save_figure
+
+    save_figure(PriorBundle.load(args.file), args.out, num_depths=args.depths, overwrite=args.overwrite)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def main(argv: list[str], prog: str = "gabl prior") -> int:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    b = sub.add_parser("build", help="build a prior bundle (centerline, anchors, depth maps) from an airway")
+    b.add_argument("airway", help="a mask (NIfTI) or mesh (STL/OBJ/PLY/VTK) file, or a `gabl airway generate` folder")
+    b.add_argument("--out", required=True, help="the bundle file to write (.npz)")
+    b.add_argument("--anchors", type=int, default=512, help="number of anchors K (default 512)")
+    b.add_argument("--size", type=int, default=None, help="depth map size in pixels (default 64, or the model's)")
+    b.add_argument("--seed", type=int, default=0, help="seed of the anchor roll angles (default 0)")
+    b.add_argument("--model", help="a model folder: take depth size and intrinsics from its anchor_encoder.onnx")
+    b.add_argument("--units", choices=("mm", "m", "auto"), default="mm", help="units of a mesh file (default mm)")
+    b.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    b.add_argument("--quiet", action="store_true", help="no progress bars")
+    i = sub.add_parser("info", help="describe a prior bundle")
+    i.add_argument("file")
+    i.add_argument("--json", action="store_true", help="one JSON object instead of text")
+    s = sub.add_parser("show", help="draw the tree, branch names, anchors and anchor depth maps to a PNG")
+    s.add_argument("file")
+    s.add_argument("--out", required=True, help="the PNG to write")
+    s.add_argument("--depths", type=int, default=32, help="anchor depth maps in the grid (default 32)")
+    s.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    args = p.parse_args(argv)
+    return {"build": _build, "info": _info, "show": _show}[args.cmd](args)
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
