@@ -1,0 +1,119 @@
+"""The onnxruntime Localizer end to end on a contract-shaped ONNX pair (tests/runtime_fixtures.py)."""
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+import runtime_fixtures as fx  # noqa: E402
+
+from gabl_core.errors import BundleError, ModelError  # noqa: E402
+from gabl_core.geometry import make_pose, matrix_from_rot6d  # noqa: E402
+from gabl_core.runtime import FusionConfig, Localizer, prepare_image  # noqa: E402
+from gabl_core.runtime.preprocess import ImageError  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory):
+    return fx.export_tiny_model(tmp_path_factory.mktemp("model") / "tiny")
+
+
+def frames(n, seed=0):
+    rng = np.random.default_rng(seed)
+    return [prepare_image(rng.integers(0, 256, (48, 64, 3), dtype=np.uint8), fx.INPUT) for _ in range(n)]
+
+
+def test_decode_follows_the_contract(model_dir):
+    bundle = fx.make_bundle()
+    loc = Localizer(model_dir, bundle, fusion=FusionConfig(base_mm=100.0))   # always agree -> detect
+    assert loc.input_size == (fx.INPUT, fx.INPUT) and loc.intrinsics.width == fx.INPUT
+    fine = make_pose(matrix_from_rot6d(fx.FINE_VEC[3:].astype(float)), fx.FINE_VEC[:3] * 10.0)
+    track = make_pose(np.eye(3), fx.TRACK_VEC[:3] * 1.0)
+    prev = None
+    for i, rgb in enumerate(frames(5)):
+        out = loc.step(rgb)
+        assert out.position == i and out.mode == "detect" and out.threshold_mm == 100.0
+        assert np.allclose(out.T_detect, bundle.anchor_poses[out.anchor] @ fine)
+        assert np.allclose(out.T_track, out.T_detect if prev is None else prev @ track)
+        assert np.allclose(out.T_ct_cam, out.T_detect)
+        assert out.branch == int(bundle.tree.nearest_branch(out.T_ct_cam[:3, 3])[0])
+        assert out.branch_name in {"trachea", "right main bronchus", "left main bronchus"}
+        # fine_logvar -2 at 10 mm per unit: exp(-2) * 100 mm^2, exp(-2) rad^2
+        assert np.allclose(np.diag(out.covariance), [np.exp(-2) * 100] * 3 + [np.exp(-2)] * 3)
+        prev = out.T_ct_cam
+
+
+def test_tracking_composes_offsets_and_adds_variance(model_dir):
+    loc = Localizer(model_dir, fx.make_bundle(), fusion=FusionConfig(base_mm=0.0, slope_mm=0.0))  # always track
+    first = loc.step(frames(1)[0])
+    assert first.mode == "detect"
+    cov = first.covariance
+    for i, rgb in enumerate(frames(3, seed=1), start=1):
+        out = loc.step(rgb)
+        assert out.mode == "track"
+        assert np.allclose(out.T_ct_cam[:3, 3], first.T_ct_cam[:3, 3] + first.T_ct_cam[:3, 2] * 0.5 * i)
+        cov = cov + np.diag([np.exp(-4)] * 6)
+        assert np.allclose(out.covariance, cov)
+
+
+def test_constant_cost_state_beyond_window_and_reset(model_dir):
+    bundle = fx.make_bundle()
+    loc = Localizer(model_dir, bundle)
+    seq = frames(3 * fx.WIN + 2)
+    shapes, outs = set(), []
+    for rgb in seq:
+        outs.append(loc.step(rgb))
+        shapes.add((loc.past_key.shape, loc.past_value.shape))
+    assert shapes == {((fx.L, fx.HKV, fx.WIN, fx.DH),) * 2}
+    assert outs[-1].position == len(seq) - 1 and loc.position == len(seq)
+    key_before = loc.past_key.copy()
+    loc.reset()
+    assert loc.position == 0 and not loc.past_key.any() and key_before.any()
+    again = [loc.step(rgb) for rgb in seq[:5]]
+    for a, b in zip(outs[:5], again):
+        assert a.mode == b.mode and a.anchor == b.anchor and np.allclose(a.T_ct_cam, b.T_ct_cam)
+
+
+def test_anchor_embeddings_are_cached_per_model_hash(model_dir):
+    bundle = fx.make_bundle()
+    assert not bundle.embeddings
+    loc = Localizer(model_dir, bundle)
+    assert set(bundle.embeddings) == {"tiny0000"} and bundle.embeddings["tiny0000"].shape == (12, fx.D)
+    bundle.embeddings["tiny0000"] = bundle.embeddings["tiny0000"] + 1.0   # a cached value is used as is
+    assert np.allclose(Localizer(model_dir, bundle).embedding, loc.embedding + 1.0)
+
+
+def test_wrong_frame_size_is_refused(model_dir):
+    loc = Localizer(model_dir, fx.make_bundle())
+    with pytest.raises(ImageError, match="prepare_image"):
+        loc.step(np.zeros((fx.INPUT + 1, fx.INPUT, 3), np.uint8))
+
+
+def test_mismatched_bundle_is_a_bundle_error(model_dir):
+    with pytest.raises(BundleError, match="gabl prior build"):
+        Localizer(model_dir, fx.make_bundle(depth=fx.DEPTH * 2))
+
+
+def test_missing_or_corrupt_model_is_a_model_error(model_dir, tmp_path):
+    with pytest.raises(ModelError, match="does not exist.*gabl export"):
+        Localizer(tmp_path / "nope", fx.make_bundle())
+    broken = tmp_path / "broken"
+    shutil.copytree(model_dir, broken)
+    (broken / "frame_step.onnx").write_bytes(b"not an onnx file")
+    with pytest.raises(ModelError, match="not a loadable ONNX graph"):
+        Localizer(broken, fx.make_bundle())
+    (broken / "frame_step.onnx").unlink()
+    with pytest.raises(ModelError, match="frame_step.onnx does not exist"):
+        Localizer(broken, fx.make_bundle())
+
+
+def test_graphs_of_different_exports_are_refused(model_dir, tmp_path):
+    other = fx.export_tiny_model(tmp_path / "other", model_hash="other000")
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    shutil.copy(model_dir / "anchor_encoder.onnx", mixed)
+    shutil.copy(other / "frame_step.onnx", mixed)
+    with pytest.raises(ModelError, match="different exports"):
+        Localizer(mixed, fx.make_bundle())
