@@ -1,0 +1,1 @@
+"""The GABL torch model (needs torch): presets, encoders, Transformer, heads, losses."""

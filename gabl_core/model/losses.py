@@ -1,0 +1,54 @@
+"""The four losses of the paper, weighted 1:1:1:1 (section 3.3).
+
+- coarse: cross-entropy over the K anchors of the clip's case.
+- fine / track: uncertainty-weighted MSE (Kendall & Gal) on 9-d offset vectors,
+  mean_i( ||v_hat_i - v_i||^2 * exp(-s_i) + s_i ), s = log variance.
+- match: BCE between sigmoid(matcher logit) and the soft label exp(-||P_i - P_j||^2), where P is the
+  canonical pose vector with translation in units of `match_scale_mm` (5 mm) and the 6D rotation
+  as is: two views 5 mm apart with the same rotation get 1/e.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def uncertainty_mse(pred: torch.Tensor, logvar: torch.Tensor, target: torch.Tensor,
+                    valid: torch.Tensor | None = None) -> torch.Tensor:
+    """pred, target: [..., 9]; logvar: [...]; valid: [...] bool -> scalar."""
+    per = (pred - target).pow(2).sum(-1) * torch.exp(-logvar) + logvar
+    if valid is None:
+        return per.mean()
+    return (per * valid).sum() / valid.sum().clamp(min=1)
+
+
+def match_labels(pose_i: torch.Tensor, pose_j: torch.Tensor) -> torch.Tensor:
+    """pose_*: [N, 9] (translation / match scale, 6D) -> [N] soft labels exp(-||P_i - P_j||^2)."""
+    return torch.exp(-(pose_i - pose_j).pow(2).sum(-1))
+
+
+def gabl_losses(model, out: dict, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+    """out: GABL.forward outputs; batch: anchor_label [B, S], fine_target [B, S, 9], track_target
+    [B, S, 9], track_valid [B, S], depth [B, S, 1, h, w] mm, match_pose [B, S, 9]
+    -> {"coarse", "fine", "track", "match", "total"} scalars (switched-off parts are absent)."""
+    logits = out["anchor_logits"]
+    losses = {"coarse": F.cross_entropy(logits.flatten(0, 1), batch["anchor_label"].flatten())}
+    if "fine_pose" in out:
+        losses["fine"] = uncertainty_mse(out["fine_pose"], out["fine_logvar"], batch["fine_target"])
+    if "track_pose" in out:
+        losses["track"] = uncertainty_mse(out["track_pose"], out["track_logvar"], batch["track_target"],
+                                          batch["track_valid"])
+    if model.matcher is not None:
+        z_rgb = out["z_rgb"].flatten(0, 1)
+        N = z_rgb.shape[0]
+        # 50%: the frame's own depth map (positive); else another frame of the batch.
+        own = torch.rand(N, generator=generator) < 0.5
+        other = (torch.arange(N) + torch.randint(1, max(N, 2), (N,), generator=generator)) % N
+        j = torch.where(own, torch.arange(N), other).to(z_rgb.device)
+        depth = batch["depth"].flatten(0, 1)[j]
+        z_depth = model.encode_depth(depth)
+        pose = batch["match_pose"].flatten(0, 1)
+        labels = match_labels(pose, pose[j])
+        losses["match"] = F.binary_cross_entropy_with_logits(model.matcher(z_rgb, z_depth), labels)
+    losses["total"] = sum(losses.values())
+    return losses

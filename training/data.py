@@ -1,0 +1,148 @@
+"""Clips for training: cases written by `gabl simulate` (docs/architecture.md, "Dataset on disk").
+
+A batch holds clips of `cases_per_batch` cases only (default 1), so the anchor encoder (K depth maps
+through the depth ResNet + GCN) runs once per case per step and its cost stays bounded whatever the
+batch size; logits of a clip are taken against its own case's anchors.
+Clip augmentation (paper 4.2): random frame skips of 1-5 between consecutive frames, 50% temporal
+reversal. RGB is resized from the dataset size to the model input with cv2.INTER_AREA.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from gabl_core.camera import Intrinsics
+from gabl_core.errors import GablError
+from gabl_core.model.posevec import pose_vector, relative_vector
+from gabl_core.model.presets import ModelConf
+from gabl_core.prior.bundle import PriorBundle
+
+
+@dataclass(frozen=True)
+class ClipConf:
+    clip_len: int = 64          # S frames per clip (paper: 64)
+    max_skip: int = 5           # frame steps drawn uniformly from 1..max_skip
+    reverse_prob: float = 0.5
+    clips_per_batch: int = 2    # B
+    cases_per_batch: int = 1    # distinct cases per batch (anchor encoder runs once per case)
+    label_view_mm: float = 5.0  # anchor label cost: |dt| mm + this * (1 - cos(view angle))
+
+
+def anchor_labels(poses: np.ndarray, anchor_poses: np.ndarray, view_mm: float) -> np.ndarray:
+    """poses: [N, 4, 4], anchor_poses: [K, 4, 4] -> [N] index of the nearest anchor.
+
+    Distance = camera-centre distance (mm) + view_mm * (1 - cos angle between the optical axes), so at a
+    bifurcation the anchor looking the same way wins over one equally near looking elsewhere. Roll is
+    ignored (anchor rolls are random).
+    """
+    t, z = poses[:, :3, 3], poses[:, :3, 2]
+    ta, za = anchor_poses[:, :3, 3], anchor_poses[:, :3, 2]
+    out = np.empty(len(poses), dtype=np.int64)
+    for s in range(0, len(poses), 4096):
+        d = np.linalg.norm(t[s:s + 4096, None] - ta[None], axis=-1) + view_mm * (1 - z[s:s + 4096] @ za.T)
+        out[s:s + 4096] = d.argmin(1)
+    return out
+
+
+class Case:
+    """One simulated case, memory-mapped. Frame arrays: rgb [N, H, W, 3] uint8, depth [N, h, w] mm,
+    poses [N, 4, 4] T_ct_cam; prior: its PriorBundle."""
+
+    def __init__(self, path: Path, model: ModelConf, clip: ClipConf):
+        self.path = path
+        need = ["meta.json", "rgb.npy", "depth.npy", "poses.npy", "prior.npz"]
+        missing = [n for n in need if not (path / n).is_file()]
+        if missing:
+            raise GablError(f"case {path} lacks {', '.join(missing)}",
+                            "point --data at a folder written by `gabl simulate` (re-run it if it was interrupted)")
+        self.meta = json.loads((path / "meta.json").read_text())
+        self.rgb = np.load(path / "rgb.npy", mmap_mode="r")
+        self.depth = np.load(path / "depth.npy", mmap_mode="r")
+        self.poses = np.load(path / "poses.npy")
+        self.prior = PriorBundle.load(path / "prior.npz")
+        ds = model.depth_size
+        self.prior.check_compatible((ds, ds), Intrinsics.snrlab().scaled(ds), what=f"preset '{model.preset}'")
+        n = len(self.poses)
+        if not (len(self.rgb) == len(self.depth) == n) or self.depth.shape[1:] != (ds, ds):
+            raise GablError(f"case {path}: rgb {self.rgb.shape}, depth {self.depth.shape} and poses "
+                            f"{self.poses.shape} disagree (depth must be {ds}x{ds}, one per frame)",
+                            "re-simulate the case with `gabl simulate`")
+        if n < clip.clip_len:
+            raise GablError(f"case {path} has {n} frames, fewer than a clip ({clip.clip_len})",
+                            "simulate longer cases or pass a shorter --clip-len")
+        C = self.prior.canonical_from_ct
+        self.labels = anchor_labels(self.poses, self.prior.anchor_poses, clip.label_view_mm)
+        self.pose_in = pose_vector(C @ self.poses, model.translation_scale_mm)
+        self.match_pose = pose_vector(C @ self.poses, model.match_scale_mm)
+        self.fine_target = relative_vector(self.prior.anchor_poses[self.labels], self.poses, model.fine_scale_mm)
+        self.anchor_pose = pose_vector(C @ self.prior.anchor_poses, model.translation_scale_mm)
+        self.adjacency = self.prior.anchor_adjacency()
+        self.anchor_depth = self.prior.anchor_depths.astype(np.float32)[:, None]
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+
+def find_cases(data: Path) -> list[Path]:
+    data = Path(data)
+    if (data / "meta.json").is_file():
+        return [data]
+    cases = sorted(p for p in data.glob("case_*") if p.is_dir() and (p / "meta.json").is_file())
+    if not cases:
+        raise GablError(f"no cases in {data}", "simulate a dataset with `gabl simulate --out DIR` and pass --data DIR")
+    return cases
+
+
+def sample_indices(rng: np.random.Generator, n: int, clip: ClipConf) -> np.ndarray:
+    """-> [S] frame indices: random steps of 1..max_skip, reversed with probability reverse_prob."""
+    steps = rng.integers(1, clip.max_skip + 1, clip.clip_len - 1)
+    while steps.sum() > n - 1:           # a short case: shrink the steps until the clip fits
+        steps = np.maximum(1, steps - 1)
+    start = int(rng.integers(0, n - steps.sum()))
+    idx = start + np.concatenate([[0], np.cumsum(steps)])
+    return idx[::-1].copy() if rng.random() < clip.reverse_prob else idx
+
+
+def resize_rgb(frames: np.ndarray, size: int) -> np.ndarray:
+    """frames: [S, H, W, 3] uint8 -> [S, 3, size, size] float32 in [0, 1] (cv2.INTER_AREA)."""
+    import cv2
+    out = np.stack([f if f.shape[0] == size and f.shape[1] == size else
+                    cv2.resize(np.ascontiguousarray(f), (size, size), interpolation=cv2.INTER_AREA) for f in frames])
+    return out.transpose(0, 3, 1, 2).astype(np.float32) / 255.0
+
+
+def make_batch(cases: list[Case], rng: np.random.Generator, model: ModelConf, clip: ClipConf) -> dict:
+    """Draw a batch of clips_per_batch clips from cases_per_batch distinct cases.
+
+    -> numpy dict: rgb [B, S, 3, H, W], depth [B, S, 1, h, w], pose [B, S, 9], match_pose [B, S, 9],
+    anchor_label [B, S], fine_target [B, S, 9], track_target [B, S, 9], track_valid [B, S],
+    case_slot [B] (index into `anchors`), anchors: list of (anchor_depth [K,1,h,w], anchor_pose [K,9],
+    adjacency [K,K]) per distinct case.
+    """
+    chosen = rng.choice(len(cases), size=min(clip.cases_per_batch, len(cases)), replace=False)
+    slots = np.arange(clip.clips_per_batch) % len(chosen)
+    cols: dict[str, list] = {k: [] for k in ("rgb", "depth", "pose", "match_pose", "anchor_label",
+                                             "fine_target", "track_target", "track_valid")}
+    for slot in slots:
+        c = cases[chosen[slot]]
+        idx = sample_indices(rng, len(c), clip)
+        T = c.poses[idx]
+        track = np.zeros((len(idx), 9), np.float32)
+        track[1:] = relative_vector(T[:-1], T[1:], model.track_scale_mm)
+        valid = np.ones(len(idx), bool)
+        valid[0] = False
+        cols["rgb"].append(resize_rgb(c.rgb[idx], model.input_size))
+        cols["depth"].append(np.asarray(c.depth[idx], np.float32)[:, None])
+        cols["pose"].append(c.pose_in[idx])
+        cols["match_pose"].append(c.match_pose[idx])
+        cols["anchor_label"].append(c.labels[idx])
+        cols["fine_target"].append(c.fine_target[idx])
+        cols["track_target"].append(track)
+        cols["track_valid"].append(valid)
+    batch = {k: np.stack(v) for k, v in cols.items()}
+    batch["case_slot"] = slots
+    batch["anchors"] = [(cases[i].anchor_depth, cases[i].anchor_pose, cases[i].adjacency) for i in chosen]
+    return batch

@@ -1,0 +1,269 @@
+"""`gabl train`: train a GABL model on simulated cases (one CPU, or torchrun over processes/GPUs).
+
+Optimiser (paper 4.2): AdamW, lr 1e-3, betas (0.9, 0.99); here with a linear warmup (default 100
+steps: the uncertainty heads and attention are unstable at full lr from random init) and cosine
+decay to 5% of lr. Losses 1:1:1:1 (gabl_core/model/losses.py). Seeded: the batch of step n on rank r
+is drawn from (seed, r, n), so a resumed run draws the same batches it would have drawn.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+from gabl_core.errors import GablError
+
+
+@dataclass(frozen=True)
+class TrainConf:
+    steps: int = 3000
+    lr: float = 1e-3
+    betas: tuple = (0.9, 0.99)
+    weight_decay: float = 0.01
+    warmup: int = 100
+    min_lr_ratio: float = 0.05
+    grad_clip: float = 1.0
+    checkpoint_every: int = 200
+    log_every: int = 10
+    seed: int = 0
+    fine_anchor: str = "gt"   # regressor conditioned on the GT anchor in training (docs/model.md)
+
+
+def lr_at(step: int, conf: TrainConf) -> float:
+    if step < conf.warmup:
+        return conf.lr * (step + 1) / conf.warmup
+    p = min(1.0, (step - conf.warmup) / max(1, conf.steps - conf.warmup))
+    return conf.lr * (conf.min_lr_ratio + (1 - conf.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * p)))
+
+
+def _train_step_module(model):
+    """One nn.Module whose forward is the whole loss, so DistributedDataParallel sees every parameter."""
+    import torch
+
+    from gabl_core.model.losses import gabl_losses
+
+    class TrainStep(torch.nn.Module):
+        def __init__(self, model):
+            super().__init__()
+            self.model = model
+
+        def forward(self, batch: dict, keep: torch.Tensor, generator: torch.Generator, fine_anchor: str):
+            m = self.model
+            emb = torch.stack([m.encode_anchors(d, p, a) for d, p, a in batch["anchors"]])   # [C, K, D]
+            out = m(batch["rgb"], emb[batch["case_slot"]], batch["pose"], keep,
+                    batch["anchor_label"] if fine_anchor == "gt" else None)
+            losses = gabl_losses(m, out, batch, generator)
+            losses["anchor_acc"] = (out["anchor_index"] == batch["anchor_label"]).float().mean().detach()
+            return losses
+
+    return TrainStep(model)
+
+
+def _to_torch(batch: dict, device):
+    import torch
+    out = {k: torch.as_tensor(v, device=device) for k, v in batch.items() if k != "anchors"}
+    out["anchors"] = [tuple(torch.as_tensor(x, device=device) for x in a) for a in batch["anchors"]]
+    return out
+
+
+def save_checkpoint(path: Path, model, optim, step: int, model_conf, train_conf: TrainConf, clip_conf) -> None:
+    import torch
+
+    from gabl_core.fileio import atomic_path
+    state = {"model": model.state_dict(), "optim": optim.state_dict(), "step": step,
+             "model_conf": model_conf.to_dict(), "train_conf": asdict(train_conf), "clip_conf": asdict(clip_conf)}
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+
+
+def load_checkpoint(path: Path) -> dict:
+    import torch
+    if not Path(path).is_file():
+        raise GablError(f"checkpoint {path} does not exist", "train one with `gabl train`, or pass --untrained")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001
+        raise GablError(f"{path} is not a readable checkpoint ({type(e).__name__})", "pass a RUN_DIR/checkpoint.pt") from None
+
+
+def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, resume: bool = False,
+          progress: bool = True) -> dict:
+    """Train; returns {"step", "frames_per_s", "losses"} of the last logged window (rank 0)."""
+    import numpy as np
+    import torch
+    import torch.distributed as dist
+    from tqdm import tqdm
+
+    from gabl_core.model.gabl import GABL, parameter_counts
+
+    from .data import Case, find_cases, make_batch
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
+
+    cases = [Case(p, model_conf, clip_conf) for p in find_cases(data)]
+    Ks = {c.prior.num_anchors for c in cases}
+    if len(Ks) > 1 and clip_conf.cases_per_batch > 1:
+        raise GablError(f"cases have different anchor counts {sorted(Ks)}", "use --cases-per-batch 1")
+    out = Path(out)
+    ckpt_path = out / "checkpoint.pt"
+    torch.manual_seed(train_conf.seed)
+    model = GABL(model_conf).to(device)
+    optim = torch.optim.AdamW(model.parameters(), lr=train_conf.lr, betas=tuple(train_conf.betas),
+                              weight_decay=train_conf.weight_decay)
+    start = 0
+    if resume and ckpt_path.is_file():
+        state = load_checkpoint(ckpt_path)
+        if state["model_conf"] != model_conf.to_dict():
+            raise GablError(f"{ckpt_path} was trained with another model configuration",
+                            "resume with the same --preset and switches, or choose another --out")
+        model.load_state_dict(state["model"])
+        optim.load_state_dict(state["optim"])
+        start = int(state["step"])
+    elif resume and rank == 0:
+        print(f"no checkpoint in {out}: starting from step 0", file=sys.stderr)
+    step_module = _train_step_module(model)
+    if world > 1:
+        step_module = torch.nn.parallel.DistributedDataParallel(step_module, device_ids=[device.index] if device.type == "cuda" else None)
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        counts = parameter_counts(model)
+        print(f"model '{model_conf.preset}': " + ", ".join(f"{k} {v / 1e6:.2f}M" for k, v in counts.items()))
+        print(f"{len(cases)} cases, {world} process(es), {clip_conf.clips_per_batch} clips x {clip_conf.clip_len} "
+              f"frames per process per step, steps {start} -> {train_conf.steps}")
+        (out / "config.json").write_text(json.dumps({"model": model_conf.to_dict(), "train": asdict(train_conf),
+                                                      "clip": asdict(clip_conf), "world_size": world}, indent=1))
+    log_path = out / "log.csv"
+    fields = ["step", "total", "coarse", "fine", "track", "match", "anchor_acc", "lr", "frames_per_s", "elapsed_s"]
+    log_file = None
+    if rank == 0:
+        new = not (resume and log_path.is_file())
+        log_file = open(log_path, "w" if new else "a", newline="")
+        writer = csv.DictWriter(log_file, fieldnames=fields)
+        if new:
+            writer.writeheader()
+    tb = None
+    if rank == 0:
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+            tb = SummaryWriter(str(out / "tb"))
+        except Exception:  # noqa: BLE001 - TensorBoard is optional
+            tb = None
+
+    frames_per_step = clip_conf.clips_per_batch * clip_conf.clip_len * world
+    bar = tqdm(total=train_conf.steps, initial=start, disable=not (progress and rank == 0), unit="step",
+               dynamic_ncols=True)
+    t0 = time.perf_counter()
+    win_t, win_frames, acc, last = time.perf_counter(), 0, {}, {}
+    model.train()
+    step = start
+    for step in range(start, train_conf.steps):
+        rng = np.random.default_rng([train_conf.seed, rank, step])
+        gen = torch.Generator().manual_seed(int(rng.integers(2 ** 62)))
+        batch = _to_torch(make_batch(cases, rng, model_conf, clip_conf), device)
+        B, S = batch["rgb"].shape[:2]
+        keep = (torch.rand(B, S, generator=gen) < model_conf.pose_keep_prob).to(device)
+        for g in optim.param_groups:
+            g["lr"] = lr_at(step, train_conf)
+        losses = step_module(batch, keep, gen, train_conf.fine_anchor)
+        optim.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), train_conf.grad_clip)
+        optim.step()
+        if not torch.isfinite(losses["total"]):
+            raise GablError(f"training diverged at step {step} (loss {losses['total'].item()})",
+                            "lower --lr or resume from the last checkpoint")
+        win_frames += frames_per_step
+        for k, v in losses.items():
+            acc[k] = acc.get(k, 0.0) + float(v.detach())
+        acc["n"] = acc.get("n", 0) + 1
+        bar.update(1)
+        done = step + 1
+        if rank == 0 and (done % train_conf.log_every == 0 or done == train_conf.steps):
+            dt = time.perf_counter() - win_t
+            n = acc.pop("n")
+            last = {k: v / n for k, v in acc.items()}
+            last.update(step=done, lr=lr_at(step, train_conf), frames_per_s=win_frames / dt,
+                        elapsed_s=time.perf_counter() - t0)
+            writer.writerow({k: (f"{last[k]:.6g}" if k in last else "") for k in fields})
+            log_file.flush()
+            if tb is not None:
+                for k, v in last.items():
+                    tb.add_scalar(k, v, done)
+            bar.set_postfix(loss=f"{last['total']:.3f}", fps=f"{last['frames_per_s']:.0f}")
+            win_t, win_frames, acc = time.perf_counter(), 0, {}
+        if rank == 0 and (done % train_conf.checkpoint_every == 0 or done == train_conf.steps):
+            save_checkpoint(ckpt_path, model, optim, done, model_conf, train_conf, clip_conf)
+    bar.close()
+    if log_file is not None:
+        log_file.close()
+    if tb is not None:
+        tb.close()
+    if world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+    if rank == 0 and last:
+        print(f"step {last['step']}: loss {last['total']:.4f} ({', '.join(f'{k} {last[k]:.3f}' for k in ('coarse', 'fine', 'track', 'match') if k in last)}), "
+              f"{last['frames_per_s']:.1f} frames/s, {last['elapsed_s']:.1f} s; checkpoint {ckpt_path}")
+    return last
+
+
+def build_parser(prog: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
+    p.add_argument("--preset", default="realtime", help="model preset (gabl_core/model/presets.py)")
+    p.add_argument("--data", required=True, type=Path, help="dataset folder written by `gabl simulate`")
+    p.add_argument("--out", required=True, type=Path, help="RUN_DIR: checkpoint.pt, log.csv, config.json")
+    p.add_argument("--steps", type=int, default=TrainConf.steps)
+    p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--lr", type=float, default=TrainConf.lr)
+    p.add_argument("--warmup", type=int, default=TrainConf.warmup)
+    p.add_argument("--batch", type=int, default=2, help="clips per process per step")
+    p.add_argument("--clip-len", type=int, default=64)
+    p.add_argument("--cases-per-batch", type=int, default=1)
+    p.add_argument("--checkpoint-every", type=int, default=TrainConf.checkpoint_every)
+    p.add_argument("--log-every", type=int, default=TrainConf.log_every)
+    p.add_argument("--fine-anchor", choices=("gt", "pred"), default="gt")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    p.add_argument("--no-progress", action="store_true")
+    for s in ("gcn", "regressor", "tracker", "matcher"):
+        p.add_argument(f"--no-{s}", action="store_true", help=f"ablation: without the {s}")
+    return p
+
+
+def main(argv: list[str], prog: str = "gabl train") -> int:
+    args = build_parser(prog).parse_args(argv)
+    import torch
+
+    from gabl_core.model.presets import get_preset
+
+    from .data import ClipConf
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    for name, v in (("--steps", args.steps), ("--batch", args.batch), ("--clip-len", args.clip_len),
+                    ("--cases-per-batch", args.cases_per_batch)):
+        if v < 1:
+            raise GablError(f"{name} must be at least 1 (got {v})", f"pass a positive {name}")
+    model_conf = get_preset(args.preset, use_gcn=not args.no_gcn, use_regressor=not args.no_regressor,
+                            use_tracker=not args.no_tracker, use_matcher=not args.no_matcher)
+    if args.clip_len > model_conf.transformer.window:
+        print(f"note: clips of {args.clip_len} frames exceed the window {model_conf.transformer.window}", file=sys.stderr)
+    train_conf = replace(TrainConf(), steps=args.steps, seed=args.seed, lr=args.lr, warmup=args.warmup,
+                         checkpoint_every=args.checkpoint_every, log_every=args.log_every, fine_anchor=args.fine_anchor)
+    clip_conf = ClipConf(clip_len=args.clip_len, clips_per_batch=args.batch, cases_per_batch=args.cases_per_batch)
+    train(args.data, args.out, model_conf, train_conf, clip_conf, resume=args.resume, progress=not args.no_progress)
+    return 0
+
+
+if __name__ == "__main__":
+    from gabl_core.cli import run_module
+    sys.exit(run_module("training.train", sys.argv[1:], prog="gabl train"))
