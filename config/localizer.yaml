@@ -1,0 +1,46 @@
+# Parameters of the gabl_ros `localizer` node (loaded first; -p and --params-file override).
+# Units: mm for the fusion threshold, seconds for periods. See gabl_ros/localizer.py for ranges.
+/**:
+  ros__parameters:
+    # folder with anchor_encoder.onnx + frame_step.onnx ('' = the shipped real-time model)
+    model: ""
+    # the patient's prior bundle (.npz from `gabl prior build`), required
+    prior: ""
+    # sensor_msgs/Image input (rgb8, bgr8, mono8, rgba8, bgra8)
+    image_topic: "/bronchoscope/image_raw"
+    # sensor_msgs/CompressedImage input (jpeg, png)
+    compressed_topic: "/bronchoscope/image_raw/compressed"
+    # sensor_msgs/CameraInfo (checked against the model's camera)
+    camera_info_topic: "/bronchoscope/camera_info"
+    # geometry_msgs/PoseStamped output (metres)
+    pose_topic: "/bronchoscope/pose"
+    # PoseWithCovarianceStamped output
+    pose_covariance_topic: "/bronchoscope/pose_with_covariance"
+    # nav_msgs/Path output (the last path_length poses)
+    path_topic: "/bronchoscope/path"
+    # std_msgs/String output: the airway branch the scope is in
+    branch_topic: "/bronchoscope/branch"
+    # latched MarkerArray: centerline, anchors, current branch
+    markers_topic: "/bronchoscope/markers"
+    # diagnostic_msgs/DiagnosticArray output
+    diagnostics_topic: "/diagnostics"
+    # frame of the output poses (the CT / airway frame)
+    frame_id: "ct"
+    # child frame of the published TF
+    camera_frame_id: "bronchoscope"
+    # fusion threshold tau after a detection (mm) [0.0, 1000.0]
+    fusion_base_mm: 8.0
+    # tau grows by this per consecutive tracking step (mm) [0.0, 100.0]
+    fusion_slope_mm: 2.0
+    # onnxruntime intra-op threads [1, 64]
+    threads: 2
+    # image subscription reliability: best_effort (sensor data) or reliable
+    qos_reliability: "best_effort"
+    # image subscription queue depth [1, 1000]
+    qos_depth: 5
+    # poses kept in the published path [1, 100000]
+    path_length: 1000
+    # also broadcast frame_id -> camera_frame_id on /tf (needs tf2_ros)
+    publish_tf: false
+    # how often /diagnostics is published (s) [0.05, 60.0]
+    diagnostics_period_s: 1.0

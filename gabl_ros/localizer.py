@@ -1,0 +1,317 @@
+"""The `localizer` node: bronchoscope video in, camera pose in the CT frame out (real time).
+
+    ros2 run gabl_ros localizer --ros-args -p prior:=PRIOR.npz [-p model:=MODEL_DIR]
+
+Subscription callbacks never run the model: they keep only the newest frame (a replaced frame is
+counted as dropped) and a worker thread decodes, crops the circular field of view, runs one ONNX
+step and publishes with the input's stamp. Parameters: config/localizer.yaml (descriptions below).
+"""
+from __future__ import annotations
+
+import collections
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from gabl_core.errors import GablError
+
+from . import conversions as cv
+
+NODE_NAME = "localizer"
+
+# name -> (default, description, (min, max) or None). Defaults match config/localizer.yaml.
+PARAMS: dict[str, tuple[object, str, tuple | None]] = {
+    "model": ("", "folder with anchor_encoder.onnx + frame_step.onnx ('' = the shipped real-time model)", None),
+    "prior": ("", "the patient's prior bundle (.npz from `gabl prior build`), required", None),
+    "image_topic": ("/bronchoscope/image_raw", "sensor_msgs/Image input (rgb8, bgr8, mono8, rgba8, bgra8)", None),
+    "compressed_topic": ("/bronchoscope/image_raw/compressed", "sensor_msgs/CompressedImage input (jpeg, png)", None),
+    "camera_info_topic": ("/bronchoscope/camera_info", "sensor_msgs/CameraInfo (checked against the model's camera)", None),
+    "pose_topic": ("/bronchoscope/pose", "geometry_msgs/PoseStamped output (metres)", None),
+    "pose_covariance_topic": ("/bronchoscope/pose_with_covariance", "PoseWithCovarianceStamped output", None),
+    "path_topic": ("/bronchoscope/path", "nav_msgs/Path output (the last path_length poses)", None),
+    "branch_topic": ("/bronchoscope/branch", "std_msgs/String output: the airway branch the scope is in", None),
+    "markers_topic": ("/bronchoscope/markers", "latched MarkerArray: centerline, anchors, current branch", None),
+    "diagnostics_topic": ("/diagnostics", "diagnostic_msgs/DiagnosticArray output", None),
+    "frame_id": ("ct", "frame of the output poses (the CT / airway frame)", None),
+    "camera_frame_id": ("bronchoscope", "child frame of the published TF", None),
+    "fusion_base_mm": (8.0, "fusion threshold tau after a detection (mm)", (0.0, 1000.0)),
+    "fusion_slope_mm": (2.0, "tau grows by this per consecutive tracking step (mm)", (0.0, 100.0)),
+    "threads": (2, "onnxruntime intra-op threads", (1, 64)),
+    "qos_reliability": ("best_effort", "image subscription reliability: best_effort (sensor data) or reliable", None),
+    "qos_depth": (5, "image subscription queue depth", (1, 1000)),
+    "path_length": (1000, "poses kept in the published path", (1, 100000)),
+    "publish_tf": (False, "also broadcast frame_id -> camera_frame_id on /tf (needs tf2_ros)", None),
+    "diagnostics_period_s": (1.0, "how often /diagnostics is published (s)", (0.05, 60.0)),
+}
+
+
+def _descriptor(name: str, default, description: str, rng):
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+    d = ParameterDescriptor(name=name, description=description)
+    if rng is not None and isinstance(default, float):
+        d.floating_point_range = [FloatingPointRange(from_value=float(rng[0]), to_value=float(rng[1]), step=0.0)]
+    elif rng is not None and isinstance(default, int) and not isinstance(default, bool):
+        d.integer_range = [IntegerRange(from_value=int(rng[0]), to_value=int(rng[1]), step=1)]
+    return d
+
+
+class Stats:
+    """Rate, latency and counts over a sliding window, for /diagnostics and the demo's live line."""
+
+    def __init__(self, window: int = 120):
+        self.done = collections.deque(maxlen=window)       # wall times of published poses
+        self.latency_ms = collections.deque(maxlen=window)  # receipt -> publish
+        self.frames = self.drops = self.bad = self.resets = 0
+
+    def rate_hz(self) -> float:
+        if len(self.done) < 2 or time.monotonic() - self.done[-1] > 2.0:
+            return 0.0
+        return (len(self.done) - 1) / max(1e-9, self.done[-1] - self.done[0])
+
+
+def _load_node_class():
+    from rclpy.node import Node
+
+    class LocalizerNode(Node):
+        def __init__(self, **kwargs):
+            super().__init__(NODE_NAME, **kwargs)
+            for name, (default, desc, rng) in PARAMS.items():
+                self.declare_parameter(name, default, _descriptor(name, default, desc, rng))
+            p = {name: self.get_parameter(name).value for name in PARAMS}
+            self.p = p
+            self.loc = self._load_localizer(p)
+            self.input_size = self.loc.input_size
+            self.stats = Stats()
+            self._lock = threading.Condition()
+            self._slot = None          # (msg, receipt monotonic time): the newest unprocessed frame
+            self._reset_requested = False
+            self._last_stamp: int | None = None
+            self._running = True
+            self._warned_info = False
+            self._path = collections.deque(maxlen=int(p["path_length"]))
+            self._mode, self._tau, self._branch = "-", float(p["fusion_base_mm"]), None
+            self._create_io(p)
+            self._worker = threading.Thread(target=self._work, name="gabl-inference", daemon=True)
+            self._worker.start()
+            h, w = self.input_size
+            self.get_logger().info(
+                f"localizing on {p['image_topic']} and {p['compressed_topic']} with model "
+                f"{self.loc.info.preset} ({w}x{h}), prior {p['prior']} ({self.loc.bundle.num_anchors} anchors); "
+                f"poses on {p['pose_topic']} in frame '{p['frame_id']}'")
+
+        # --- setup ---------------------------------------------------------------------
+        def _load_localizer(self, p):
+            from gabl_core.prior.bundle import PriorBundle
+            from gabl_core.runtime import FusionConfig, Localizer
+            if not p["prior"]:
+                raise GablError("the parameter 'prior' is required (the patient's prior bundle)",
+                                "run `ros2 run gabl_ros localizer --ros-args -p prior:=PRIOR.npz` "
+                                "(build one with `gabl prior build AIRWAY --out PRIOR.npz`)")
+            if p["qos_reliability"] not in ("best_effort", "reliable"):
+                raise GablError(f"qos_reliability is {p['qos_reliability']!r}", "set it to best_effort or reliable")
+            bundle = PriorBundle.load(p["prior"])
+            return Localizer(p["model"] or None, bundle, threads=int(p["threads"]),
+                             fusion=FusionConfig(base_mm=float(p["fusion_base_mm"]),
+                                                 slope_mm=float(p["fusion_slope_mm"])))
+
+        def _create_io(self, p):
+            from diagnostic_msgs.msg import DiagnosticArray
+            from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+            from nav_msgs.msg import Path as PathMsg
+            from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+            from std_msgs.msg import String
+            from std_srvs.srv import Trigger
+            from visualization_msgs.msg import MarkerArray
+
+            image_qos = cv.qos(p["qos_reliability"], int(p["qos_depth"]))
+            self.create_subscription(Image, p["image_topic"], self._on_image, image_qos)
+            self.create_subscription(CompressedImage, p["compressed_topic"], self._on_image, image_qos)
+            self.create_subscription(CameraInfo, p["camera_info_topic"], self._on_info, cv.qos("best_effort", 1))
+            out = cv.qos("reliable", 10)
+            self.pub_pose = self.create_publisher(PoseStamped, p["pose_topic"], out)
+            self.pub_cov = self.create_publisher(PoseWithCovarianceStamped, p["pose_covariance_topic"], out)
+            self.pub_path = self.create_publisher(PathMsg, p["path_topic"], out)
+            self.pub_branch = self.create_publisher(String, p["branch_topic"], out)
+            self.pub_diag = self.create_publisher(DiagnosticArray, p["diagnostics_topic"], out)
+            self.pub_markers = self.create_publisher(MarkerArray, p["markers_topic"], cv.qos("reliable", 1, "transient_local"))
+            self.create_service(Trigger, "~/reset", self._on_reset)
+            self.create_timer(float(p["diagnostics_period_s"]), self._publish_diagnostics)
+            self.tf = None
+            if p["publish_tf"]:
+                try:
+                    from tf2_ros import TransformBroadcaster
+                    self.tf = TransformBroadcaster(self)
+                except ImportError:
+                    self.get_logger().warning("publish_tf is set but tf2_ros is not importable (it comes with a "
+                                              "system ROS install); not publishing TF")
+            self._publish_markers()
+
+        # --- callbacks: store only -----------------------------------------------------------
+        def _on_image(self, msg) -> None:
+            with self._lock:
+                self.stats.frames += 1
+                if self._slot is not None:
+                    self.stats.drops += 1   # the worker is busy: the older frame is never processed
+                self._slot = (msg, time.monotonic())
+                self._lock.notify()
+
+        def _on_info(self, msg) -> None:
+            if self._warned_info:
+                return
+            K = cv.intrinsics_of(msg)
+            if K is None:
+                return
+            from gabl_core.camera import Intrinsics
+            # The node centre-crops the largest square and resizes it to the model input.
+            s = min(K.width, K.height)
+            x0, y0 = (K.width - s) // 2, (K.height - s) // 2
+            seen = Intrinsics(s, s, K.fx, K.fy, K.cx - x0, K.cy - y0).scaled(self.input_size[1], self.input_size[0])
+            if not seen.close_to(self.loc.intrinsics, rel=0.03):
+                self._warned_info = True
+                self.get_logger().warning(
+                    f"camera_info intrinsics {K} (after crop and resize: {seen}) differ from the model's "
+                    f"{self.loc.intrinsics}; poses will be less accurate. Calibrate the scope or use a model "
+                    f"trained for this camera")
+
+        def _on_reset(self, request, response):
+            with self._lock:
+                self._reset_requested = True
+            response.success, response.message = True, "state reset: causal history cleared, fusion threshold at base"
+            return response
+
+        # --- the worker ------------------------------------------------------------------
+        def _work(self) -> None:
+            from gabl_core.runtime import ImageError, prepare_image
+            while True:
+                with self._lock:
+                    while self._running and self._slot is None:
+                        self._lock.wait(0.5)
+                    if not self._running:
+                        return
+                    (msg, t_recv), self._slot = self._slot, None
+                    reset, self._reset_requested = self._reset_requested, False
+                stamp = cv.stamp_to_ns(msg.header.stamp)
+                if reset or (self._last_stamp is not None and stamp < self._last_stamp):
+                    self._reset(("time jumped back" if not reset else "~/reset called"))
+                try:
+                    rgb = prepare_image(cv.image_to_rgb(msg), self.input_size)
+                    res = self.loc.step(rgb)
+                except ImageError as e:
+                    self.stats.bad += 1
+                    self.get_logger().warning(f"skipping a bad frame: {e}", throttle_duration_sec=2.0)
+                    continue
+                except Exception as e:  # noqa: BLE001 - one bad step must not end the node
+                    self.stats.bad += 1
+                    self.get_logger().error(f"skipping a frame: {type(e).__name__}: {e}", throttle_duration_sec=2.0)
+                    continue
+                self._last_stamp = stamp
+                self._publish(res, stamp)
+                self.stats.done.append(time.monotonic())
+                self.stats.latency_ms.append(1e3 * (time.monotonic() - t_recv))
+
+        def _reset(self, why: str) -> None:
+            self.loc.reset()
+            self._path.clear()
+            self._last_stamp = None
+            self.stats.resets += 1
+            self.get_logger().info(f"state reset ({why})")
+
+        def _publish(self, res, stamp: int) -> None:
+            from nav_msgs.msg import Path as PathMsg
+            from std_msgs.msg import String
+            fid = self.p["frame_id"]
+            pose = cv.pose_stamped(res.T_ct_cam, stamp, fid)
+            self.pub_pose.publish(pose)
+            self.pub_cov.publish(cv.pose_with_covariance(res.T_ct_cam, res.covariance, stamp, fid))
+            self._path.append(pose)
+            path = PathMsg(poses=list(self._path))
+            path.header = pose.header
+            self.pub_path.publish(path)
+            self.pub_branch.publish(String(data=res.branch_name))
+            if self.tf is not None:
+                self.tf.sendTransform(cv.transform_stamped(res.T_ct_cam, stamp, fid, self.p["camera_frame_id"]))
+            self._mode, self._tau = res.mode, res.threshold_mm
+            if res.branch != self._branch:
+                self._branch = res.branch
+                self._publish_markers()
+
+        def _publish_markers(self) -> None:
+            self.pub_markers.publish(cv.prior_markers(self.loc.bundle, self.p["frame_id"], self._branch))
+
+        def _publish_diagnostics(self) -> None:
+            from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+            s = self.stats
+            lat = np.asarray(s.latency_ms) if s.latency_ms else np.zeros(1)
+            rate = s.rate_hz()
+            st = DiagnosticStatus(name="gabl_ros: localizer", hardware_id=self.loc.info.model_hash)
+            st.level = DiagnosticStatus.OK if rate > 0 else DiagnosticStatus.WARN
+            st.message = f"{rate:.1f} Hz, {self._mode}" if rate > 0 else "no frames"
+            values = {"rate_hz": f"{rate:.2f}", "latency_ms_p50": f"{np.percentile(lat, 50):.2f}",
+                      "latency_ms_p99": f"{np.percentile(lat, 99):.2f}", "frames": s.frames, "drops": s.drops,
+                      "bad_frames": s.bad, "resets": s.resets, "mode": self._mode,
+                      "threshold_mm": f"{self._tau:.2f}",
+                      "branch": "" if self._branch is None else str(self._branch)}
+            st.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+            arr = DiagnosticArray(status=[st])
+            arr.header.stamp = self.get_clock().now().to_msg()
+            self.pub_diag.publish(arr)
+
+        def destroy_node(self):
+            with self._lock:
+                self._running = False
+                self._lock.notify_all()
+            if self._worker.is_alive():
+                self._worker.join(timeout=5.0)
+            return super().destroy_node()
+
+    return LocalizerNode
+
+
+def default_params_file() -> Path | None:
+    """config/localizer.yaml: installed share/gabl_ros/config when colcon-installed, else the source tree."""
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        f = Path(get_package_share_directory("gabl_ros")) / "config" / "localizer.yaml"
+        if f.is_file():
+            return f
+    except (ImportError, LookupError, OSError):   # no ament index (not colcon-installed): the source tree
+        pass
+    f = Path(__file__).resolve().parents[1] / "config" / "localizer.yaml"
+    return f if f.is_file() else None
+
+
+def with_default_params(args: list[str]) -> list[str]:
+    """Put the default params file first, so that the user's --params-file / -p override it."""
+    f = default_params_file()
+    if f is None:
+        return args
+    return [args[0], "--ros-args", "--params-file", str(f), *args[1:]]
+
+
+def main(args: list[str] | None = None) -> int:
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    args = list(sys.argv if args is None else args)
+    rclpy.init(args=with_default_params(args))
+    node = None
+    try:
+        node = _load_node_class()()
+        rclpy.spin(node)
+    except GablError as e:
+        print(f"localizer: error: {e}", file=sys.stderr, flush=True)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
