@@ -13,8 +13,8 @@ parent becomes a tip) if no try fits.
 
 The surface is the union (manifold3d) of one cylinder per branch and one sphere of the branch's
 radius at its distal end: bifurcations are rounded, tips are closed hemispheres, and the top of the
-trachea is a flat closed cap (the mesh is watertight; the root of the tree is the centre of that
-cap). Radii are constant along a branch, so 2 * median radius is exactly the branch diameter.
+trachea is a flat closed cap `cap_mm` above the root of the tree (the mesh is watertight and the
+whole centerline, root included, lies strictly inside it). Radii are constant along a branch, so 2 * median radius is exactly the branch diameter.
 """
 from __future__ import annotations
 
@@ -90,6 +90,7 @@ default_conf = {
     "centerline_step_mm": 0.75,
     "mesh_segment_mm": 1.2,       # target edge length around a tube (sets circular segments)
     "mesh_segments": [12, 48],
+    "cap_mm": 1.0,                # the closed top of the trachea lies this far above the root
 }
 
 
@@ -339,7 +340,11 @@ def _mesh(segs: list[_Seg], conf: dict):
         n = int(np.clip(round(2 * np.pi * s.radius / conf["mesh_segment_mm"]), lo, hi))
         v = s.end - s.start
         length = float(np.linalg.norm(v))
-        T = np.concatenate([_frame(v / length), s.start[:, None]], axis=1)  # [3, 4]
+        start = s.start
+        if s.parent < 0:  # the cap sits `cap_mm` above the root, so the root is strictly inside
+            start = s.start - conf["cap_mm"] * v / length
+            length += conf["cap_mm"]
+        T = np.concatenate([_frame(v / np.linalg.norm(v)), start[:, None]], axis=1)  # [3, 4]
         parts.append(manifold3d.Manifold.cylinder(length, s.radius, s.radius, n).transform(T))
         parts.append(manifold3d.Manifold.sphere(s.radius, n).translate(tuple(s.end)))
     m = manifold3d.Manifold.batch_boolean(parts, manifold3d.OpType.Add).to_mesh()
