@@ -1,0 +1,93 @@
+"""`gabl evaluate` on tiny cases in the dataset format, and on a recorded bag."""
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+import runtime_fixtures as fx  # noqa: E402
+
+from gabl_core.cli import main as gabl  # noqa: E402
+from gabl_core.geometry import make_pose  # noqa: E402
+from gabl_core.runtime import Localizer, prepare_image  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory):
+    return fx.export_tiny_model(tmp_path_factory.mktemp("model") / "tiny")
+
+
+@pytest.fixture(scope="module")
+def dataset(model_dir, tmp_path_factory):
+    """Two cases whose ground truth is the model's own detections shifted by 3 mm and 7 mm (camera x)."""
+    root = tmp_path_factory.mktemp("data")
+    bundle = fx.make_bundle()
+    for i, shift in enumerate((3.0, 7.0)):
+        case = fx.write_case(root, bundle, n=20, seed=i, name=f"case_{i:04d}")
+        loc = Localizer(model_dir, bundle.__class__.load(case / "prior.npz"))
+        rgb = np.load(case / "rgb.npy")
+        det = np.stack([loc.step(prepare_image(f, loc.input_size)).T_detect for f in rgb])
+        np.save(case / "poses.npy", det @ make_pose(np.eye(3), [shift, 0, 0]))
+        np.save(case / "branch.npy", bundle.tree.nearest_branch(det[:, :3, 3]))
+    (root / ".case_0002.partial").mkdir()   # an unfinished case is not evaluated
+    return root
+
+
+def last_json(out: str) -> dict:
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def test_evaluate_table_json_and_plots(model_dir, dataset, tmp_path, capsys):
+    assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset), "--json",
+                 "--plots", str(tmp_path / "plots")]) == 0
+    out = capsys.readouterr().out
+    assert "ATE_trans" in out and "SR-10" in out and "branch_acc" in out and "case_0001" in out
+    rows = {(r["case"], r["estimate"]): r for r in last_json(out)["rows"]}
+    assert set(rows) == {(c, e) for c in ("case_0000", "case_0001", "mean") for e in ("fused", "detect", "track")}
+    a, b, m = rows["case_0000", "detect"], rows["case_0001", "detect"], rows["mean", "detect"]
+    assert a["ATE_trans"] == pytest.approx(3.0) and a["SR-5"] == 100.0 and a["SR-10"] == 100.0
+    assert b["ATE_trans"] == pytest.approx(7.0) and b["SR-5"] == 0.0 and b["SR-10"] == 100.0
+    assert m["frames"] == 40 and m["ATE_trans"] == pytest.approx(5.0) and m["SR-5"] == 50.0
+    assert a["ATE_rot"] == pytest.approx(0.0, abs=1e-4)
+    assert rows["case_0000", "fused"]["fps"] > 0 and 0 <= rows["mean", "fused"]["track_%"] <= 100
+    assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == [
+        "case_0000_error.png", "case_0000_trajectory.png", "case_0001_error.png", "case_0001_trajectory.png"]
+
+
+def test_evaluate_one_case_and_frame_limit(model_dir, dataset, capsys):
+    assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset / "case_0001"), "--frames", "5",
+                 "--json"]) == 0
+    rows = last_json(capsys.readouterr().out)["rows"]
+    assert {r["case"] for r in rows} == {"case_0001", "mean"} and rows[0]["frames"] == 5
+
+
+def test_evaluate_errors_are_one_line(model_dir, dataset, tmp_path, capsys):
+    assert gabl(["evaluate", "--model", str(tmp_path / "none"), "--data", str(dataset)]) == 2
+    assert "does not exist. Fix:" in capsys.readouterr().err
+    assert gabl(["evaluate", "--model", str(model_dir), "--data", str(tmp_path)]) == 2
+    assert "holds no case" in capsys.readouterr().err
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "meta.json").write_text("{}")
+    assert gabl(["evaluate", "--model", str(model_dir), "--data", str(bad)]) == 2
+    assert "lacks rgb.npy" in capsys.readouterr().err
+
+
+def test_evaluate_bag_matches_by_stamp(tmp_path, capsys):
+    from bags.io import BagWriter
+    gt = [make_pose(np.eye(3), [0, 0, 10.0 + i]) for i in range(10)]
+    with BagWriter(tmp_path / "rec") as bag:
+        for i, T in enumerate(gt):
+            stamp = 1_000_000_000 + i * 33_333_333
+            bag.write_pose("/bronchoscope/pose_gt", stamp, T)
+            if i != 4:   # one frame without an output
+                bag.write_pose("/bronchoscope/pose", stamp + 1000, T @ make_pose(np.eye(3), [0, 0, 2.0 if i < 5 else 6.0]))
+                bag.write_pose("/bronchoscope/pose", stamp, T @ make_pose(np.eye(3), [0, 0, 2.0 if i < 5 else 6.0]))
+    assert gabl(["evaluate", "--bag", str(tmp_path / "rec"), "--json"]) == 0
+    row = last_json(capsys.readouterr().out)["rows"][0]
+    assert row["frames"] == 9 and row["coverage_%"] == pytest.approx(90.0)
+    assert row["ATE_trans"] == pytest.approx((4 * 2 + 5 * 6) / 9, rel=1e-4) and row["SR-5"] == pytest.approx(400 / 9)
+    assert gabl(["evaluate", "--bag", str(tmp_path / "rec"), "--gt-topic", "/nope"]) == 2
+    assert "no topic /nope" in capsys.readouterr().err

@@ -1,0 +1,239 @@
+"""`gabl evaluate`: accuracy of an exported model on simulated cases, or of a recorded bag.
+
+    gabl evaluate [--model DIR] --data DIR [--json] [--plots OUTDIR] [--threads 2]
+    gabl evaluate --bag RECORDED.mcap [--prior prior.npz] [--json]
+
+--data is one case or a folder of cases (docs/architecture.md, "Dataset on disk"). Each case runs
+through the onnxruntime Localizer frame by frame, exactly as the ROS node does (prepare_image ->
+step -> fusion). Rows per case: the fused output, and from the same run the detector alone and the
+tracker alone (the tracker's offsets chained from the first detection). The mean row pools all frames.
+--bag compares /bronchoscope/pose with /bronchoscope/pose_gt by header stamp (metres -> mm).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from gabl_core.errors import GablError
+
+CASE_FILES = ("meta.json", "rgb.npy", "poses.npy", "prior.npz")
+COLUMNS = ("case", "estimate", "frames", "ATE_trans", "ATE_rot", "SR-5", "SR-10", "branch_acc", "track_%", "fps")
+
+
+@dataclass
+class CaseRun:
+    """One case through the Localizer. Poses [N, 4, 4] mm."""
+    name: str
+    T_gt: np.ndarray
+    T_fused: np.ndarray
+    T_detect: np.ndarray
+    T_track_only: np.ndarray
+    tracked: np.ndarray       # [N] bool, the fusion rule chose the tracker
+    branch_gt: np.ndarray     # [N] true branch ids
+    seconds: float            # prepare_image + step, all frames
+    bundle: object            # the case's PriorBundle
+
+
+def find_cases(data: Path) -> list[Path]:
+    """One case folder, or the complete case folders inside `data` (partial ones start with '.')."""
+    data = Path(data)
+    if not data.is_dir():
+        raise GablError(f"dataset {data} does not exist", "pass a folder written by `gabl simulate`")
+    if (data / "meta.json").is_file():
+        return [data]
+    cases = sorted(p for p in data.iterdir() if p.is_dir() and not p.name.startswith(".") and (p / "meta.json").is_file())
+    if not cases:
+        raise GablError(f"{data} holds no case (no meta.json in it or its subfolders)",
+                        "pass a case folder or a dataset folder written by `gabl simulate`")
+    return cases
+
+
+def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_frames: int | None = None) -> CaseRun:
+    """Run the Localizer over one case's rgb.npy, frame by frame."""
+    from gabl_core.prior.bundle import PriorBundle
+    from gabl_core.runtime import FusionConfig, Localizer, prepare_image
+
+    missing = [f for f in CASE_FILES if not (case / f).is_file()]
+    if missing:
+        raise GablError(f"case {case} lacks {', '.join(missing)}", "regenerate it with `gabl simulate`")
+    try:
+        rgb = np.load(case / "rgb.npy", mmap_mode="r")
+        T_gt = np.load(case / "poses.npy")
+        branch_path = case / "branch.npy"
+        branch_gt = np.load(branch_path) if branch_path.is_file() else None
+    except (OSError, ValueError) as e:
+        raise GablError(f"case {case} has an unreadable array ({e})", "regenerate it with `gabl simulate`") from None
+    if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8 or T_gt.shape != (len(rgb), 4, 4) or len(rgb) == 0:
+        raise GablError(f"case {case}: rgb.npy is {rgb.dtype} {list(rgb.shape)} and poses.npy {list(T_gt.shape)}, "
+                        "expected [N, H, W, 3] uint8 and [N, 4, 4] with N > 0", "regenerate it with `gabl simulate`")
+    bundle = PriorBundle.load(case / "prior.npz")
+    loc = Localizer(model, bundle, threads=threads, fusion=fusion or FusionConfig())
+    n = len(rgb) if max_frames is None else min(len(rgb), max_frames)
+    fused, det, trk, tracked = [], [], [], []
+    seconds = 0.0
+    for i in range(n):
+        t0 = time.perf_counter()
+        out = loc.step(prepare_image(np.asarray(rgb[i]), loc.input_size))
+        seconds += time.perf_counter() - t0
+        # The tracker alone: its offset (T_prev_output^-1 @ T_track) chained onto its own previous pose.
+        trk.append(out.T_detect if i == 0 else trk[-1] @ np.linalg.solve(fused[-1], out.T_track))
+        fused.append(out.T_ct_cam), det.append(out.T_detect), tracked.append(out.mode == "track")
+    if branch_gt is None:
+        branch_gt = bundle.tree.nearest_branch(T_gt[:, :3, 3])
+    return CaseRun(case.name, T_gt[:n], np.stack(fused), np.stack(det), np.stack(trk), np.asarray(tracked),
+                   np.asarray(branch_gt[:n]), seconds, bundle)
+
+
+def case_rows(run: CaseRun) -> list[dict]:
+    from gabl_core.runtime.metrics import summarize
+    fps = len(run.T_gt) / max(run.seconds, 1e-9)
+    rows = []
+    for name, T in (("fused", run.T_fused), ("detect", run.T_detect), ("track", run.T_track_only)):
+        row = {"case": run.name, "estimate": name, **summarize(T, run.T_gt, run.bundle.tree, run.branch_gt)}
+        if name == "fused":
+            row.update({"track_%": 100.0 * float(run.tracked.mean()), "fps": fps})
+        rows.append(row)
+    return rows
+
+
+def mean_rows(runs: list[CaseRun]) -> list[dict]:
+    """Pooled over all frames of all cases (branch accuracy per case tree, frame-weighted)."""
+    from gabl_core.runtime.metrics import branch_hits, summarize
+    rows = []
+    for name, attr in (("fused", "T_fused"), ("detect", "T_detect"), ("track", "T_track_only")):
+        est = np.concatenate([getattr(r, attr) for r in runs])
+        row = {"case": "mean", "estimate": name, **summarize(est, np.concatenate([r.T_gt for r in runs]))}
+        hits = np.concatenate([branch_hits(getattr(r, attr), r.bundle.tree, r.branch_gt) for r in runs])
+        row["branch_acc"] = 100.0 * float(hits.mean())
+        if name == "fused":
+            row["track_%"] = 100.0 * float(np.concatenate([r.tracked for r in runs]).mean())
+            row["fps"] = sum(len(r.T_gt) for r in runs) / max(sum(r.seconds for r in runs), 1e-9)
+        rows.append(row)
+    return rows
+
+
+def plot_case(run: CaseRun, outdir: Path) -> list[Path]:
+    """<case>_trajectory.png (front and side views over the centerline) and <case>_error.png."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from gabl_core.fileio import atomic_path
+    from gabl_core.runtime.metrics import rotation_errors, translation_errors
+
+    outdir.mkdir(parents=True, exist_ok=True)
+    pts = run.bundle.tree.points
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5.5))
+    for ax, (a, b, label) in zip(axes, ((0, 2, "front (x, z)"), (1, 2, "side (y, z)"))):
+        ax.scatter(pts[:, a], pts[:, b], s=1, c="0.8", label="centerline")
+        ax.plot(run.T_gt[:, a, 3], run.T_gt[:, b, 3], "k-", lw=1.5, label="ground truth")
+        ax.plot(run.T_detect[:, a, 3], run.T_detect[:, b, 3], ".", ms=2, c="tab:orange", alpha=0.5, label="detect")
+        ax.plot(run.T_fused[:, a, 3], run.T_fused[:, b, 3], "-", lw=1, c="tab:blue", label="fused output")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(label), ax.set_xlabel("mm"), ax.set_ylabel("mm")
+    axes[0].legend(loc="best", fontsize=8)
+    fig.suptitle(f"{run.name}: trajectory in the CT frame")
+    paths = []
+    with atomic_path(outdir / f"{run.name}_trajectory.png") as tmp:
+        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
+    paths.append(outdir / f"{run.name}_trajectory.png")
+    plt.close(fig)
+
+    t = np.arange(len(run.T_gt))
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+    for name, T, style in (("fused", run.T_fused, "-"), ("detect", run.T_detect, ":"), ("track", run.T_track_only, "--")):
+        ax1.plot(t, translation_errors(T, run.T_gt), style, lw=1, label=name)
+        ax2.plot(t, rotation_errors(T, run.T_gt), style, lw=1, label=name)
+    for ax in (ax1, ax2):
+        ax.fill_between(t, 0, 1, where=run.tracked, transform=ax.get_xaxis_transform(), color="0.9", label="tracking", zorder=0)
+    ax1.axhline(5, c="0.5", lw=0.5), ax1.axhline(10, c="0.5", lw=0.5)
+    ax1.set_ylabel("translation error (mm)"), ax2.set_ylabel("rotation error (deg)"), ax2.set_xlabel("frame")
+    ax1.legend(loc="upper left", fontsize=8)
+    fig.suptitle(f"{run.name}: error over time")
+    with atomic_path(outdir / f"{run.name}_error.png") as tmp:
+        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
+    paths.append(outdir / f"{run.name}_error.png")
+    plt.close(fig)
+    return paths
+
+
+def evaluate_bag(bag: Path, pose_topic: str, gt_topic: str, prior: Path | None = None) -> dict:
+    """Poses of `pose_topic` against `gt_topic` with the same header stamp -> summary + coverage."""
+    from bags.io import read_poses
+    from gabl_core.runtime.metrics import summarize
+
+    s_est, T_est = read_poses(bag, pose_topic)
+    s_gt, T_gt = read_poses(bag, gt_topic)
+    if len(s_gt) == 0:
+        raise GablError(f"{bag} has no {gt_topic} messages", "record a bag of a case with ground truth")
+    est = {int(s): T for s, T in zip(s_est, T_est)}   # a re-published stamp keeps its last pose
+    matched = [i for i, s in enumerate(s_gt) if int(s) in est]
+    if not matched:
+        raise GablError(f"no {pose_topic} message of {bag} has the stamp of a {gt_topic} message",
+                        "record the localizer's output while replaying the ground-truth bag")
+    T_m = np.stack([est[int(s_gt[i])] for i in matched])
+    tree = None
+    if prior is not None:
+        from gabl_core.prior.bundle import PriorBundle
+        tree = PriorBundle.load(prior).tree
+    row = {"case": bag.name, "estimate": "bag", **summarize(T_m, T_gt[matched], tree)}
+    row["coverage_%"] = 100.0 * len(matched) / len(s_gt)
+    if len(matched) > 1:
+        span = (s_gt[matched[-1]] - s_gt[matched[0]]) * 1e-9
+        row["fps"] = (len(matched) - 1) / span if span > 0 else float("nan")
+    return row
+
+
+def main(argv: list[str], prog: str = "gabl evaluate") -> int:
+    from gabl_core.runtime.fusion import FusionConfig
+    d = FusionConfig()
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--data", type=Path, help="a case folder, or a folder of cases (gabl simulate)")
+    src.add_argument("--bag", type=Path, help="a recorded rosbag2 MCAP with the localizer's poses and ground truth")
+    p.add_argument("--model", type=Path, default=None, help="exported model folder (default: the shipped realtime model)")
+    p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default 2)")
+    p.add_argument("--frames", type=int, default=None, help="at most this many frames per case")
+    p.add_argument("--plots", type=Path, default=None, help="write per-case PNG plots into this folder")
+    p.add_argument("--base-mm", type=float, default=d.base_mm, help=f"fusion threshold base (default {d.base_mm})")
+    p.add_argument("--slope-mm", type=float, default=d.slope_mm, help=f"fusion threshold slope per tracking step (default {d.slope_mm})")
+    p.add_argument("--rot-weight", type=float, default=d.rot_weight_mm_per_deg,
+                   help=f"mm per degree of rotation in the discrepancy (default {d.rot_weight_mm_per_deg})")
+    p.add_argument("--pose-topic", default="/bronchoscope/pose")
+    p.add_argument("--gt-topic", default="/bronchoscope/pose_gt")
+    p.add_argument("--prior", type=Path, default=None, help="with --bag: the prior bundle, for branch accuracy")
+    p.add_argument("--json", action="store_true", help="also print the result as one JSON line")
+    a = p.parse_args(argv)
+    from gabl_core.report import emit, table
+
+    if a.bag is not None:
+        row = evaluate_bag(a.bag, a.pose_topic, a.gt_topic, a.prior)
+        emit({"bag": str(a.bag), "rows": [row]}, table([row], title=f"gabl evaluate --bag {a.bag}"), a.json)
+        return 0
+    if a.threads < 1 or (a.frames is not None and a.frames < 1):
+        raise GablError("--threads and --frames must be >= 1", "pass positive numbers")
+    try:
+        fusion = FusionConfig(base_mm=a.base_mm, slope_mm=a.slope_mm, rot_weight_mm_per_deg=a.rot_weight)
+    except ValueError as e:
+        raise GablError(str(e), "pass finite, non-negative fusion numbers") from None
+    runs, rows = [], []
+    for case in find_cases(a.data):
+        run = run_case(case, a.model, a.threads, fusion, a.frames)
+        runs.append(run)
+        rows += case_rows(run)
+        if a.plots is not None:
+            plot_case(run, a.plots)
+    rows += mean_rows(runs)
+    from gabl_core.runtime.onnx_model import default_model_dir
+    model = str(a.model or default_model_dir())
+    title = f"gabl evaluate: {model} on {a.data} ({len(runs)} cases; mm, deg, %)"
+    if a.plots is not None:
+        print(f"plots: {a.plots}/<case>_trajectory.png, <case>_error.png")
+    emit({"model": model, "data": str(a.data), "fusion": asdict(fusion),
+          "rows": rows}, table(rows, title=title, columns=COLUMNS), a.json)
+    return 0
