@@ -97,7 +97,7 @@ def export_tiny_model(out: Path, model_hash: str = "tiny0000", input_size: int =
             "depth_intrinsics": json.dumps(Intrinsics.snrlab().scaled(DEPTH).to_dict()),
             "embed_dim": str(D), "window": str(WIN), "num_layers": str(L), "kv_heads": str(HKV),
             "head_dim": str(DH), "model_hash": model_hash,
-            "pose_scale": json.dumps({"anchor": 100.0, "fine": 10.0, "track": 1.0})}
+            "pose_scale": json.dumps({"fine_mm": 10.0, "track_mm": 1.0, "pose_input_mm": 100.0})}
     kv = torch.zeros(L, HKV, WIN, DH)
     graphs = [
         (Anchor(), (torch.rand(K, 1, DEPTH, DEPTH), torch.rand(K, 9), torch.zeros(K, K)),

@@ -68,8 +68,8 @@ class ModelInfo:
                        embed_dim=int(meta["embed_dim"]), window=int(meta["window"]),
                        num_layers=int(meta["num_layers"]), kv_heads=int(meta["kv_heads"]),
                        head_dim=int(meta["head_dim"]), model_hash=meta["model_hash"],
-                       anchor_scale_mm=float(scale["anchor"]), fine_scale_mm=float(scale["fine"]),
-                       track_scale_mm=float(scale["track"]))
+                       anchor_scale_mm=float(scale["pose_input_mm"]), fine_scale_mm=float(scale["fine_mm"]),
+                       track_scale_mm=float(scale["track_mm"]))
         except (ValueError, KeyError, TypeError) as e:
             raise ModelError(f"{where} has unreadable metadata ({type(e).__name__}: {e})", EXPORT_FIX) from None
 
