@@ -1,0 +1,146 @@
+"""Procedural airways: reproducible, varied, watertight, anatomically plausible, non-intersecting."""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import itertools
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from gabl_core.airway import stats
+from gabl_core.airway.procedural import generate_airway, load_generated, main_generate, merge_conf
+from gabl_core.errors import GablError
+
+SEEDS = (0, 1, 2)
+
+
+@pytest.fixture(scope="module")
+def airways():
+    return {s: generate_airway(s) for s in SEEDS}
+
+
+def _hash(mesh) -> str:
+    return hashlib.sha256(mesh.vertices.tobytes() + mesh.faces.tobytes()).hexdigest()
+
+
+def test_reproducible_by_seed(airways):
+    mesh, tree = generate_airway(1)
+    assert _hash(mesh) == _hash(airways[1][0])
+    np.testing.assert_array_equal(tree.points, airways[1][1].points)
+
+
+def test_varied_by_seed(airways):
+    hashes = {_hash(m) for m, _ in airways.values()}
+    assert len(hashes) == len(SEEDS)
+    lengths = [stats.tree_summary(t)["trachea_length_mm"] for _, t in airways.values()]
+    assert np.ptp(lengths) > 1.0
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_mesh_watertight_one_component_small(airways, seed):
+    mesh, _ = airways[seed]
+    assert mesh.is_watertight and mesh.is_winding_consistent
+    assert mesh.body_count == 1
+    assert mesh.volume > 0
+    assert len(mesh.faces) <= 150_000
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_anatomy(airways, seed):
+    _, tree = airways[seed]
+    s = stats.tree_summary(tree)
+    assert 90.0 <= s["trachea_length_mm"] <= 130.0
+    assert 14.0 <= s["trachea_diameter_mm"] <= 22.0
+    assert s["max_generation"] >= 6
+    # Right main bronchus: steeper (smaller angle from the tracheal axis), shorter and wider.
+    assert s["right_main_angle_deg"] < s["left_main_angle_deg"]
+    assert s["right_main_length_mm"] < s["left_main_length_mm"]
+    assert s["right_main_diameter_mm"] > s["left_main_diameter_mm"]
+    # RAS: the right main bronchus goes to -x, the trachea runs down -z.
+    by_name = {b.name: b for b in tree.branches if b.name}
+    assert tree.points[by_name["right main bronchus"].nodes[-1], 0] < tree.points[by_name["left main bronchus"].nodes[-1], 0]
+    assert tree.points[by_name["trachea"].nodes[-1], 2] < tree.points[tree.root, 2] - 80
+    for name in ("right upper lobe bronchus", "bronchus intermedius", "left upper lobe bronchus", "left lower lobe bronchus"):
+        assert name in by_name
+    # Diameters shrink with generation and stay near Horsfield's (generations 0..6).
+    recs = stats.branch_records(tree)
+    means = [np.mean(v) for v in stats.per_generation(recs, "diameter_mm", 6)]
+    assert all(a > b for a, b in zip(means, means[1:]))
+    np.testing.assert_allclose(means[1:], merge_conf(None)["horsfield_diameter_mm"][1:7], rtol=0.2)
+
+
+def test_tree_structure(airways):
+    _, tree = airways[0]
+    g = tree.digraph()
+    import networkx as nx
+    assert nx.is_arborescence(g)
+    assert tree.edges[:, 0].tolist().count(tree.root) == 1 and tree.root not in tree.edges[:, 1]
+    step = np.linalg.norm(tree.points[tree.edges[:, 0]] - tree.points[tree.edges[:, 1]], axis=1)
+    assert step.max() <= 1.0
+    for b in tree.branches:  # every non-tip branch splits in two
+        kids = [c for c in tree.branches if c.parent == b.id]
+        assert len(kids) in (0, 2)
+        assert np.all(tree.node_branch[b.nodes] == b.id)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_no_intersections(airways, seed):
+    """Branches that share no node are further apart than the sum of their radii (tubes disjoint)."""
+    _, tree = airways[seed]
+    parent = tree.parent_of()
+    pts = {b.id: tree.points[([parent[b.nodes[0]]] if parent[b.nodes[0]] >= 0 else []) + b.nodes] for b in tree.branches}
+    radius = {b.id: float(np.median(tree.radii[b.nodes])) for b in tree.branches}
+    parent_of = {b.id: b.parent for b in tree.branches}
+    kd = {k: cKDTree(v) for k, v in pts.items()}
+    checked = 0
+    for a, b in itertools.combinations(pts, 2):
+        adjacent = parent_of[a] == b or parent_of[b] == a or parent_of[a] == parent_of[b]
+        if adjacent:
+            continue
+        d = kd[a].query(pts[b])[0].min()
+        assert d > radius[a] + radius[b], f"branches {a} and {b} intersect ({d:.2f} mm apart)"
+        checked += 1
+    assert checked > 100
+
+
+def test_centerline_inside_mesh(airways):
+    mesh, tree = airways[2]
+    idx = np.random.default_rng(0).choice(len(tree.points), 200, replace=False)
+    idx = np.union1d(idx, [tree.root, *tree.tips()])
+    assert mesh.contains(tree.points[idx]).all()
+
+
+def test_generate_cli_writes_folder_and_refuses_overwrite(tmp_path):
+    out = tmp_path / "patient"
+    args = argparse.Namespace(seed=4, out=str(out), overwrite=False, generations=3)
+    assert main_generate(args) == 0
+    mesh, tree, meta = load_generated(out)
+    assert meta["seed"] == 4 and meta["conf"]["max_generation"] == 3 and meta["frame"] == "RAS"
+    assert mesh.is_watertight and tree.max_generation() == 3
+    assert not list(tmp_path.glob(".*partial*"))
+    with pytest.raises(GablError, match="--overwrite"):
+        main_generate(args)
+    args.overwrite = True
+    assert main_generate(args) == 0
+
+
+def test_bad_inputs(tmp_path):
+    with pytest.raises(GablError, match="unknown procedural airway setting"):
+        generate_airway(0, {"max_generations": 3})
+    with pytest.raises(GablError, match="not a generated airway folder"):
+        load_generated(tmp_path)
+    with pytest.raises(GablError, match="--generations"):
+        main_generate(argparse.Namespace(seed=0, out=str(tmp_path / "x"), overwrite=False, generations=0))
+
+
+def test_bench_runs_generator_half(capsys):
+    import json
+
+    from gabl_core.airway.bench import main
+    assert main(["--seeds", "2", "--no-real", "--generations", "4", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["watertight"] == 2
+    m, sd, n = out["procedural"]["diameter g2 mm"]
+    assert n >= 4 and 6.0 < m < 11.0
