@@ -1,0 +1,92 @@
+"""ONNX export: the contract's names, shapes and metadata; onnxruntime agrees with torch over 100 frames."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from gabl_core.model.gabl import GABL
+from gabl_core.model.presets import get_preset
+from training.export import ANCHOR_INPUTS, STEP_INPUTS, STEP_OUTPUTS, export_model
+
+ort = pytest.importorskip("onnxruntime")
+META_KEYS = {"gabl_version", "preset", "input_size", "depth_size", "intrinsics", "depth_intrinsics", "embed_dim",
+             "window", "num_layers", "kv_heads", "head_dim", "model_hash", "pose_scale"}
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    torch.manual_seed(0)
+    model = GABL(get_preset("tiny")).eval()
+    out = export_model(model, tmp_path_factory.mktemp("m") / "tiny_model")
+    return model, out
+
+
+def session(path):
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+
+
+def test_contract_names_and_metadata(exported):
+    model, out = exported
+    a, s = session(out / "anchor_encoder.onnx"), session(out / "frame_step.onnx")
+    assert [i.name for i in a.get_inputs()] == ANCHOR_INPUTS
+    assert [i.name for i in s.get_inputs()] == STEP_INPUTS
+    assert [o.name for o in s.get_outputs()] == STEP_OUTPUTS
+    for sess in (a, s):
+        meta = sess.get_modelmeta().custom_metadata_map
+        assert META_KEYS <= set(meta)
+        c = model.conf
+        assert meta["input_size"] == f"{c.input_size},{c.input_size}" and meta["window"] == str(c.transformer.window)
+        assert json.loads(meta["intrinsics"])["width"] == c.input_size
+        assert json.loads(meta["pose_scale"])["fine_mm"] == 10.0
+    assert a.get_modelmeta().custom_metadata_map["model_hash"] == s.get_modelmeta().custom_metadata_map["model_hash"]
+    assert not list(out.parent.glob(".*partial*"))
+
+
+def test_onnxruntime_matches_torch_over_100_frames(exported):
+    model, out = exported
+    c = model.conf
+    rng = np.random.default_rng(0)
+    K = 20  # another K than at export: the anchor axis is dynamic
+    adj = np.zeros((K, K), np.float32)
+    adj[np.arange(K - 1), np.arange(1, K)] = 1
+    adj += adj.T
+    depth = (rng.uniform(0, 40, (K, 1, c.depth_size, c.depth_size)) * (rng.random((K, 1, 1, 1)) > 0.1)).astype(np.float32)
+    pose = rng.normal(size=(K, 9)).astype(np.float32)
+    emb_ort = session(out / "anchor_encoder.onnx").run(None, {"anchor_depth": depth, "anchor_pose": pose, "adjacency": adj})[0]
+    with torch.no_grad():
+        emb = model.encode_anchors(torch.from_numpy(depth), torch.from_numpy(pose), torch.from_numpy(adj))
+    np.testing.assert_allclose(emb_ort, emb.numpy(), atol=1e-4, rtol=1e-4)
+    step = session(out / "frame_step.onnx")
+    pk = np.zeros(model.transformer.cache_shape(), np.float32)
+    pv = pk.copy()
+    tk, tv = torch.from_numpy(pk), torch.from_numpy(pv)
+    agree = 0
+    for t in range(100):
+        rgb = rng.random((1, 3, c.input_size, c.input_size), dtype=np.float32)
+        o = step.run(None, {"rgb": rgb, "anchor_embedding": emb_ort, "past_key": pk, "past_value": pv,
+                            "position": np.array([t], np.int64)})
+        with torch.no_grad():
+            r = model.step(torch.from_numpy(rgb), emb, tk, tv, torch.tensor([t]))
+        for name, a, b in zip(STEP_OUTPUTS, o, r):
+            if name == "anchor_index":
+                agree += int(a[0] == int(b[0]))
+                continue
+            np.testing.assert_allclose(a, b.numpy(), atol=2e-4, rtol=1e-3, err_msg=f"{name} at frame {t}")
+        pk, pv, tk, tv = o[-2], o[-1], r[-2], r[-1]
+        assert o[0].shape == (K,) and o[2].shape == (9,) and o[-1].shape == model.transformer.cache_shape()
+    assert agree >= 98  # argmax may flip only on near ties
+
+
+def test_export_cli_untrained_and_errors(tmp_path):
+    from gabl_core.cli import main
+    assert main(["export", "--preset", "tiny", "--untrained", "--out", str(tmp_path / "m")]) == 0
+    assert (tmp_path / "m" / "frame_step.onnx").is_file() and (tmp_path / "m" / "anchor_encoder.onnx").is_file()
+    assert main(["export", "--out", str(tmp_path / "x")]) == 2          # neither checkpoint nor --untrained
+    assert main(["export", str(tmp_path / "nope.pt"), "--out", str(tmp_path / "x")]) == 2
+    assert not (tmp_path / "x").exists()

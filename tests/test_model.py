@@ -1,0 +1,114 @@
+"""The torch model: shapes, the GCN's normalisation, and the KV-cache step equal to the batched run."""
+import numpy as np
+import pytest
+import torch
+
+from gabl_core.model.gabl import GABL, parameter_counts
+from gabl_core.model.gcn import AnchorGraphEncoder, normalized_adjacency
+from gabl_core.model.posevec import pose_from_vector, pose_vector, relative_vector
+from gabl_core.model.presets import PRESETS, get_preset
+from gabl_core.geometry import look_at
+from gabl_core.errors import GablError
+
+
+def chain(K):
+    a = torch.zeros(K, K)
+    a[torch.arange(K - 1), torch.arange(1, K)] = 1
+    return a + a.T
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    torch.manual_seed(0)
+    return GABL(get_preset("tiny")).eval()
+
+
+def test_shapes(tiny):
+    c = tiny.conf
+    K, B, S = 7, 2, 5
+    emb = tiny.encode_anchors(torch.rand(K, 1, c.depth_size, c.depth_size) * 30, torch.randn(K, 9), chain(K))
+    assert emb.shape == (K, c.embed_dim)
+    out = tiny(torch.rand(B, S, 3, c.input_size, c.input_size), emb.expand(B, K, -1), torch.randn(B, S, 9),
+               torch.rand(B, S) < 0.25, torch.randint(0, K, (B, S)))
+    assert out["anchor_logits"].shape == (B, S, K)
+    assert out["fine_pose"].shape == (B, S, 9) and out["fine_logvar"].shape == (B, S)
+    assert out["track_pose"].shape == (B, S, 9) and out["track_logvar"].shape == (B, S)
+    assert out["z_rgb"].shape == (B, S, c.embed_dim)
+
+
+def test_gcn_matches_dense_normalised_adjacency():
+    torch.manual_seed(1)
+    A = chain(6)
+    A[0, 5] = A[5, 0] = 1
+    a_hat = normalized_adjacency(A)
+    deg = A.sum(1) + 1
+    assert torch.allclose(a_hat, (A + torch.eye(6)) / torch.sqrt(deg[:, None] * deg[None, :]))
+    g = AnchorGraphEncoder(4, 1)
+    x = torch.randn(6, 4)
+    assert torch.allclose(g(x, A), a_hat @ g.layers[0](x), atol=1e-6)
+    # the no-tree ablation ignores the graph
+    g2 = AnchorGraphEncoder(4, 3, use_gcn=False)
+    assert torch.allclose(g2(x, A), g2(x, torch.zeros(6, 6)))
+
+
+def test_step_equals_batched_causal_run(tiny):
+    """Frame by frame with the sliding KV cache == one batched causal run, within and past the window."""
+    c = tiny.conf
+    W = c.transformer.window
+    S = 2 * W + 5
+    torch.manual_seed(2)
+    rgb = torch.rand(1, S, 3, c.input_size, c.input_size)
+    emb = torch.randn(9, c.embed_dim)
+    with torch.no_grad():
+        ref = tiny(rgb, emb[None])
+        pk = torch.zeros(tiny.transformer.cache_shape())
+        pv = torch.zeros_like(pk)
+        for t in range(S):
+            logits, idx, fine, flv, track, tlv, pk, pv = tiny.step(rgb[:, t], emb, pk, pv, torch.tensor([t]))
+            assert torch.allclose(logits, ref["anchor_logits"][0, t], atol=1e-4), t
+            assert int(idx) == int(ref["anchor_index"][0, t])
+            assert torch.allclose(fine, ref["fine_pose"][0, t], atol=1e-4)
+            assert torch.allclose(track, ref["track_pose"][0, t], atol=1e-4)
+            assert torch.allclose(tlv, ref["track_logvar"][0, t:t + 1], atol=1e-4)
+
+
+def test_window_limits_context(tiny):
+    """Each layer sees W frames, so a frame more than L*(W-1) frames back cannot change the output
+    (the state is of constant size); nearer frames do."""
+    c = tiny.conf
+    W, L = c.transformer.window, c.transformer.num_layers
+    R = L * (W - 1)
+    torch.manual_seed(3)
+    x = torch.randn(1, R + 3, c.embed_dim)
+    y = x.clone()
+    y[0, 0] += 5
+    with torch.no_grad():
+        a, b = tiny.transformer(x), tiny.transformer(y)
+    assert not torch.allclose(a[0, R], b[0, R])
+    assert torch.allclose(a[0, R + 1:], b[0, R + 1:], atol=1e-5)
+
+
+def test_pose_vectors_roundtrip():
+    T = look_at(np.array([[1.0, 2, 3], [4, 5, 6]]), np.array([[1.0, 2, 9], [0, 0, 0]]), np.array([0.3, 2.0]))
+    v = pose_vector(T, 10.0)
+    assert v.shape == (2, 9)
+    assert np.allclose(pose_from_vector(v, 10.0), T, atol=1e-5)
+    rel = relative_vector(T[0], T[0], 1.0)
+    assert np.allclose(rel, [0, 0, 0, 1, 0, 0, 0, 1, 0], atol=1e-6)
+
+
+def test_presets_are_data_and_ablations():
+    assert set(PRESETS) >= {"paper", "realtime", "tiny"}
+    with pytest.raises(GablError, match="unknown model preset"):
+        get_preset("huge")
+    m = GABL(get_preset("tiny", use_regressor=False, use_tracker=False, use_matcher=False))
+    assert m.regressor is None and m.tracker is None and m.matcher is None
+    out = m.step(torch.rand(1, 3, 32, 32), torch.randn(5, 32), torch.zeros(m.transformer.cache_shape()),
+                 torch.zeros(m.transformer.cache_shape()), torch.tensor([0]))
+    assert out[2].tolist() == [0, 0, 0, 1, 0, 0, 0, 1, 0]
+
+
+def test_paper_preset_parameter_counts():
+    counts = parameter_counts(GABL(get_preset("paper")))
+    print(f"paper preset: Transformer {counts['transformer'] / 1e6:.2f}M (paper: 81.82M), total {counts['total'] / 1e6:.2f}M")
+    assert 70e6 < counts["transformer"] < 100e6

@@ -1,0 +1,141 @@
+"""`gabl export`: a checkpoint (or an untrained preset) -> MODEL_DIR with the two ONNX graphs of
+docs/architecture.md ("ONNX split"): anchor_encoder.onnx (once per patient) and frame_step.onnx
+(per frame, sliding-window KV cache as inputs/outputs), each with the contract's metadata_props.
+The folder is written atomically.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+from gabl_core.errors import GablError
+
+GABL_VERSION = "0.1.0"
+ANCHOR_INPUTS = ["anchor_depth", "anchor_pose", "adjacency"]
+ANCHOR_OUTPUTS = ["anchor_embedding"]
+STEP_INPUTS = ["rgb", "anchor_embedding", "past_key", "past_value", "position"]
+STEP_OUTPUTS = ["anchor_logits", "anchor_index", "fine_pose", "fine_logvar", "track_pose", "track_logvar",
+                "present_key", "present_value"]
+
+
+def model_hash(model) -> str:
+    """sha256 of the configuration and weights (16 hex): ties cached anchor embeddings to a model."""
+    h = hashlib.sha256(json.dumps(model.conf.to_dict(), sort_keys=True).encode())
+    for k, v in sorted(model.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def metadata(model) -> dict[str, str]:
+    from gabl_core.camera import Intrinsics
+    c, t = model.conf, model.conf.transformer
+    return {"gabl_version": GABL_VERSION, "preset": c.preset, "input_size": f"{c.input_size},{c.input_size}",
+            "depth_size": f"{c.depth_size},{c.depth_size}",
+            "intrinsics": json.dumps(Intrinsics.snrlab().scaled(c.input_size).to_dict()),
+            "depth_intrinsics": json.dumps(Intrinsics.snrlab().scaled(c.depth_size).to_dict()),
+            "embed_dim": str(c.embed_dim), "window": str(t.window), "num_layers": str(t.num_layers),
+            "kv_heads": str(t.kv_heads), "head_dim": str(t.head_dim), "model_hash": model_hash(model),
+            "pose_scale": json.dumps({"fine_mm": c.fine_scale_mm, "track_mm": c.track_scale_mm,
+                                      "pose_input_mm": c.translation_scale_mm}),
+            "model_conf": json.dumps(c.to_dict())}
+
+
+def export_model(model, out_dir: Path, opset: int = 17, num_anchors: int = 8) -> Path:
+    """model: a GABL in any mode (exported in eval) -> out_dir with the two graphs."""
+    import onnx
+    import torch
+
+    from gabl_core.fileio import atomic_path
+
+    model = model.eval().cpu()
+    c = model.conf
+
+    class AnchorEncoder(torch.nn.Module):
+        def __init__(self, m):
+            super().__init__()
+            self.m = m
+
+        def forward(self, anchor_depth, anchor_pose, adjacency):
+            return self.m.encode_anchors(anchor_depth, anchor_pose, adjacency)
+
+    class FrameStep(torch.nn.Module):
+        def __init__(self, m):
+            super().__init__()
+            self.m = m
+
+        def forward(self, rgb, anchor_embedding, past_key, past_value, position):
+            return self.m.step(rgb, anchor_embedding, past_key, past_value, position)
+
+    K, h = num_anchors, c.depth_size
+    adj = torch.zeros(K, K)
+    adj[torch.arange(K - 1), torch.arange(1, K)] = 1
+    adj = adj + adj.T
+    anchor_args = (torch.rand(K, 1, h, h) * 40, torch.randn(K, 9), adj)
+    cache = torch.zeros(model.transformer.cache_shape())
+    step_args = (torch.rand(1, 3, c.input_size, c.input_size), torch.randn(K, c.embed_dim), cache, cache.clone(),
+                 torch.zeros(1, dtype=torch.int64))
+    meta = metadata(model)
+    with atomic_path(out_dir) as tmp:
+        tmp.mkdir()
+        for name, module, args, ins, outs, dyn in (
+                ("anchor_encoder.onnx", AnchorEncoder(model), anchor_args, ANCHOR_INPUTS, ANCHOR_OUTPUTS,
+                 {"anchor_depth": {0: "K"}, "anchor_pose": {0: "K"}, "adjacency": {0: "K", 1: "K"},
+                  "anchor_embedding": {0: "K"}}),
+                ("frame_step.onnx", FrameStep(model), step_args, STEP_INPUTS, STEP_OUTPUTS,
+                 {"anchor_embedding": {0: "K"}, "anchor_logits": {0: "K"}})):
+            path = tmp / name
+            with torch.no_grad():
+                torch.onnx.export(module, args, str(path), input_names=ins, output_names=outs, dynamic_axes=dyn,
+                                  opset_version=opset, dynamo=False, do_constant_folding=True)
+            proto = onnx.load(str(path))
+            del proto.metadata_props[:]
+            for k, v in meta.items():
+                proto.metadata_props.add(key=k, value=v)
+            onnx.checker.check_model(proto)
+            onnx.save(proto, str(path))
+        (tmp / "model.json").write_text(json.dumps({k: (json.loads(v) if k in ("model_conf", "pose_scale",
+                                                     "intrinsics", "depth_intrinsics") else v)
+                                                    for k, v in meta.items()}, indent=1))
+    return Path(out_dir)
+
+
+def main(argv: list[str], prog: str = "gabl export") -> int:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
+    p.add_argument("checkpoint", nargs="?", type=Path, help="RUN_DIR/checkpoint.pt from `gabl train`")
+    p.add_argument("--out", required=True, type=Path, help="MODEL_DIR to write (replaced atomically)")
+    p.add_argument("--preset", default="realtime", help="with --untrained: the preset to export")
+    p.add_argument("--untrained", action="store_true", help="export randomly initialised weights (seeded)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--opset", type=int, default=17)
+    args = p.parse_args(argv)
+    import torch
+
+    from gabl_core.model.gabl import GABL, parameter_counts
+    from gabl_core.model.presets import ModelConf, get_preset
+
+    from .train import load_checkpoint
+    if args.opset < 17:
+        raise GablError(f"opset {args.opset} is too old", "pass --opset 17 or newer")
+    if args.untrained == (args.checkpoint is not None):
+        raise GablError("pass either a CHECKPOINT or --untrained", "e.g. `gabl export RUN_DIR/checkpoint.pt --out MODEL_DIR`")
+    if args.untrained:
+        torch.manual_seed(args.seed)
+        model = GABL(get_preset(args.preset))
+    else:
+        state = load_checkpoint(args.checkpoint)
+        model = GABL(ModelConf.from_dict(state["model_conf"]))
+        model.load_state_dict(state["model"])
+    counts = parameter_counts(model)
+    out = export_model(model, args.out, args.opset)
+    sizes = ", ".join(f"{f.name} {f.stat().st_size / 1e6:.1f} MB" for f in sorted(out.glob("*.onnx")))
+    print(f"exported '{model.conf.preset}' ({counts['total'] / 1e6:.2f}M parameters) to {out}: {sizes}")
+    return 0
+
+
+if __name__ == "__main__":
+    from gabl_core.cli import run_module
+    sys.exit(run_module("training.export", sys.argv[1:], prog="gabl export"))
