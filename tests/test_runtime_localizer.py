@@ -117,3 +117,48 @@ def test_graphs_of_different_exports_are_refused(model_dir, tmp_path):
     shutil.copy(other / "frame_step.onnx", mixed)
     with pytest.raises(ModelError, match="different exports"):
         Localizer(mixed, fx.make_bundle())
+
+
+# --- the real model: an untrained `tiny` export by training/export.py -----------------------------
+@pytest.fixture(scope="module")
+def real_export(tmp_path_factory):
+    torch = pytest.importorskip("torch")
+    from gabl_core.model.gabl import GABL
+    from gabl_core.model.presets import get_preset
+    from training.export import export_model
+    torch.manual_seed(0)
+    return export_model(GABL(get_preset("tiny")), tmp_path_factory.mktemp("real") / "tiny")
+
+
+def test_real_export_streams_with_constant_state_and_resets(real_export):
+    from gabl_core.runtime.onnx_model import load_model
+    info = load_model(real_export)[2]
+    bundle = fx.make_bundle(num_anchors=20, depth=info.depth_size[0])
+    loc = Localizer(real_export, bundle)
+    assert loc.input_size == info.input_size and info.model_hash in bundle.embeddings
+    seq = frames(2 * info.window + 5)
+    seq = [prepare_image(np.repeat(np.repeat(f, 2, 0), 2, 1), loc.input_size) for f in seq]
+    outs = []
+    for rgb in seq:
+        outs.append(loc.step(rgb))
+        assert loc.past_key.shape == info.kv_shape and loc.past_value.shape == info.kv_shape
+    assert outs[-1].position == len(seq) - 1
+    for o in outs:
+        R = o.T_ct_cam[:3, :3]
+        assert np.allclose(R.T @ R, np.eye(3), atol=1e-6) and np.linalg.det(R) > 0
+        assert 0 <= o.anchor < 20 and np.all(np.isfinite(o.covariance)) and np.all(np.diag(o.covariance) > 0)
+    loc.reset()
+    again = [loc.step(rgb) for rgb in seq[:info.window + 2]]
+    for a, b in zip(outs, again):
+        assert a.anchor == b.anchor and a.mode == b.mode and np.allclose(a.T_ct_cam, b.T_ct_cam, atol=1e-5)
+
+
+def test_real_export_refuses_a_bundle_of_another_depth_size(real_export):
+    with pytest.raises(BundleError, match="rebuild the prior"):
+        Localizer(real_export, fx.make_bundle(depth=fx.DEPTH + 8))
+
+
+def test_bench_dir_times_an_export(model_dir):
+    from training.bench_model import BenchConf, bench_dir
+    row = bench_dir(model_dir, "fixture", 5, BenchConf(warmup=1, anchors=12, anchor_runs=1))
+    assert row["frames"] == 5 and 0 < row["step_p50_ms"] <= row["step_p99_ms"] and row["anchor_encoder_ms"] > 0

@@ -1,0 +1,130 @@
+"""`gabl bench model`: per-frame onnxruntime latency of the exported frame step (batch 1, the KV
+state carried from frame to frame, as the node runs it) for the presets, the anchor encoder's
+once-per-patient time, and the image preparation of a 1280x720 frame.
+
+Untrained exports into a temporary folder are enough: latency does not depend on the weights.
+"""
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from gabl_core.errors import GablError
+
+
+@dataclass(frozen=True)
+class BenchConf:
+    frames: int = 200          # timed frame steps per preset (the paper preset uses paper_frames)
+    paper_frames: int = 30     # the paper preset is ~10x slower; enough for a stable median
+    warmup: int = 20           # untimed steps first (allocation, thread pool spin-up)
+    anchors: int = 512         # K, as in the paper
+    anchor_runs: int = 3       # the anchor encoder is timed this many times (median reported)
+    threads: int = 2
+    target_ms: float = 20.0    # the real-time preset's per-frame budget (issue 4)
+
+
+def _export(preset: str, out: Path) -> Path:
+    import torch
+
+    from gabl_core.model.gabl import GABL
+    from gabl_core.model.presets import get_preset
+    from training.export import export_model
+    torch.manual_seed(0)
+    return export_model(GABL(get_preset(preset)), out)
+
+
+def bench_dir(model_dir: Path, label: str, frames: int, conf: BenchConf) -> dict:
+    """Time one exported model folder -> a row (ms)."""
+    from gabl_core.runtime.onnx_model import load_model, zeros_state
+    anchor, step, info = load_model(model_dir, conf.threads)
+    rng = np.random.default_rng(0)
+    K, (h, w) = conf.anchors, info.depth_size
+    adj = np.zeros((K, K), np.float32)
+    adj[np.arange(K - 1), np.arange(1, K)] = 1
+    feeds_a = {"anchor_depth": rng.uniform(1, 60, (K, 1, h, w)).astype(np.float32),
+               "anchor_pose": rng.normal(size=(K, 9)).astype(np.float32), "adjacency": adj + adj.T}
+    anchor_ms = []
+    for _ in range(conf.anchor_runs):
+        t0 = time.perf_counter()
+        emb = anchor.run(["anchor_embedding"], feeds_a)[0]
+        anchor_ms.append(1e3 * (time.perf_counter() - t0))
+    key, value = zeros_state(info)
+    rgb = rng.uniform(0, 1, (1, 3, *info.input_size)).astype(np.float32)
+    names = [o.name for o in step.get_outputs()]
+    ik, iv = names.index("present_key"), names.index("present_value")
+    lat = []
+    for i in range(conf.warmup + frames):
+        t0 = time.perf_counter()
+        out = step.run(None, {"rgb": rgb, "anchor_embedding": emb, "past_key": key, "past_value": value,
+                              "position": np.array([i], np.int64)})
+        dt = time.perf_counter() - t0
+        key, value = out[ik], out[iv]
+        if i >= conf.warmup:
+            lat.append(1e3 * dt)
+    lat = np.asarray(lat)
+    size = sum(f.stat().st_size for f in model_dir.glob("*.onnx")) / 1e6
+    return {"model": label, "preset": info.preset, "input": f"{info.input_size[1]}x{info.input_size[0]}",
+            "frames": len(lat), "step_mean_ms": float(lat.mean()), "step_p50_ms": float(np.percentile(lat, 50)),
+            "step_p99_ms": float(np.percentile(lat, 99)), "fps_p50": 1e3 / float(np.percentile(lat, 50)),
+            "anchor_encoder_ms": float(np.median(anchor_ms)), "onnx_MB": size}
+
+
+def bench_prepare(input_size: tuple[int, int], n: int = 100) -> dict:
+    """prepare_image of a 1280x720 RGB frame (crop, INTER_AREA resize, FoV mask)."""
+    from gabl_core.runtime.preprocess import prepare_image
+    img = np.random.default_rng(0).integers(0, 256, (720, 1280, 3), dtype=np.uint8)
+    prepare_image(img, input_size)
+    t = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        prepare_image(img, input_size)
+        t.append(1e3 * (time.perf_counter() - t0))
+    return {"step": f"prepare_image 1280x720 -> {input_size[1]}x{input_size[0]}", "p50_ms": float(np.median(t)),
+            "p99_ms": float(np.percentile(t, 99))}
+
+
+def main(argv: list[str], prog: str = "gabl bench model") -> int:
+    d = BenchConf()
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
+    p.add_argument("--presets", default="realtime,paper", help="comma-separated presets to export untrained and time")
+    p.add_argument("--model", type=Path, action="append", default=[], help="also time this exported model folder")
+    p.add_argument("--frames", type=int, default=d.frames, help=f"timed frames per preset (default {d.frames})")
+    p.add_argument("--paper-frames", type=int, default=d.paper_frames)
+    p.add_argument("--warmup", type=int, default=d.warmup)
+    p.add_argument("--anchors", type=int, default=d.anchors, help=f"K for the anchor encoder (default {d.anchors})")
+    p.add_argument("--threads", type=int, default=d.threads)
+    p.add_argument("--json", action="store_true")
+    a = p.parse_args(argv)
+    if min(a.frames, a.paper_frames, a.anchors, a.threads) < 1 or a.warmup < 0:
+        raise GablError("--frames, --paper-frames, --anchors and --threads must be >= 1", "pass positive numbers")
+    conf = BenchConf(frames=a.frames, paper_frames=a.paper_frames, warmup=a.warmup, anchors=a.anchors,
+                     threads=a.threads)
+    from gabl_core.model.presets import PRESETS
+    presets = [s for s in a.presets.split(",") if s]
+    if unknown := [s for s in presets if s not in PRESETS]:
+        raise GablError(f"unknown preset(s) {', '.join(unknown)}", f"choose from {', '.join(PRESETS)}")
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="gabl-bench-") as tmp:
+        for preset in presets:
+            t0 = time.perf_counter()
+            model_dir = _export(preset, Path(tmp) / preset)
+            print(f"exported untrained '{preset}' in {time.perf_counter() - t0:.1f} s", flush=True)
+            rows.append(bench_dir(model_dir, f"{preset} (untrained)", conf.paper_frames if preset == "paper" else conf.frames, conf))
+    for m in a.model:
+        rows.append(bench_dir(m, str(m), conf.frames, conf))
+    rt = next((r for r in rows if r["preset"] == "realtime"), None)
+    prep = bench_prepare(tuple(int(v) for v in rt["input"].split("x"))[::-1] if rt else (128, 128))
+    from gabl_core.report import emit, table
+    text = table(rows, title=f"frame step, onnxruntime, {conf.threads} threads, batch 1, KV state carried "
+                              f"(anchor encoder: K={conf.anchors}, once per patient)")
+    text += "\n\n" + table([prep], title="preprocessing")
+    if rt:
+        ok = rt["step_p50_ms"] <= conf.target_ms
+        text += f"\n\nrealtime target <= {conf.target_ms:g} ms per frame: p50 {rt['step_p50_ms']:.1f} ms -> {'met' if ok else 'NOT met'}"
+    emit({"conf": asdict(conf), "rows": rows, "prepare": prep}, text, a.json)
+    return 0
