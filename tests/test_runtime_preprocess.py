@@ -77,7 +77,9 @@ def test_prepare_image_crops_centre_square_resizes_and_masks():
     mask = fov_mask(64)
     assert np.all(out[mask] == 200) and np.all(out[~mask] == 0)
     assert prepare_image(img, (64, 64), circle=False).min() == 200
-    assert mask[32, 32] and mask[32, 0] and not mask[0, 0] and mask.sum() == pytest.approx(np.pi * 32 ** 2, rel=0.02)
+    assert mask[32, 32] and mask[32, 1] and not mask[32, 0] and not mask[0, 0]
+    assert mask.sum() == pytest.approx(np.pi * (0.98 * 32) ** 2, rel=0.02)
+    assert fov_mask(64, radius=1.0)[32, 0]
 
 
 def test_prepare_image_refuses_wrong_input():

@@ -28,20 +28,22 @@ def _size2(size: int | tuple[int, int]) -> tuple[int, int]:
     return int(h), int(w)
 
 
-def fov_mask(size: int | tuple[int, int]) -> np.ndarray:
-    """[H, W] bool: the circle inscribed in the image (the bronchoscope's circular field of view)."""
+FOV_RADIUS = 0.98   # mask radius, fraction of half the image size: the simulator's (sim/camera_effects.py) value
+
+
+def fov_mask(size: int | tuple[int, int], radius: float = FOV_RADIUS) -> np.ndarray:
+    """[H, W] bool: the bronchoscope's circular field of view, centred, `radius` x half the image size."""
     h, w = _size2(size)
     v, u = np.ogrid[:h, :w]
-    cy, cx, r = (h - 1) / 2.0, (w - 1) / 2.0, min(h, w) / 2.0
-    return (u - cx) ** 2 + (v - cy) ** 2 <= r * r
+    return np.hypot((u - (w - 1) / 2) / (w / 2), (v - (h - 1) / 2) / (h / 2)) <= radius
 
 
 def prepare_image(img: np.ndarray, out_size: int | tuple[int, int], circle: bool = True) -> np.ndarray:
     """img: [H, W, 3] uint8 RGB, any size -> [out_h, out_w, 3] uint8 RGB.
 
     Centre-crops the largest square (the scope's image is a centred circle), resizes with INTER_AREA
-    (anti-aliased downscaling) and, with `circle`, zeroes the pixels outside the inscribed circle
-    exactly as the simulator renders them.
+    (anti-aliased downscaling) and, with `circle`, zeroes the pixels outside the circular field of
+    view (fov_mask) exactly as the simulator renders them.
     """
     img = np.asarray(img)
     if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
