@@ -1,0 +1,76 @@
+"""`gabl train`: a few steps on a synthetic dataset, resume, 2-process DDP (gloo), the paper preset."""
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from gabl_core.cli import main
+from model_data import make_dataset
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return make_dataset(tmp_path_factory.mktemp("ds") / "data", cases=2)
+
+
+def rows(run):
+    with open(run / "log.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def test_train_and_resume(data, tmp_path):
+    run = tmp_path / "run"
+    args = ["train", "--preset", "tiny", "--data", str(data), "--out", str(run), "--clip-len", "12",
+            "--log-every", "2", "--checkpoint-every", "2", "--no-progress", "--seed", "3"]
+    assert main(args + ["--steps", "4"]) == 0
+    assert torch.load(run / "checkpoint.pt", weights_only=False)["step"] == 4
+    assert [r["step"] for r in rows(run)] == ["2", "4"]
+    assert float(rows(run)[0]["frames_per_s"]) > 0
+    assert main(args + ["--steps", "6", "--resume"]) == 0
+    assert torch.load(run / "checkpoint.pt", weights_only=False)["step"] == 6
+    assert [r["step"] for r in rows(run)] == ["2", "4", "6"]
+    # a different configuration cannot resume this run
+    assert main(args + ["--steps", "8", "--resume", "--no-gcn"]) == 2
+
+
+def test_ablation_switches_train(data, tmp_path):
+    run = tmp_path / "abl"
+    assert main(["train", "--preset", "tiny", "--data", str(data), "--out", str(run), "--clip-len", "8",
+                 "--steps", "1", "--log-every", "1", "--no-progress", "--no-gcn", "--no-regressor",
+                 "--no-tracker", "--no-matcher"]) == 0
+    r = rows(run)[0]
+    assert r["fine"] == r["track"] == r["match"] == "" and float(r["coarse"]) > 0
+
+
+def test_bad_data_is_a_clear_error(tmp_path, capsys):
+    assert main(["train", "--preset", "tiny", "--data", str(tmp_path), "--out", str(tmp_path / "r")]) == 2
+    assert "no cases in" in capsys.readouterr().err
+
+
+def test_ddp_two_processes_gloo(data, tmp_path):
+    run = tmp_path / "ddp"
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(REPO))
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+           "-m", "training.train", "--preset", "tiny", "--data", str(data), "--out", str(run), "--steps", "2",
+           "--clip-len", "8", "--log-every", "1", "--no-progress"]
+    p = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "2 process(es)" in p.stdout
+    assert torch.load(run / "checkpoint.pt", weights_only=False)["step"] == 2
+
+
+def test_paper_preset_trains_and_exports(tmp_path):
+    """The real paper architecture (ResNetV2-50/18, 24 layers, 256x256) for 1 step at batch 1 and short
+    clips, then exported (ONNX checked by onnx.checker)."""
+    data = make_dataset(tmp_path / "data", cases=1, num_frames=8, num_anchors=16, size=64, depth_size=64)
+    run = tmp_path / "run"
+    assert main(["train", "--preset", "paper", "--data", str(data), "--out", str(run), "--steps", "1",
+                 "--batch", "1", "--clip-len", "4", "--log-every", "1", "--no-progress"]) == 0
+    assert main(["export", str(run / "checkpoint.pt"), "--out", str(tmp_path / "paper_model")]) == 0
+    assert (tmp_path / "paper_model" / "frame_step.onnx").stat().st_size > 100e6
