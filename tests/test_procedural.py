@@ -119,6 +119,8 @@ def test_generate_cli_writes_folder_and_refuses_overwrite(tmp_path):
     mesh, tree, meta = load_generated(out)
     assert meta["seed"] == 4 and meta["conf"]["max_generation"] == 3 and meta["frame"] == "RAS"
     assert mesh.is_watertight and tree.max_generation() == 3
+    from gabl_core.prior.bundle import mesh_sha256
+    assert meta["sha256"] == mesh_sha256(mesh.vertices, mesh.faces)  # the file is the mesh that was hashed
     assert not list(tmp_path.glob(".*partial*"))
     with pytest.raises(GablError, match="--overwrite"):
         main_generate(args)

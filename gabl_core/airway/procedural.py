@@ -68,18 +68,19 @@ default_conf = {
     "lungs": {
         "right": {"center": [-70.0, -10.0, -45.0], "semi_axes": [65.0, 85.0, 125.0]},
         "left": {"center": [70.0, -10.0, -55.0], "semi_axes": [60.0, 80.0, 118.0]},
-        "mediastinum_half_width_mm": 15.0,
+        "mediastinum_half_width_mm": 10.0,
         "heart": {"center": [30.0, 45.0, -100.0], "radius": 60.0},
         "scale_sd": 0.06,
     },
     "num_seed_points": 6000,      # drawn in the bounding box; ~half land in the lungs
     "min_territory_points": 4,    # a territory smaller than this is not split further
-    "territory_bias": 0.35,       # how much both children lean towards their territory's centroid
+    "territory_bias": 0.6,        # how much both children lean towards their territory's centroid
     # Collision / containment.
     "clearance_margin_mm": 0.5,   # between non-adjacent tubes: distance > r1 + r2 + margin
     "min_length_radii": 2.0,      # a branch is at least this many of its parent's radii long
-    "tries": 8,                   # per try: shorten by `shrink`, widen by `angle_grow`, jitter the angle
-    "shrink": 0.9,
+    "tries": 12,                  # per try: shorten by `shrink`, widen by `angle_grow`, jitter the angle,
+    "roll_step_deg": 20.0,        # and roll the branching plane about the parent by this much more
+    "shrink": 0.93,
     "angle_grow": 0.08,
     "angle_jitter_deg": 8.0,
     "containment_from_generation": 3,  # lobar bronchi start at the hilum, outside the lung proper
@@ -282,8 +283,11 @@ def _split(conf, rng, segs: list[_Seg], i: int, pts: np.ndarray, lungs: _Lungs, 
     min_len = conf["min_length_radii"] * par.radius
     for t in range(conf["tries"]):  # try the pair as sampled, then shorter, wider and re-aimed
         kids = []
+        # Re-aim: rotate the branching plane about the parent by +-roll_step, +-2 roll_step, ...
+        phi = np.radians(conf["roll_step_deg"] * ((t + 1) // 2) * (1 if t % 2 else -1))
         for h, name, towards, angle, r, L in plan:
             a = angle * (1.0 + conf["angle_grow"] * t) + (rng.uniform(-1, 1) * conf["angle_jitter_deg"] if t else 0.0)
+            towards = np.cos(phi) * towards + np.sin(phi) * np.cross(d, towards)
             u = _unit(_turn(d, towards, min(a, 85.0)))
             length = max(L * conf["shrink"] ** t, min_len)
             end = P + length * u
@@ -348,8 +352,9 @@ def _mesh(segs: list[_Seg], conf: dict):
         parts.append(manifold3d.Manifold.cylinder(length, s.radius, s.radius, n).transform(T))
         parts.append(manifold3d.Manifold.sphere(s.radius, n).translate(tuple(s.end)))
     m = manifold3d.Manifold.batch_boolean(parts, manifold3d.OpType.Add).to_mesh()
-    return trimesh.Trimesh(np.asarray(m.vert_properties)[:, :3].astype(np.float64),
-                           np.asarray(m.tri_verts).astype(np.int64), process=True)
+    # float32 vertices, as the PLY file stores them: the mesh in memory and on disk hash the same.
+    return trimesh.Trimesh(np.asarray(m.vert_properties, dtype=np.float32)[:, :3].astype(np.float64),
+                           np.asarray(m.tri_verts).astype(np.int64), process=False)
 
 
 def generate_airway(seed: int, conf: dict | None = None):
