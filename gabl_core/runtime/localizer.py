@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ..camera import Intrinsics
 from ..errors import ModelError
@@ -73,6 +74,8 @@ class Localizer:
         self.bundle = bundle
         self.fusion = Fusion(fusion)
         self._branches = {b.id: b for b in bundle.tree.branches}
+        # CenterlineTree.nearest_branch, with its KD-tree built once instead of per frame (~1 ms each).
+        self._nodes = cKDTree(bundle.tree.points)
         self.embedding = self._anchor_embedding()
         self.reset()
 
@@ -138,7 +141,7 @@ class Localizer:
         # Tracking composes the previous output with an offset: their (isotropic) variances add.
         cov = cov_detect if mode == "detect" else self.cov_prev + cov_offset
         self.T_prev, self.cov_prev = T_out, cov
-        branch = int(self.bundle.tree.nearest_branch(T_out[:3, 3])[0])
+        branch = int(self.bundle.tree.node_branch[self._nodes.query(T_out[:3, 3])[1]])
         b = self._branches.get(branch)
         name = (b.name if b and b.name else f"branch {branch}" + (f" (generation {b.generation})" if b else ""))
         return StepResult(T_ct_cam=T_out, mode=mode, threshold_mm=float(tau), covariance=cov, anchor=k,
