@@ -130,7 +130,8 @@ def _load_node_class():
             self.create_subscription(Image, p["image_topic"], self._on_image, image_qos)
             self.create_subscription(CompressedImage, p["compressed_topic"], self._on_image, image_qos)
             self.create_subscription(CameraInfo, p["camera_info_topic"], self._on_info, cv.qos("best_effort", 1))
-            out = cv.qos("reliable", 10)
+            # Deep enough that a slow reliable subscriber does not lose poses to KEEP_LAST overwrites.
+            out = cv.qos("reliable", 100)
             self.pub_pose = self.create_publisher(PoseStamped, p["pose_topic"], out)
             self.pub_cov = self.create_publisher(PoseWithCovarianceStamped, p["pose_covariance_topic"], out)
             self.pub_path = self.create_publisher(PathMsg, p["path_topic"], out)

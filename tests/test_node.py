@@ -1,0 +1,288 @@
+"""The localizer node in its own process over real DDS: outputs, bad input, bursts, resets, start errors."""
+from __future__ import annotations
+
+import threading
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+import ros_fixtures as rf
+from gabl_core.prior.bundle import PriorBundle
+from gabl_core.runtime import Localizer, prepare_image
+
+rclpy = pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed: run `make setup`")
+
+STAMP0 = 1_800_000_000_000_000_000
+DT = 33_333_333
+
+
+@pytest.fixture(scope="module")
+def assets(tmp_path_factory):
+    return rf.model_and_prior(tmp_path_factory.mktemp("node"))
+
+
+@pytest.fixture(scope="module")
+def node(assets):
+    model, prior = assets
+    proc = rf.NodeProcess(f"prior:={prior}", f"model:={model}", "diagnostics_period_s:=0.2", "path_length:=50")
+    assert proc.wait_for("localizing on", 60), proc.output
+    yield proc
+    rc = proc.stop()
+    assert rc == 0, f"the node did not end cleanly on SIGINT (rc {rc}):\n{proc.output}"
+    assert "Traceback" not in proc.output, proc.output
+
+
+class Client:
+    """The test side: publishes frames, collects the node's outputs."""
+
+    def __init__(self):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+        from nav_msgs.msg import Path as PathMsg
+        from sensor_msgs.msg import CompressedImage, Image
+        from std_msgs.msg import String
+        from std_srvs.srv import Trigger
+        from visualization_msgs.msg import MarkerArray
+
+        from gabl_ros.conversions import qos
+        rf.ros_env()
+        rclpy.init()
+        self.node = rclpy.create_node("gabl_test_client")
+        self.pub = self.node.create_publisher(Image, "/bronchoscope/image_raw", qos("best_effort", 5))
+        self.pub_c = self.node.create_publisher(CompressedImage, "/bronchoscope/image_raw/compressed", qos("best_effort", 5))
+        self.poses, self.covs, self.branches, self.diag, self.paths, self.markers = [], [], [], {}, [], []
+        self.lock = threading.Lock()
+        sub = self.node.create_subscription
+        sub(PoseStamped, "/bronchoscope/pose", lambda m: self.poses.append(m), qos("reliable", 100))
+        sub(PoseWithCovarianceStamped, "/bronchoscope/pose_with_covariance", lambda m: self.covs.append(m), qos("reliable", 100))
+        sub(String, "/bronchoscope/branch", lambda m: self.branches.append(m.data), qos("reliable", 100))
+        sub(PathMsg, "/bronchoscope/path", lambda m: self.paths.append(m), qos("reliable", 10))
+        sub(MarkerArray, "/bronchoscope/markers", lambda m: self.markers.append(m), qos("reliable", 1, "transient_local"))
+        sub(DiagnosticArray, "/diagnostics", self._on_diag, qos("reliable", 10))
+        self.reset = self.node.create_client(Trigger, "/localizer/reset")
+        self.executor = rclpy.executors.SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+        self.spinner = threading.Thread(target=self.executor.spin, daemon=True)
+        self.spinner.start()
+
+    def _on_diag(self, msg):
+        for st in msg.status:
+            if st.name == "gabl_ros: localizer":
+                self.diag = {kv.key: kv.value for kv in st.values}
+
+    def wait(self, cond, timeout=10.0) -> bool:
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            if cond():
+                return True
+            time.sleep(0.02)
+        return cond()
+
+    def connected(self) -> bool:
+        return self.wait(lambda: self.pub.get_subscription_count() > 0 and self.pub_c.get_subscription_count() > 0
+                         and self.node.count_publishers("/bronchoscope/pose") > 0, 30)
+
+    def image(self, rgb, stamp_ns, encoding="rgb8", step=None, data=None, height=None, width=None):
+        from sensor_msgs.msg import Image
+
+        from gabl_ros.conversions import ns_to_stamp
+        msg = Image(height=rgb.shape[0] if height is None else height, width=rgb.shape[1] if width is None else width,
+                    encoding=encoding, step=rgb.shape[1] * 3 if step is None else step)
+        msg.header.stamp, msg.header.frame_id = ns_to_stamp(stamp_ns), "camera"
+        msg.data = rgb.tobytes() if data is None else data
+        return msg
+
+    def send(self, rgb, stamp_ns, **kw):
+        self.pub.publish(self.image(rgb, stamp_ns, **kw))
+
+    def send_jpeg(self, data: bytes, stamp_ns):
+        from sensor_msgs.msg import CompressedImage
+
+        from gabl_ros.conversions import ns_to_stamp
+        msg = CompressedImage(format="jpeg", data=data)
+        msg.header.stamp = ns_to_stamp(stamp_ns)
+        self.pub_c.publish(msg)
+
+    def reset_state(self):
+        from std_srvs.srv import Trigger
+        assert self.reset.wait_for_service(10.0)
+        res = self.reset.call_async(Trigger.Request())
+        assert self.wait(lambda: res.done(), 5) and res.result().success
+
+    def stamps(self) -> list[int]:
+        from gabl_ros.conversions import stamp_to_ns
+        return [stamp_to_ns(m.header.stamp) for m in list(self.poses)]
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown()
+
+
+@pytest.fixture(scope="module")
+def client(node):
+    c = Client()
+    assert c.connected(), "no DDS connection between the test and the node:\n" + node.output
+    # Matching is not symmetric in time: send until the node answers, then start from a clean state.
+    rgb = rf.frames(1, seed=9)[0]
+    assert c.wait(lambda: c.send(rgb, STAMP0 - 10 * DT) or c.wait(lambda: c.poses, 0.1), 20), node.output
+    c.reset_state()
+    yield c
+    c.close()
+
+
+def offline(model, prior, rgbs) -> np.ndarray:
+    """The same frames through the runtime in this process -> [N, 4, 4] mm."""
+    loc = Localizer(model, PriorBundle.load(prior))
+    return np.stack([loc.step(prepare_image(f, loc.input_size)).T_ct_cam for f in rgbs])
+
+
+def pose_mm(msg) -> np.ndarray:
+    from bags.io import pose_from_msg_m_to_mm
+    return pose_from_msg_m_to_mm(msg.pose)
+
+
+def send_paced(client, rgbs, stamps, period=1 / 30):
+    t0 = time.monotonic()
+    for i, (f, s) in enumerate(zip(rgbs, stamps)):
+        client.send(f, int(s))
+        time.sleep(max(0.0, t0 + (i + 1) * period - time.monotonic()))
+
+
+def test_outputs_match_offline_runtime(node, client, assets):
+    client.reset_state()
+    rgbs = rf.frames(20, seed=1)
+    stamps = STAMP0 + np.arange(20) * DT
+    n0 = len(client.poses)
+    send_paced(client, rgbs, stamps)
+    assert client.wait(lambda: len(client.poses) >= n0 + 20), f"{len(client.poses) - n0} of 20 poses"
+    got = client.poses[n0:n0 + 20]
+    assert client.stamps()[n0:n0 + 20] == stamps.tolist()
+    assert {m.header.frame_id for m in got} == {"ct"}
+    T = np.stack([pose_mm(m) for m in got])
+    np.testing.assert_allclose(T, offline(*assets, rgbs), atol=1e-3)   # 1 um: float32 model, metres in the message
+    # metres, not mm: the fixture airway spans ~100 mm, so positions are within 0.2 m
+    assert np.abs([[m.pose.position.x, m.pose.position.y, m.pose.position.z] for m in got]).max() < 0.2
+    assert client.wait(lambda: len(client.covs) >= n0 + 20 and len(client.branches) >= n0 + 20)
+    cov = np.asarray(client.covs[-1].pose.covariance).reshape(6, 6)
+    assert np.all(np.diag(cov) > 0) and cov[0, 0] < 1.0    # m^2
+    assert client.branches[-1] in {"trachea", "right main bronchus", "left main bronchus"}
+    assert client.wait(lambda: client.paths and 0 < len(client.paths[-1].poses) <= 50)
+    assert client.wait(lambda: client.markers, 5), "no latched markers"
+    ns = {m.ns for m in client.markers[-1].markers}
+    assert {"centerline", "anchors", "current_branch"} <= ns
+
+
+def test_compressed_jpeg_and_png(node, client):
+    n0 = len(client.poses)
+    rgb = rf.frames(1, seed=2)[0]
+    ok, jpg = cv2.imencode(".jpg", rgb[..., ::-1])
+    client.send_jpeg(jpg.tobytes(), STAMP0 + 100 * DT)
+    assert client.wait(lambda: len(client.poses) > n0), node.output[-2000:]
+    assert client.stamps()[-1] == STAMP0 + 100 * DT
+
+
+BAD_KINDS = ["unknown_encoding", "short_data", "zero_size", "corrupt_jpeg", "bad_step"]
+
+
+@pytest.mark.parametrize("bad", BAD_KINDS)
+def test_bad_frames_are_skipped_and_node_keeps_running(node, client, bad):
+    rgb = rf.frames(1, seed=3)[0]
+    base = STAMP0 + (200 + 10 * BAD_KINDS.index(bad)) * DT
+    client.wait(lambda: "bad_frames" in client.diag, 5)
+    bad0 = int(client.diag.get("bad_frames", 0))
+    n0 = len(client.poses)
+    if bad == "unknown_encoding":
+        client.send(rgb, base, encoding="yuv422_yuy2")
+    elif bad == "short_data":
+        client.send(rgb, base, data=rgb.tobytes()[: rgb.size // 2])
+    elif bad == "zero_size":
+        client.send(rgb, base, data=b"", height=0, width=0, step=0)
+    elif bad == "bad_step":
+        client.send(rgb, base, step=10)
+    else:
+        ok, jpg = cv2.imencode(".jpg", rgb)
+        client.send_jpeg(jpg.tobytes()[: len(jpg) // 2], base)
+    assert client.wait(lambda: int(client.diag.get("bad_frames", 0)) > bad0, 5), client.diag
+    client.send(rgb, base + DT)       # the next good frame still gets its pose
+    assert client.wait(lambda: len(client.poses) > n0), node.output[-2000:]
+    assert client.stamps()[-1] == base + DT and node.alive()
+    assert "skipping a bad frame" in node.output
+
+
+def test_burst_drops_are_counted_no_backlog(node, client):
+    rgbs = rf.frames(8, seed=4)
+    client.wait(lambda: "drops" in client.diag, 5)
+    time.sleep(0.5)   # the diagnostics (every 0.2 s) now include the frames of the tests before
+    frames0, drops0, bad0 = (int(client.diag[k]) for k in ("frames", "drops", "bad_frames"))
+    rss0 = node.rss_mb()
+    n = 300
+    base = STAMP0 + 10_000 * DT
+    t0 = time.monotonic()
+    for i in range(n):   # 300 fps = 10x the camera rate, for 1 s
+        client.send(rgbs[i % 8], base + i * DT // 10)
+        time.sleep(max(0.0, t0 + (i + 1) / 300 - time.monotonic()))
+    last = base + (n - 1) * DT // 10
+    # No backlog: the newest frame is processed right after the burst, not a queue of old ones.
+    assert client.wait(lambda: last in client.stamps()[-3:], 2.0), "the last frame of the burst got no pose in 2 s"
+    t_done = time.monotonic()
+
+    def balance():
+        d = client.diag
+        got, dropped, bad = int(d["frames"]) - frames0, int(d["drops"]) - drops0, int(d["bad_frames"]) - bad0
+        processed = sum(1 for s in client.stamps() if base <= s <= last)
+        return got >= n // 2 and bad == 0 and processed + dropped == got, (processed, dropped, bad, got, node.output[-1500:])
+    # Every frame received was either processed or counted as dropped (the diagnostics lag 0.2 s).
+    assert client.wait(lambda: balance()[0], 3), balance()[1]
+    assert t_done - t0 < 3.5
+    assert node.rss_mb() - rss0 < 30, "memory grew during the burst"
+
+
+def test_time_going_back_resets_state_and_reset_service(node, client, assets):
+    rgbs = rf.frames(6, seed=5)
+    client.wait(lambda: "resets" in client.diag, 5)
+    resets0 = int(client.diag["resets"])
+    base = STAMP0 + 50_000 * DT
+    n0 = len(client.poses)
+    send_paced(client, rgbs, base + np.arange(6) * DT)
+    assert client.wait(lambda: len(client.poses) >= n0 + 6)
+    # A looped bag: the stamps start again from an earlier time.
+    back = base - 1000 * DT + np.arange(6) * DT
+    send_paced(client, rgbs, back)
+    assert client.wait(lambda: len(client.poses) >= n0 + 12), node.output[-3000:]
+    assert client.wait(lambda: int(client.diag["resets"]) == resets0 + 1, 3), client.diag
+    T_fresh = offline(*assets, rgbs)      # what a localizer that starts at this frame outputs
+    np.testing.assert_allclose(np.stack([pose_mm(m) for m in client.poses[n0 + 6:n0 + 12]]), T_fresh, atol=1e-3)
+    client.reset_state()    # ~/reset (std_srvs/Trigger)
+    send_paced(client, rgbs[:1], [back[-1] + DT])
+    assert client.wait(lambda: int(client.diag["resets"]) == resets0 + 2, 3), client.diag
+    assert node.alive()
+
+
+def _start_error(*params, timeout=60):
+    proc = rf.NodeProcess(*params)
+    try:
+        proc.proc.wait(timeout)
+    finally:
+        proc.stop()
+    return proc.proc.returncode, proc.output
+
+
+def test_missing_prior_is_a_clear_error():
+    rc, out = _start_error()
+    assert rc == 2 and "the parameter 'prior' is required" in out and "Traceback" not in out, out
+
+
+def test_missing_model_and_mismatched_prior_are_clear_errors(assets, tmp_path):
+    model, prior = assets
+    rc, out = _start_error(f"prior:={prior}", f"model:={tmp_path / 'nope'}")
+    assert rc == 2 and "does not exist" in out and "Traceback" not in out, out
+    rc, out = _start_error(f"prior:={tmp_path / 'none.npz'}", f"model:={model}")
+    assert rc == 2 and "prior bundle" in out and "does not exist" in out, out
+    b = PriorBundle.load(prior)
+    b.anchor_depths = b.anchor_depths[:, :-2, :-2].copy()   # made for another depth size
+    other = b.save(tmp_path / "other.npz")
+    rc, out = _start_error(f"prior:={other}", f"model:={model}")
+    assert rc == 2 and "rebuild the prior" in out and "Traceback" not in out, out
