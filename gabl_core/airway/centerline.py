@@ -337,9 +337,10 @@ def _barycentric_xy(a: np.ndarray, b: np.ndarray, c: np.ndarray, p: np.ndarray):
     """Barycentric (u, v) of xy points p: [P, 2] in triangles (a, b, c): [P, 3] projected on xy."""
     v0, v1, w = b[:, :2] - a[:, :2], c[:, :2] - a[:, :2], p - a[:, :2]
     det = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = (w[:, 0] * v1[:, 1] - w[:, 1] * v1[:, 0]) / det
-        v = (v0[:, 0] * w[:, 1] - v0[:, 1] * w[:, 0]) / det
+    flat = det == 0  # a triangle seen edge-on: no crossing (u = v = -1)
+    safe = np.where(flat, 1.0, det)
+    u = np.where(flat, -1.0, (w[:, 0] * v1[:, 1] - w[:, 1] * v1[:, 0]) / safe)
+    v = np.where(flat, -1.0, (v0[:, 0] * w[:, 1] - v0[:, 1] * w[:, 0]) / safe)
     return u, v, det
 
 

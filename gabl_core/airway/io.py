@@ -44,6 +44,7 @@ class Airway:
     sha256: str
     mask: np.ndarray | None = None
     affine: np.ndarray | None = None
+    components: int = 1            # connected parts in the file (the largest was kept)
     warnings: list[str] = field(default_factory=list)
 
     @property
@@ -65,6 +66,8 @@ def load_airway(path: str | Path, units: str = "mm", threshold: float = 0.5, con
     """Load a mask or mesh. units: "mm" | "m" | "auto" (of a mesh; masks carry mm in their affine)."""
     conf = {**default_conf, **(conf or {})}
     path = Path(path)
+    if path.is_dir() and (path / "airway.ply").is_file():  # a `gabl airway generate` folder
+        path = path / "airway.ply"
     if units not in ("mm", "m", "auto"):
         raise AirwayError(f"unknown units '{units}'", "use --units mm, m or auto")
     if not path.is_file():
@@ -73,8 +76,9 @@ def load_airway(path: str | Path, units: str = "mm", threshold: float = 0.5, con
     suffix = suffix_of(path)
     msgs: list[str] = []
     mask = affine = None
+    parts = 1
     if suffix in MASK_SUFFIXES:
-        mask, affine = read_mask(path, threshold, msgs)
+        mask, affine, parts = read_mask(path, threshold, msgs)
         vertices, faces = mask_surface(mask, affine, conf["mc_step"])
         frame = "RAS"  # nibabel's affine maps voxels to RAS+ world coordinates
     elif suffix in MESH_SUFFIXES:
@@ -89,18 +93,19 @@ def load_airway(path: str | Path, units: str = "mm", threshold: float = 0.5, con
         raise AirwayError(f"{path.name} has {bad} vertices with NaN or infinite coordinates",
                           "re-export the mesh from its source (the file is corrupt)")
     vertices = _to_mm(vertices, units, path.name, conf, msgs)
-    mesh = _clean_mesh(trimesh.Trimesh(vertices, faces, process=True), path.name, msgs)
+    mesh, surface_parts = _clean_mesh(trimesh.Trimesh(vertices, faces, process=True), path.name, msgs)
     if len(mesh.faces) > conf["max_faces"]:
         raise AirwayError(f"{path.name} has {len(mesh.faces)} faces (more than {conf['max_faces']})",
                           "decimate the mesh (e.g. MeshLab quadric edge collapse) to fewer faces")
     _check_not_blob(mesh, path.name, conf)
     return Airway(mesh=mesh, frame=frame, source=path, sha256=mesh_sha256(mesh.vertices, mesh.faces),
-                  mask=mask, affine=affine, warnings=msgs)
+                  mask=mask, affine=affine, components=max(parts, surface_parts), warnings=msgs)
 
 
 # --- masks -----------------------------------------------------------------------------
-def read_mask(path: Path, threshold: float, msgs: list[str]) -> tuple[np.ndarray, np.ndarray]:
-    """-> mask: [X, Y, Z] bool (largest 26-connected component), affine: [4, 4] voxel -> RAS mm."""
+def read_mask(path: Path, threshold: float, msgs: list[str]) -> tuple[np.ndarray, np.ndarray, int]:
+    """-> mask: [X, Y, Z] bool (largest 26-connected component), affine: [4, 4] voxel -> RAS mm,
+    number of components found."""
     import nibabel as nib
     from scipy import ndimage
 
@@ -129,7 +134,7 @@ def read_mask(path: Path, threshold: float, msgs: list[str]) -> tuple[np.ndarray
         mask[box] = labels == keep
         _warn(msgs, f"{path.name}: the mask has {n} connected components; kept the largest "
                     f"({sizes[keep - 1]} voxels), dropped {n - 1} ({int(sizes.sum() - sizes[keep - 1])} voxels)")
-    return mask, np.asarray(img.affine, dtype=np.float64)
+    return mask, np.asarray(img.affine, dtype=np.float64), n
 
 
 def mask_surface(mask: np.ndarray, affine: np.ndarray, step: int = 1) -> tuple[np.ndarray, np.ndarray]:
@@ -274,8 +279,9 @@ def _to_mm(vertices: np.ndarray, units: str, name: str, conf: dict, msgs: list[s
     return vertices
 
 
-def _clean_mesh(mesh: trimesh.Trimesh, name: str, msgs: list[str]) -> trimesh.Trimesh:
-    """Keep the largest component; repair small holes; orient outwards. Raise if still open."""
+def _clean_mesh(mesh: trimesh.Trimesh, name: str, msgs: list[str]) -> tuple[trimesh.Trimesh, int]:
+    """Keep the largest component; repair small holes; orient outwards. Raise if still open.
+    -> (mesh, number of components found)."""
     mesh.update_faces(mesh.nondegenerate_faces())
     mesh.remove_unreferenced_vertices()
     parts = mesh.split(only_watertight=False)
@@ -295,7 +301,7 @@ def _clean_mesh(mesh: trimesh.Trimesh, name: str, msgs: list[str]) -> trimesh.Tr
     trimesh.repair.fix_normals(mesh)
     if mesh.volume < 0:
         mesh.invert()
-    return mesh
+    return mesh, len(parts)
 
 
 def _check_not_blob(mesh: trimesh.Trimesh, name: str, conf: dict) -> None:
