@@ -118,7 +118,8 @@ def main(argv: list[str], prog: str = "gabl bench model") -> int:
     for m in a.model:
         rows.append(bench_dir(m, str(m), conf.frames, conf))
     rt = next((r for r in rows if r["preset"] == "realtime"), None)
-    prep = bench_prepare(tuple(int(v) for v in rt["input"].split("x"))[::-1] if rt else (128, 128))
+    first = rt or (rows[0] if rows else None)
+    prep = bench_prepare(tuple(int(v) for v in first["input"].split("x"))[::-1] if first else (128, 128))
     from gabl_core.report import emit, table
     text = table(rows, title=f"frame step, onnxruntime, {conf.threads} threads, batch 1, KV state carried "
                               f"(anchor encoder: K={conf.anchors}, once per patient)")
