@@ -15,7 +15,8 @@ def _y_airway(step_mm: float = 0.5):
     root, carina = _np.array([0.0, 0.0, 100.0]), _np.array([0.0, 0.0, 40.0])
     tips = {"right main bronchus": _np.array([-30.0, 0.0, 12.0]), "left main bronchus": _np.array([30.0, 0.0, 12.0])}
     r_trachea, r_main = 8.0, 5.5
-    segs = [(root, carina, r_trachea)] + [(carina, tip, r_main) for tip in tips.values()]
+    # The tube is closed 3 mm above the centerline's root, so that a camera at the root is inside.
+    segs = [(root + [0.0, 0.0, 3.0], carina, r_trachea)] + [(carina, tip, r_main) for tip in tips.values()]
     parts = [trimesh.creation.cylinder(radius=r, segment=[a, b], sections=48) for a, b, r in segs]
     parts += [trimesh.creation.icosphere(subdivisions=3, radius=r).apply_translation(b) for _, b, r in segs]
     mesh = trimesh.boolean.union(parts, engine="manifold")

@@ -32,8 +32,12 @@ class Renderer:
             mesh.invert()
         pm = mesh if isinstance(mesh, pyrender.Mesh) else pyrender.Mesh.from_trimesh(mesh, smooth=smooth)
         self.mesh_node = self.scene.add(pm)
-        cam = pyrender.IntrinsicsCamera(intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy,
-                                        znear=znear, zfar=zfar)
+        # pyrender puts the principal point at window coordinate (cx, cy) (x right, y up, pixel i
+        # spans [i, i+1)); ours (Intrinsics, OpenCV) puts pixel i's centre at i, y down.
+        self._cc_color = (intrinsics.cx + 0.5, intrinsics.cy + 0.5)  # colour: MSAA-resolved at pixel centres
+        self._cc_depth: tuple[float, float] | None = None             # depth: see _depth_principal_point
+        cam = pyrender.IntrinsicsCamera(intrinsics.fx, intrinsics.fy, *self._cc_color, znear=znear, zfar=zfar)
+        self.camera = cam
         self.cam_node = self.scene.add(cam, pose=np.eye(4))
         self.light = pyrender.PointLight(color=np.ones(3), intensity=light_intensity)
         self.light_node = self.scene.add(self.light, pose=np.eye(4))
@@ -44,15 +48,38 @@ class Renderer:
         self.scene.set_pose(self.cam_node, T_gl)
         self.scene.set_pose(self.light_node, T_gl)
 
+    def _depth_principal_point(self) -> tuple[float, float]:
+        """pyrender renders into a 4x multisample buffer and resolves depth with a nearest blit,
+        which keeps sample 0, not the pixel centre (on llvmpipe 1/8 px left, 3/8 px down: at 64x64
+        that is up to millimetres on walls seen at grazing angles). Ask the driver where sample 0
+        lies and shift the principal point so that depth pixel (u, v) is the ray through (u, v)."""
+        from OpenGL import GL
+
+        self._r._platform.make_current()
+        GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self._r._renderer._main_fb_ms)
+        pos = (GL.GLfloat * 2)()
+        GL.glGetMultisamplefv(GL.GL_SAMPLE_POSITION, 0, pos)
+        sx, sy = float(pos[0]), float(pos[1])  # in [0, 1] of the pixel, from its lower-left corner
+        # Sample 0 of our pixel (u, v) is at window (u + sx, H - 1 - v + sy).
+        return self.intrinsics.cx + sx, self.intrinsics.cy + 1.0 - sy
+
     def render_depth(self, T_ct_cam: np.ndarray) -> np.ndarray:
-        """-> depth [H, W] float32, z-buffer depth along the optical axis in mm, 0 where nothing is hit."""
-        self._place(T_ct_cam)
+        """-> depth [H, W] float32, z-buffer depth along the optical axis in mm, 0 where nothing is hit,
+        sampled exactly at the pixel centres' rays (Intrinsics.rays())."""
         # Depth ignores orientation: the nearest surface either way (robust to inconsistent winding).
-        depth = self._r.render(self.scene, flags=pyrender.RenderFlags.DEPTH_ONLY | pyrender.RenderFlags.SKIP_CULL_FACES)
+        flags = pyrender.RenderFlags.DEPTH_ONLY | pyrender.RenderFlags.SKIP_CULL_FACES
+        if self._cc_depth is None:
+            self._r.render(self.scene, flags=flags)  # creates the framebuffers
+            self._cc_depth = self._depth_principal_point()
+        self.camera.cx, self.camera.cy = self._cc_depth
+        self._place(T_ct_cam)
+        depth = self._r.render(self.scene, flags=flags)
         return depth.astype(np.float32)
 
     def render(self, T_ct_cam: np.ndarray, flags: int = 0) -> tuple[np.ndarray, np.ndarray]:
-        """-> (rgb [H, W, 3] uint8, depth [H, W] float32 mm)."""
+        """-> (rgb [H, W, 3] uint8, depth [H, W] float32 mm). The colour is resolved at pixel
+        centres; this depth is multisample 0's (use render_depth for exact depth)."""
+        self.camera.cx, self.camera.cy = self._cc_color
         self._place(T_ct_cam)
         rgb, depth = self._r.render(self.scene, flags=flags)
         return rgb[..., :3].copy(), depth.astype(np.float32)
