@@ -84,6 +84,9 @@ def _load_node_class():
             self.p = p
             self.loc = self._load_localizer(p)
             self.input_size = self.loc.input_size
+            # The first onnxruntime run allocates and is slow: do it now, not on the first camera frame.
+            self.loc.step(np.zeros((*self.input_size, 3), np.uint8))
+            self.loc.reset()
             self.stats = Stats()
             self._lock = threading.Condition()
             self._slot = None          # (msg, receipt monotonic time): the newest unprocessed frame
