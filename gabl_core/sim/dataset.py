@@ -113,16 +113,9 @@ def render_case(spec: CaseSpec, conf: SimConf, progress: bool = False) -> dict:
     app = sample_appearance(spec.seed, conf.scope.appearance)
     K, Kd = conf.camera(), prior.intrinsics
     scope = VirtualScope(mesh, prior.tree, K, Kd, app, conf.fps, conf.scope)
-    n = len(traj.poses)
-    rgb = np.empty((n, K.height, K.width, 3), np.uint8)
-    depth = np.empty((n, Kd.height, Kd.width), np.float16)
-    try:
-        for i in tqdm(range(n), desc=case_name(spec.index), unit="frame", disable=not progress, leave=False):
-            rgb[i], d = scope.frame(traj.poses[i])
-            depth[i] = d.astype(np.float16)
-    finally:
-        tol = scope.tolerance_mm
-        scope.close()
+    depth = scope.depth(traj.poses, progress).astype(np.float16)
+    rgb = scope.rgb(traj.poses, spec.seed, progress)
+    n, tol = len(traj.poses), scope.tolerance_mm
     branch = prior.tree.nearest_branch(traj.poses[:, :3, 3]).astype(np.int64)
     meta = {"version": DATASET_VERSION, "intrinsics": K.to_dict(), "depth_intrinsics": Kd.to_dict(),
             "fps": conf.fps, "num_frames": n, "seed": int(spec.seed), "airway": source,

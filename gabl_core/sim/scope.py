@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import trimesh
+from tqdm import tqdm
 
 from ..airway.tree import CenterlineTree
 from ..camera import Intrinsics
@@ -49,54 +50,38 @@ def render_geometry(mesh: trimesh.Trimesh, conf: ScopeConf) -> tuple[trimesh.Tri
 
 
 class VirtualScope:
-    """rgb intrinsics at the simulator size; depth intrinsics at the prior's depth size."""
+    """Renders videos of one airway. rgb intrinsics at the simulator size; depth intrinsics at the
+    prior's depth size. Depth and colour are two passes with one renderer alive at a time (two
+    pyrender OffscreenRenderers in one process share the EGL display; closing one ends both)."""
 
     def __init__(self, mesh: trimesh.Trimesh, tree: CenterlineTree, intrinsics: Intrinsics,
                  depth_intrinsics: Intrinsics, appearance: Appearance, fps: float = 30.0,
                  conf: ScopeConf = ScopeConf()):
+        self.conf, self.appearance, self.fps, self.tree = conf, appearance, fps, tree
+        self.intrinsics, self.depth_intrinsics = intrinsics, depth_intrinsics
+        self.mesh, self.tolerance_mm = render_geometry(mesh, conf)
+
+    def depth(self, poses: np.ndarray, progress: bool = False) -> np.ndarray:
+        """poses: [N, 4, 4] -> depth [N, h, w] float32 mm (z-buffer, 0 where nothing is hit)."""
         from ..render.renderer import Renderer
 
-        self.conf, self.appearance, self.fps = conf, appearance, fps
-        self.mesh, self.tolerance_mm = render_geometry(mesh, conf)
-        self.rgb = Renderer(render_mesh_for(self.mesh, tree, appearance, conf.appearance), intrinsics,
-                            znear=conf.znear_mm, zfar=conf.zfar_mm, light_intensity=appearance.light_intensity)
-        # Depth at the prior's size from a second camera in the same scene and context: two pyrender
-        # OffscreenRenderers in one process share the EGL display, and closing one terminates it.
-        import pyrender
+        out = np.empty((len(poses), self.depth_intrinsics.height, self.depth_intrinsics.width), np.float32)
+        with Renderer(self.mesh, self.depth_intrinsics, znear=self.conf.znear_mm, zfar=self.conf.zfar_mm) as r:
+            for i in tqdm(range(len(poses)), desc="depth", unit="frame", disable=not progress, leave=False):
+                out[i] = r.render_depth(poses[i])
+        return out
 
-        Kd = depth_intrinsics
-        self.depth_intrinsics = Kd
-        self._depth_cam = pyrender.IntrinsicsCamera(Kd.fx, Kd.fy, Kd.cx, Kd.cy, znear=conf.znear_mm,
-                                                    zfar=conf.zfar_mm)
-        self.reset(appearance.seed)
+    def rgb(self, poses: np.ndarray, seed: int, progress: bool = False) -> np.ndarray:
+        """poses: [N, 4, 4] (one video, in order) -> rgb [N, H, W, 3] uint8 with camera effects."""
+        from ..render.renderer import Renderer
 
-    def reset(self, seed: int) -> None:
-        """Start a new video (auto-gain and noise state)."""
-        a = self.appearance
-        self.effects = CameraEffects(self.rgb.intrinsics, self.fps, a.gain, a.noise_std, a.jpeg_quality,
-                                     seed, self.conf.effects)
-        self._prev = None
-
-    def frame(self, T_ct_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """-> (rgb [H, W, 3] uint8 with camera effects, depth [h, w] float32 mm at the depth size)."""
-        rgb, depth_full = self.rgb.render(T_ct_cam)
-        out = self.effects(rgb, depth_full, self._prev, T_ct_cam)
-        self._prev = T_ct_cam
-        return out, self._render_depth_small()
-
-    def _render_depth_small(self) -> np.ndarray:
-        """Depth [h, w] float32 mm at the depth intrinsics, from the pose last placed."""
-        import pyrender
-
-        r, node, Kd = self.rgb._r, self.rgb.cam_node, self.depth_intrinsics
-        main = node.camera
-        size = (r.viewport_width, r.viewport_height)
-        node.camera, r.viewport_width, r.viewport_height = self._depth_cam, Kd.width, Kd.height
-        try:
-            depth = r.render(self.rgb.scene, flags=pyrender.RenderFlags.DEPTH_ONLY)
-        finally:
-            node.camera, (r.viewport_width, r.viewport_height) = main, size
-        return depth.astype(np.float32)
-
-    def close(self) -> None:
-        self.rgb.close()
+        a, K = self.appearance, self.intrinsics
+        effects = CameraEffects(K, self.fps, a.gain, a.noise_std, a.jpeg_quality, seed, self.conf.effects)
+        out = np.empty((len(poses), K.height, K.width, 3), np.uint8)
+        pm = render_mesh_for(self.mesh, self.tree, a, self.conf.appearance)
+        with Renderer(pm, K, znear=self.conf.znear_mm, zfar=self.conf.zfar_mm,
+                      light_intensity=a.light_intensity) as r:
+            for i in tqdm(range(len(poses)), desc="rgb", unit="frame", disable=not progress, leave=False):
+                rgb, depth = r.render(poses[i])
+                out[i] = effects(rgb, depth, poses[i - 1] if i else None, poses[i])
+        return out

@@ -1,0 +1,135 @@
+"""`gabl simulate`: virtual bronchoscopy videos with exact poses -> dataset cases, MCAP bags, demo."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ..errors import GablError
+
+DEMO = {"airway_seed": 7, "seed": 7, "frames": 750, "size": 256}  # 25 s at 30 fps
+
+
+def parser(prog: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__)
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--airway", help="airway mask/mesh file, or a folder from `gabl airway generate`")
+    src.add_argument("--airways", help="a text file with one airway path per line (or a comma-separated list)")
+    src.add_argument("--cases", type=int, help="N procedural airways with seeds SEED..SEED+N-1")
+    p.add_argument("--prior", help="the airway's prior bundle (built when not given; one --airway only)")
+    p.add_argument("--target", help="drive to this point: X,Y,Z in mm (CT frame) or a file of 3 numbers")
+    p.add_argument("--frames", type=int, default=300, help="frames per case at 30 fps (default 300)")
+    p.add_argument("--seed", type=int, default=0, help="trajectory/appearance seed of the first case")
+    p.add_argument("--out", help="output folder (cases are OUT/case_XXXX)")
+    p.add_argument("--size", type=int, default=256, help="rendered image size (default 256)")
+    p.add_argument("--bag", action="store_true", help="also write OUT/case_XXXX/bag (rosbag2 MCAP)")
+    p.add_argument("--compressed", action="store_true", help="bag images as jpeg CompressedImage")
+    p.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
+    p.add_argument("--overwrite", action="store_true", help="replace existing output")
+    p.add_argument("--resume", action="store_true", help="finish an interrupted run (complete cases are kept)")
+    p.add_argument("--contact-sheet", metavar="PNG", help="write a grid of frames of the first case")
+    p.add_argument("--demo", action="store_true",
+                   help="write the bundled demo (procedural airway, prior, 25 s compressed bag) to --out "
+                        "(default bags/demo)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    return p
+
+
+def parse_target(text: str | None) -> tuple[float, float, float] | None:
+    if text is None:
+        return None
+    path = Path(text)
+    raw = path.read_text() if path.is_file() else text
+    try:
+        vals = [float(v) for v in raw.replace(",", " ").split()]
+    except ValueError:
+        vals = []
+    if len(vals) != 3:
+        raise GablError(f"--target '{text}' is not a point", "give X,Y,Z in mm or a file holding three numbers")
+    return (vals[0], vals[1], vals[2])
+
+
+def _airway_list(text: str) -> list[str]:
+    p = Path(text)
+    items = p.read_text().split() if p.is_file() else [t for t in text.split(",") if t]
+    if not items:
+        raise GablError(f"--airways {text} lists no airways", "give a file with one path per line")
+    return items
+
+
+def contact_sheet(rgb, path: str | Path, n: int = 16) -> Path:
+    """rgb: [N, H, W, 3] uint8 -> a PNG grid of n frames spread over the video."""
+    import cv2
+    import numpy as np
+
+    from ..fileio import atomic_path
+
+    idx = np.linspace(0, len(rgb) - 1, min(n, len(rgb))).astype(int)
+    cols = int(np.ceil(np.sqrt(len(idx))))
+    rows = int(np.ceil(len(idx) / cols))
+    H, W = rgb.shape[1:3]
+    grid = np.zeros((rows * H, cols * W, 3), np.uint8)
+    for k, i in enumerate(idx):
+        grid[(k // cols) * H:(k // cols + 1) * H, (k % cols) * W:(k % cols + 1) * W] = rgb[i]
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        ok, buf = cv2.imencode(".png", grid[..., ::-1])
+        tmp.write_bytes(buf.tobytes())
+    return path
+
+
+def make_demo(out: Path, overwrite: bool, progress: bool) -> None:
+    """bags/demo: airway/ (generated), prior.npz, bag/ (25 s of jpeg frames, camera_info, pose_gt)."""
+    from ..airway.procedural import generate_airway, save_generated
+    from .dataset import CaseSpec, SimConf, render_case, write_bag
+
+    for name in ("airway", "prior.npz", "bag"):
+        if (out / name).exists() and not overwrite:
+            raise GablError(f"{out / name} exists", "pass --overwrite to regenerate the demo")
+    spec = CaseSpec(index=0, seed=DEMO["seed"], frames=DEMO["frames"], airway_seed=DEMO["airway_seed"])
+    conf = SimConf(size=DEMO["size"])
+    case = render_case(spec, conf, progress)
+    mesh, tree = generate_airway(DEMO["airway_seed"])
+    save_generated(out / "airway", mesh, tree, {"seed": DEMO["airway_seed"]}, overwrite=True)
+    case["prior"].save(out / "prior.npz")
+    write_bag(out / "bag", case["rgb"], case["poses"], conf.camera(), conf.fps, compressed=True,
+              jpeg_quality=80, overwrite=True)
+    print(f"demo written to {out}: airway/, prior.npz, bag/ ({len(case['rgb'])} frames)")
+
+
+def main(argv: list[str], prog: str = "gabl simulate") -> int:
+    args = parser(prog).parse_args(argv)
+    progress = not args.quiet
+    if args.demo:
+        make_demo(Path(args.out or "bags/demo"), args.overwrite, progress)
+        return 0
+    if args.out is None:
+        raise GablError("no --out given", "pass --out DIR for the simulated cases")
+    if args.frames < 1 or args.size < 16:
+        raise GablError("--frames must be >= 1 and --size >= 16", "pass sensible values")
+    target = parse_target(args.target)
+    if args.cases is not None:
+        if args.cases < 1:
+            raise GablError("--cases must be >= 1", "pass the number of procedural cases")
+        airways = [None] * args.cases
+    elif args.airways:
+        airways = _airway_list(args.airways)
+    elif args.airway:
+        airways = [args.airway]
+    else:
+        raise GablError("no airway given", "pass --airway FILE, --airways LIST or --cases N")
+    if args.prior and len(airways) != 1:
+        raise GablError("--prior goes with one --airway", "drop --prior (priors are built per case)")
+
+    from .dataset import CaseSpec, SimConf, simulate_dataset
+
+    specs = [CaseSpec(index=i, seed=args.seed + i, frames=args.frames, airway=a,
+                      airway_seed=args.seed + i if a is None else None, prior=args.prior, target=target)
+             for i, a in enumerate(airways)]
+    conf = SimConf(size=args.size, bag=args.bag or args.compressed, compressed=args.compressed)
+    done = simulate_dataset(specs, args.out, conf, workers=args.workers, resume=args.resume,
+                            overwrite=args.overwrite, progress=progress)
+    print(f"{len(done)} case(s) in {args.out}")
+    if args.contact_sheet:
+        import numpy as np
+        print(f"contact sheet: {contact_sheet(np.load(done[0] / 'rgb.npy', mmap_mode='r'), args.contact_sheet)}")
+    return 0

@@ -1,0 +1,208 @@
+"""Simulator: trajectories in the lumen, depth vs ray casting, bags (rosbags + mcap-ros2), atomic
+resumable datasets, and clear errors. Small sizes and a hand-built Y airway keep it fast."""
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gabl_core.errors import AirwayError, BundleError, GablError
+from sim_airway import y_airway
+
+FRAMES, SIZE = 8, 64
+
+
+@pytest.fixture(scope="module")
+def y_case(tmp_path_factory):
+    """A generated-airway folder of the Y airway and a small prior of it (32 anchors, 32x32)."""
+    from gabl_core.airway.procedural import save_generated
+    from gabl_core.prior.anchors import AnchorConf
+    from gabl_core.prior.build import PriorConf, build_prior
+    from gabl_core.sim.dataset import CaseSpec, load_case_airway
+
+    root = tmp_path_factory.mktemp("yair")
+    mesh, tree = y_airway()
+    save_generated(root / "airway", mesh, tree, {"seed": None})
+    spec = CaseSpec(index=0, seed=1, frames=FRAMES, airway=str(root / "airway"))
+    mesh, tree, source, _ = load_case_airway(spec)
+    prior = build_prior(mesh, PriorConf(anchors=AnchorConf(num_anchors=32), depth_size=(32, 32), progress=False),
+                        tree=tree, source={"name": source["name"], "sha256": source["sha256"]})
+    prior.save(root / "prior.npz")
+    return replace(spec, prior=str(root / "prior.npz")), mesh, tree
+
+
+def _conf(**kw):
+    from gabl_core.sim.dataset import SimConf
+    return SimConf(size=SIZE, **kw)
+
+
+def test_trajectory_stays_inside_lumen_and_is_seeded():
+    from gabl_core.sim.trajectory import LumenClearance, TrajectoryConf, sample_trajectory
+
+    mesh, tree = y_airway()
+    clear = LumenClearance(mesh)
+    speeds = []
+    for seed in (0, 1, 2):
+        tr = sample_trajectory(tree, clear, 600, seed)
+        speeds.append(tr.speed)
+        d = clear.exact(tr.poses[:, :3, 3])  # exact signed distance, positive inside
+        assert d.min() >= TrajectoryConf().min_clearance_mm, f"seed {seed}: {d.min():.2f} mm from the wall"
+        assert np.abs(tr.speed).max() <= 15.0 + 1e-6
+        R = tr.poses[:, :3, :3]
+        assert np.allclose(np.linalg.det(R), 1.0) and np.allclose(R.transpose(0, 2, 1) @ R, np.eye(3), atol=1e-9)
+        step = np.linalg.norm(np.diff(tr.poses[:, :3, 3], axis=0), axis=1)
+        assert step.max() * 30 < 25.0, "camera jumps"  # smooth motion at 30 fps
+    speeds = np.concatenate(speeds)
+    assert speeds.min() < -1 and (np.abs(speeds) < 0.5).any() and speeds.max() > 10  # back, pauses, fast
+    a = sample_trajectory(tree, clear, 50, 7).poses
+    assert np.array_equal(a, sample_trajectory(tree, clear, 50, 7).poses)
+    assert not np.allclose(a, sample_trajectory(tree, clear, 50, 8).poses)
+
+
+def test_target_inside_is_reached_and_outside_is_an_error():
+    from gabl_core.sim.trajectory import LumenClearance, sample_trajectory
+
+    mesh, tree = y_airway()
+    clear = LumenClearance(mesh)
+    target = tree.points[tree.branches[5].nodes[-5]]  # deep in a left lower branch
+    tr = sample_trajectory(tree, clear, 1500, 3, target=target)
+    assert np.linalg.norm(tr.poses[:, :3, 3] - target, axis=1).min() < 6.0
+    with pytest.raises(AirwayError, match="outside the airway"):
+        sample_trajectory(tree, clear, 10, 3, target=np.array([200.0, 0.0, 50.0]))
+
+
+def test_depth_matches_ray_cast(y_case):
+    import trimesh
+
+    from gabl_core.sim.dataset import render_case
+
+    spec, mesh, _ = y_case
+    case = render_case(spec, _conf())
+    Kd = case["prior"].intrinsics
+    assert case["depth"].shape == (FRAMES, Kd.height, Kd.width) and case["depth"].dtype == np.float16
+    assert case["rgb"].shape == (FRAMES, SIZE, SIZE, 3)
+    T = case["poses"][FRAMES // 2]
+    rays = Kd.rays().reshape(-1, 3)[::7]
+    pix = np.arange(Kd.width * Kd.height)[::7]
+    origins = np.repeat(T[None, :3, 3], len(rays), 0)
+    dirs = rays @ T[:3, :3].T
+    loc, idx, _ = trimesh.ray.ray_triangle.RayMeshIntersector(mesh).intersects_location(origins, dirs, multiple_hits=False)
+    z_cast = np.full(len(rays), np.nan)
+    z_cast[idx] = np.linalg.norm(loc - origins[idx], axis=1) * rays[idx, 2]
+    z_ren = case["depth"][FRAMES // 2].reshape(-1)[pix].astype(np.float64)
+    ok = np.isfinite(z_cast) & (z_ren > 0)
+    assert ok.mean() > 0.9
+    err = np.abs(z_ren[ok] - z_cast[ok])
+    # float16 storage (~0.05 mm at 50 mm) + render decimation tolerance.
+    assert np.median(err) < 0.1 and np.percentile(err, 95) < 0.5 + case["meta"]["render_tolerance_mm"], err.max()
+
+
+def test_bag_pose_equals_render_pose_in_metres(tmp_path):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from bags.io import mcap_files, read_poses
+    from gabl_core.camera import Intrinsics
+    from gabl_core.geometry import look_at
+    from gabl_core.sim.dataset import stamps_ns, write_bag
+
+    rng = np.random.default_rng(0)
+    poses = look_at(rng.uniform(-100, 100, (5, 3)), rng.uniform(-100, 100, (5, 3)), rng.uniform(0, 6, 5))
+    rgb = rng.integers(0, 255, (5, 32, 32, 3), dtype=np.uint8)
+    K = Intrinsics.snrlab().scaled(32)
+    for compressed in (False, True):
+        path = write_bag(tmp_path / f"bag{int(compressed)}", rgb, poses, K, 30.0, compressed)
+        stamps, T = read_poses(path, "/bronchoscope/pose_gt")  # rosbags, metres -> mm
+        assert np.array_equal(stamps, stamps_ns(5, 30.0)) and np.allclose(np.diff(stamps), 1e9 / 30, atol=1)
+        assert np.allclose(T, poses, atol=1e-9)
+        with open(mcap_files(path)[0], "rb") as f:
+            msgs = {}
+            for _, channel, _, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+                msgs.setdefault(channel.topic, []).append(msg)
+        p = msgs["/bronchoscope/pose_gt"]
+        xyz = np.array([[m.pose.position.x, m.pose.position.y, m.pose.position.z] for m in p])
+        assert np.allclose(xyz * 1000.0, poses[:, :3, 3], atol=1e-9)  # metres in the bag
+        assert p[0].header.frame_id == "ct"
+        img_topic = "/bronchoscope/image_raw/compressed" if compressed else "/bronchoscope/image_raw"
+        assert len(msgs[img_topic]) == 5 and len(msgs["/bronchoscope/camera_info"]) == 5
+        if not compressed:
+            m0 = msgs[img_topic][0]
+            assert m0.encoding == "rgb8" and np.array_equal(np.frombuffer(m0.data, np.uint8).reshape(32, 32, 3), rgb[0])
+
+
+def test_interrupted_run_resumes_without_a_corrupt_case(tmp_path, y_case, monkeypatch):
+    from gabl_core.sim import scope
+    from gabl_core.sim.dataset import simulate_dataset
+
+    spec, _, _ = y_case
+    specs = [replace(spec, index=0), replace(spec, index=1, seed=2)]
+    real_rgb = scope.VirtualScope.rgb
+    calls = {"n": 0}
+
+    def dying_rgb(self, poses, seed, progress=False):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise RuntimeError("killed mid-case")
+        return real_rgb(self, poses, seed, progress)
+
+    monkeypatch.setattr(scope.VirtualScope, "rgb", dying_rgb)
+    with pytest.raises(RuntimeError, match="killed"):
+        simulate_dataset(specs, tmp_path / "ds", _conf(), workers=1, progress=False)
+    monkeypatch.setattr(scope.VirtualScope, "rgb", real_rgb)
+    names = sorted(p.name for p in (tmp_path / "ds").iterdir())
+    assert names == ["case_0000"], names
+    # A hard kill leaves a hidden partial folder: it must never count as a case.
+    stale = tmp_path / "ds" / ".case_0001.partial-12345"
+    stale.mkdir()
+    (stale / "rgb.npy").write_bytes(b"junk")
+    first = (tmp_path / "ds" / "case_0000" / "meta.json").stat().st_mtime_ns
+    with pytest.raises(GablError, match="--resume"):
+        simulate_dataset(specs, tmp_path / "ds", _conf(), workers=1, progress=False)
+    done = simulate_dataset(specs, tmp_path / "ds", _conf(), workers=1, resume=True, progress=False)
+    assert [p.name for p in done] == ["case_0000", "case_0001"]
+    assert sorted(p.name for p in (tmp_path / "ds").iterdir()) == ["case_0000", "case_0001"]
+    assert (tmp_path / "ds" / "case_0000" / "meta.json").stat().st_mtime_ns == first  # kept, not redone
+    meta = json.loads((tmp_path / "ds" / "case_0001" / "meta.json").read_text())
+    assert meta["num_frames"] == FRAMES and np.load(tmp_path / "ds" / "case_0001" / "poses.npy").shape == (FRAMES, 4, 4)
+    assert np.load(tmp_path / "ds" / "case_0001" / "branch.npy").dtype == np.int64
+
+
+def _cli(argv):
+    from gabl_core.cli import main
+    return main(["simulate", *argv])
+
+
+def test_cli_errors_are_clear(tmp_path, y_case, capsys):
+    import trimesh
+
+    spec, mesh, _ = y_case
+    args = ["--airway", spec.airway, "--prior", spec.prior, "--frames", "4", "--size", "32", "--quiet", "--workers", "1"]
+    # Existing output refused unless --overwrite.
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "x").write_text("x")
+    assert _cli([*args, "--out", str(tmp_path / "out")]) == 2
+    assert "exists and is not empty" in capsys.readouterr().err
+    assert _cli([*args, "--out", str(tmp_path / "out"), "--overwrite", "--bag"]) == 0
+    assert (tmp_path / "out" / "case_0000" / "bag" / "metadata.yaml").is_file()
+    capsys.readouterr()
+    # Unwritable output (under a regular file).
+    assert _cli([*args, "--out", str(tmp_path / "out" / "x" / "sub")]) == 2
+    assert "cannot write" in capsys.readouterr().err
+    # Airway and prior that do not match.
+    other = mesh.copy()
+    other.apply_translation([1.0, 0, 0])
+    other.export(tmp_path / "other.ply")
+    from gabl_core.sim.dataset import case_prior, load_case_airway
+    m2, t2, src2, a2 = load_case_airway(replace(spec, airway=str(tmp_path / "other.ply")))
+    with pytest.raises(BundleError, match="another airway"):
+        case_prior(replace(spec, airway=str(tmp_path / "other.ply")), m2, t2, src2, a2)
+    # Target outside the airway, through the CLI: one line, no traceback.
+    assert _cli([*args, "--out", str(tmp_path / "t"), "--target", "300,0,0"]) == 2
+    err = capsys.readouterr().err
+    assert "outside the airway" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "t" / "case_0000").exists()
+    assert _cli([*args, "--out", str(tmp_path / "t2"), "--target", "1,2"]) == 2
+    assert "not a point" in capsys.readouterr().err
