@@ -101,7 +101,7 @@ def test_presets_are_data_and_ablations():
     assert set(PRESETS) >= {"paper", "realtime", "tiny"}
     with pytest.raises(GablError, match="unknown model preset"):
         get_preset("huge")
-    m = GABL(get_preset("tiny", use_regressor=False, use_tracker=False, use_matcher=False))
+    m = GABL(get_preset("tiny", use_regressor=False, use_tracker=False, use_matcher=False)).eval()
     assert m.regressor is None and m.tracker is None and m.matcher is None
     out = m.step(torch.rand(1, 3, 32, 32), torch.randn(5, 32), torch.zeros(m.transformer.cache_shape()),
                  torch.zeros(m.transformer.cache_shape()), torch.tensor([0]))

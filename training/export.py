@@ -51,6 +51,7 @@ def export_model(model, out_dir: Path, opset: int = 17, num_anchors: int = 8) ->
 
     from gabl_core.fileio import atomic_path
 
+    was_training = model.training
     model = model.eval().cpu()
     c = model.conf
 
@@ -82,10 +83,10 @@ def export_model(model, out_dir: Path, opset: int = 17, num_anchors: int = 8) ->
     with atomic_path(out_dir) as tmp:
         tmp.mkdir()
         for name, module, args, ins, outs, dyn in (
-                ("anchor_encoder.onnx", AnchorEncoder(model), anchor_args, ANCHOR_INPUTS, ANCHOR_OUTPUTS,
+                ("anchor_encoder.onnx", AnchorEncoder(model).eval(), anchor_args, ANCHOR_INPUTS, ANCHOR_OUTPUTS,
                  {"anchor_depth": {0: "K"}, "anchor_pose": {0: "K"}, "adjacency": {0: "K", 1: "K"},
                   "anchor_embedding": {0: "K"}}),
-                ("frame_step.onnx", FrameStep(model), step_args, STEP_INPUTS, STEP_OUTPUTS,
+                ("frame_step.onnx", FrameStep(model).eval(), step_args, STEP_INPUTS, STEP_OUTPUTS,
                  {"anchor_embedding": {0: "K"}, "anchor_logits": {0: "K"}})):
             path = tmp / name
             with torch.no_grad():
@@ -100,6 +101,7 @@ def export_model(model, out_dir: Path, opset: int = 17, num_anchors: int = 8) ->
         (tmp / "model.json").write_text(json.dumps({k: (json.loads(v) if k in ("model_conf", "pose_scale",
                                                      "intrinsics", "depth_intrinsics") else v)
                                                     for k, v in meta.items()}, indent=1))
+    model.train(was_training)  # torch.onnx.export restores the wrappers' mode; keep the caller's
     return Path(out_dir)
 
 

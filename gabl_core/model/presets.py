@@ -18,7 +18,7 @@ class EncoderConf:
     block: str = "basic"            # "basic" (ResNetV2-18/34) or "bottleneck" (ResNetV2-50)
     layers: tuple = (2, 2, 2, 2)    # blocks per stage
     width: int = 64                 # channels of the stem / first stage (doubles per stage)
-    norm: str = "group"             # "group" (GroupNorm, batch independent) or "batch"
+    norm: str = "batch"             # "batch" (BatchNorm, folds into conv) or "group" (GroupNorm); docs/model.md
     groups: int = 8                 # GroupNorm groups
 
 
