@@ -8,7 +8,8 @@ from scipy.spatial.distance import cdist, pdist
 
 from gabl_core.errors import AirwayError
 from gabl_core.geometry import look_at
-from gabl_core.prior.anchors import AnchorConf, anchor_poses, anchor_tree, farthest_point_sampling, make_anchors
+from gabl_core.prior.anchors import (AnchorConf, anchor_poses, anchor_tree, distance_to_tip, farthest_point_sampling,
+                                     make_anchors)
 
 
 def _coverage(points, idx):
@@ -105,3 +106,14 @@ def test_anchor_poses_at_tip_and_bifurcation(y_airway):
     # The carina looks into one of its child bronchi, not back up the trachea.
     assert z[1] @ np.array([0.0, 0.0, -1.0]) > 0.5 and abs(z[1][0]) > 0.5
     np.testing.assert_allclose(z[2], [0.0, 0.0, -1.0], atol=1e-9)
+
+
+def test_anchors_keep_clear_of_the_tips(y_airway):
+    _, tree = y_airway
+    d = distance_to_tip(tree)
+    np.testing.assert_allclose(d[tree.root], 60.0 + np.hypot(30.0, 28.0), atol=1e-6)
+    assert np.all(d[tree.tips()] == 0)
+    nodes = make_anchors(tree, AnchorConf(num_anchors=64, tip_clearance_mm=2.0))[0]
+    assert nodes[0] == tree.root and d[nodes].min() >= 2.0
+    # FPS still reaches out to (near) the tips.
+    assert np.sort(d[nodes])[:2].max() < 2.6

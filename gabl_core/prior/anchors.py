@@ -21,6 +21,7 @@ class AnchorConf:
     num_anchors: int = 512      # K, anchors per airway (paper: 512)
     look_ahead_mm: float = 3.0  # the camera looks at the centerline point this far distally (local tangent)
     min_ahead_mm: float = 1.0   # nearer a tip than this, look along the last tangent instead
+    tip_clearance_mm: float = 1.0  # no anchor in a branch's last mm: extracted tips end ~0.1 mm from the wall
     seed: int = 0               # roll angles (and an FPS start where no root is given)
 
 
@@ -158,13 +159,29 @@ def anchor_poses(tree: CenterlineTree, anchor_nodes: np.ndarray, anchor_edges: n
     return look_at(eye, target, roll), roll
 
 
+def distance_to_tip(tree: CenterlineTree) -> np.ndarray:
+    """[N] arc length (mm) from each node distally to its nearest tip (0 at the tips)."""
+    order, parent = _topological_parents(tree)
+    dist = np.full(len(tree.points), np.inf)
+    dist[tree.tips()] = 0.0
+    for v in reversed(order[1:]):  # children before parents
+        p = parent[v]
+        dist[p] = min(dist[p], dist[v] + float(np.linalg.norm(tree.points[v] - tree.points[p])))
+    return dist
+
+
 def make_anchors(tree: CenterlineTree, conf: AnchorConf = AnchorConf()
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """FPS from the trachea root, anchor tree, look-at poses.
+    """FPS from the trachea root over the nodes at least `tip_clearance_mm` from a tip, anchor tree,
+    look-at poses.
 
     -> (anchor_nodes [K], anchor_edges [K-1, 2], poses [K, 4, 4], roll [K]).
     """
-    nodes = farthest_point_sampling(tree.points, conf.num_anchors, conf.seed, start=tree.root)
+    cand = np.flatnonzero(distance_to_tip(tree) >= conf.tip_clearance_mm)
+    if tree.root not in cand or len(cand) < conf.num_anchors:
+        cand = np.arange(len(tree.points))  # a tiny tree: every node
+    start = int(np.flatnonzero(cand == tree.root)[0])
+    nodes = cand[farthest_point_sampling(tree.points[cand], conf.num_anchors, conf.seed, start=start)]
     edges = anchor_tree(tree, nodes)
     poses, roll = anchor_poses(tree, nodes, edges, conf.seed, conf)
     return nodes, edges, poses, roll

@@ -26,6 +26,7 @@ class PriorConf:
     depth_size: tuple[int, int] = (DEFAULT_DEPTH_SIZE, DEFAULT_DEPTH_SIZE)  # (h, w) of the anchor depth maps
     intrinsics: Intrinsics | None = None  # at depth_size; None = Intrinsics.snrlab() scaled to it
     progress: bool = True                 # tqdm bars for the long stages
+    znear_mm: float = 0.05                # near clip: anchors in thin bronchi sit ~0.2 mm from the wall
 
     def camera(self) -> Intrinsics:
         h, w = self.depth_size
@@ -58,12 +59,12 @@ def depth_camera_from_model(model_dir: str | Path) -> tuple[tuple[int, int], Int
 
 
 def render_depths(mesh: trimesh.Trimesh, poses: np.ndarray, intrinsics: Intrinsics,
-                  progress: bool = True) -> np.ndarray:
+                  progress: bool = True, znear_mm: float = PriorConf.znear_mm) -> np.ndarray:
     """poses: [K, 4, 4] T_ct_cam -> depths [K, h, w] float32 mm (z-buffer, 0 where nothing is hit)."""
     from ..render.renderer import Renderer  # pyrender/EGL only when rendering
 
     out = np.empty((len(poses), intrinsics.height, intrinsics.width), dtype=np.float32)
-    with Renderer(mesh, intrinsics) as r:
+    with Renderer(mesh, intrinsics, znear=znear_mm, zfar=2000.0) as r:
         for i, T in enumerate(tqdm(poses, desc="anchor depth maps", unit="map", disable=not progress, leave=False)):
             out[i] = r.render_depth(T)
     return out
@@ -103,7 +104,7 @@ def build_prior(airway: Any, conf: PriorConf = PriorConf(), tree: CenterlineTree
     timings["anchors"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    depths = render_depths(mesh, poses, intr, conf.progress)
+    depths = render_depths(mesh, poses, intr, conf.progress, conf.znear_mm)
     timings["render"] = time.perf_counter() - t
 
     sha = getattr(airway, "sha256", None) or mesh_sha256(mesh.vertices, mesh.faces)

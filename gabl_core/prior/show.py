@@ -19,6 +19,7 @@ def save_figure(bundle: PriorBundle, out: str | Path, num_depths: int = 32, cols
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.collections import LineCollection
+    from matplotlib.colors import PowerNorm
 
     tree = bundle.tree
     K = bundle.num_anchors
@@ -58,12 +59,12 @@ def save_figure(bundle: PriorBundle, out: str | Path, num_depths: int = 32, cols
     vmax = float(np.percentile(d[d > 0], 99)) if np.any(d > 0) else 1.0
     for j, k in enumerate(shown):
         ax = fig.add_subplot(grid[j // cols, j % cols])
-        im = ax.imshow(np.where(d[k] > 0, d[k], np.nan), cmap="magma_r", vmin=0, vmax=vmax)
+        im = ax.imshow(np.where(d[k] > 0, d[k], np.nan), cmap="magma_r", norm=PowerNorm(0.5, 0, vmax))
         name = tree.branches[tree.node_branch[bundle.anchor_node[k]]].name if tree.branches else ""
         ax.set_title(f"#{k} {name}"[:28], fontsize=7)
         ax.set_xticks([])
         ax.set_yticks([])
-    fig.colorbar(im, ax=fig.axes[3:], shrink=0.6, label="depth (mm)")
+    fig.colorbar(im, ax=fig.axes[3:], shrink=0.6, label="depth (mm), 0 / white: nothing hit")
     src = bundle.source.get("name") or "airway"
     h, w = d.shape[1:]
     fig.suptitle(f"prior bundle of {src}: {len(tree.points)} centerline nodes, {len(tree.tips())} tips, "
