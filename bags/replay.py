@@ -29,7 +29,7 @@ class ReplayConfig:
     image_qos: str = "best_effort"     # reliability for image topics ("best_effort" = sensor data)
     image_depth: int = 5
     other_depth: int = 10
-    wait_subscribers_s: float = 0.0    # wait this long for a subscriber on every image topic first
+    wait_subscribers_s: float = 0.0    # wait up to this long for a subscriber on every topic first
     max_messages: int = 0              # 0: no limit
 
 
@@ -66,11 +66,10 @@ def replay(bag: str | Path, conf: ReplayConfig, stop=None, log=None) -> dict:
             profile = (qos(conf.image_qos, conf.image_depth) if msgtype in IMAGE_TYPES
                        else qos("reliable", conf.other_depth))
             pubs[t] = node.create_publisher(msg_class(msgtype), conf.remap.get(t, t), profile)
-        image_pubs = [p for t, p in pubs.items() if topics[t][0] in IMAGE_TYPES]
         deadline = time.monotonic() + conf.wait_subscribers_s
-        while image_pubs and time.monotonic() < deadline and not stop:
-            if all(p.get_subscription_count() > 0 for p in image_pubs):
-                time.sleep(0.3)  # let the discovery settle on the other side too
+        while conf.wait_subscribers_s > 0 and time.monotonic() < deadline and not stop:
+            if all(p.get_subscription_count() > 0 for p in pubs.values()):
+                stop.wait(1.0)  # matching is not symmetric in time: let the subscribers' side match too
                 break
             stop.wait(0.05)
         published, loops, t_start = 0, 0, time.monotonic()
@@ -95,6 +94,9 @@ def replay(bag: str | Path, conf: ReplayConfig, stop=None, log=None) -> dict:
             if not conf.loop or first_ns is None:
                 break
         seconds = time.monotonic() - t_start
+        from rclpy.duration import Duration
+        for p in pubs.values():   # reliable subscribers get the last messages before we leave
+            p.wait_for_all_acked(Duration(seconds=2.0))
         log(f"replay: published {published} messages in {seconds:.1f} s ({loops} pass{'es' if loops != 1 else ''})")
         return {"published": published, "loops": loops, "seconds": seconds}
     finally:
@@ -114,7 +116,7 @@ def parser(prog: str) -> argparse.ArgumentParser:
                    help="image reliability: best_effort = sensor data (default); reliable for large frames")
     p.add_argument("--image-depth", type=int, default=5, help="image publisher queue depth")
     p.add_argument("--wait-subscribers", type=float, default=0.0, metavar="S",
-                   help="wait up to S seconds for a subscriber on the image topics before starting")
+                   help="wait up to S seconds for a subscriber on every topic before starting")
     return p
 
 

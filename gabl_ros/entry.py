@@ -12,11 +12,10 @@ from gabl_core.errors import GablError
 
 def ros_entry(main: Callable[[list[str], str], int | None], prog: str) -> int:
     """Run `main(argv_without_ros_args, prog)` for a console script; GablError -> one line, exit 2."""
-    try:
-        from rclpy.utilities import remove_ros_args
-        argv = remove_ros_args(sys.argv)[1:]
-    except ImportError:
-        argv = sys.argv[1:]
+    # Our own options end where ROS's begin (rclpy's remove_ros_args would also eat `--remap a:=b`).
+    argv = sys.argv[1:]
+    if "--ros-args" in argv:
+        argv = argv[:argv.index("--ros-args")]
     try:
         return int(main(argv, prog) or 0)
     except GablError as e:

@@ -1,0 +1,115 @@
+"""End to end over real DDS: a bag replayed at 30 fps -> the node (own process) -> recorded to MCAP.
+Every frame gets a pose with its stamp, in metres and frame `ct`, and the accuracy equals the offline
+run of the same frames; record closes a readable bag on SIGINT; replay's remap and rate work."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import ros_fixtures as rf
+from bags.io import BagWriter, bag_topics, read_messages, read_poses
+from gabl_core.geometry import look_at
+from gabl_core.prior.bundle import PriorBundle
+from gabl_core.runtime import Localizer, prepare_image
+from gabl_core.runtime.metrics import summarize
+
+pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed: run `make setup`")
+
+N = 45
+STAMP0 = 1_900_000_000_000_000_000
+DT = 33_333_333
+
+
+@pytest.fixture(scope="module")
+def case(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("bag")
+    model, prior = rf.model_and_prior(tmp)
+    rgbs = rf.frames(N, size=(60, 80), seed=7)
+    z = np.linspace(5, 55, N)
+    eye = np.stack([np.zeros(N), np.zeros(N), z], 1)
+    T_gt = look_at(eye, eye + [0, 0, 5.0])
+    stamps = STAMP0 + np.arange(N) * DT
+    with BagWriter(tmp / "in") as bag:
+        for s, f, T in zip(stamps, rgbs, T_gt):
+            bag.write_image("/cam/image", int(s), f, "camera")
+            bag.write_pose("/bronchoscope/pose_gt", int(s), T, "ct")
+    return tmp, model, prior, rgbs, T_gt, stamps
+
+
+def py(*args, env):
+    return subprocess.Popen([sys.executable, *args], cwd=rf.REPO, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def test_replayed_bag_every_frame_gets_its_pose(case):
+    tmp, model, prior, rgbs, T_gt, stamps = case
+    env = rf.ros_env()
+    node = rf.NodeProcess(f"prior:={prior}", f"model:={model}", "frame_id:=ct_test")
+    rec = None
+    try:
+        assert node.wait_for("localizing on", 60), node.output
+        rec = py("-m", "bags.record", "/bronchoscope/pose", "/bronchoscope/pose_gt", "/diagnostics", "--out", str(tmp / "out"), env=env)
+        time.sleep(1.5)
+        rep = subprocess.run([sys.executable, "-m", "bags.replay", str(tmp / "in"), "--remap",
+                              "/cam/image:=/bronchoscope/image_raw", "--wait-subscribers", "15"],
+                             cwd=rf.REPO, env=env, capture_output=True, text=True, timeout=60)
+        assert rep.returncode == 0 and f"published {2 * N} messages" in rep.stdout, rep.stdout + rep.stderr
+        time.sleep(1.0)
+    finally:
+        if rec is not None:
+            rec.send_signal(2)
+            out = rec.communicate(timeout=20)[0]
+        node_rc = node.stop()
+    assert rec.returncode == 0, out
+    assert node_rc == 0, node.output
+    s_est, T_est = read_poses(tmp / "out", "/bronchoscope/pose")
+    s_gt, _ = read_poses(tmp / "out", "/bronchoscope/pose_gt")
+    assert s_gt.tolist() == stamps.tolist()
+    diag = [m for _, _, _, m in read_messages(tmp / "out", ["/diagnostics"])]
+    last = {kv.key: kv.value for kv in diag[-1].status[0].values} if diag else {}
+    assert s_est.tolist() == stamps.tolist(), f"{len(s_est)} poses for {N} frames; diagnostics {last}"
+    frame_ids = {m.header.frame_id for _, _, _, m in read_messages(tmp / "out", ["/bronchoscope/pose"])}
+    assert frame_ids == {"ct_test"}
+    # The offline runtime on the same frames: same poses (mm), same accuracy.
+    loc = Localizer(model, PriorBundle.load(prior))
+    T_off = np.stack([loc.step(prepare_image(f, loc.input_size)).T_ct_cam for f in rgbs])
+    np.testing.assert_allclose(T_est, T_off, atol=1e-3)
+    tree = PriorBundle.load(prior).tree
+    on, off = summarize(T_est, T_gt, tree), summarize(T_off, T_gt, tree)
+    assert on == pytest.approx(off, abs=1e-3)
+    # metres in the bag: raw message values are the mm poses / 1000
+    m = next(m for _, _, _, m in read_messages(tmp / "out", ["/bronchoscope/pose"]))
+    assert m.pose.position.z == pytest.approx(T_off[0, 2, 3] / 1000.0, abs=1e-6)
+
+
+def test_record_sigterm_closes_a_readable_bag_and_replay_rate(case):
+    tmp = case[0]
+    env = rf.ros_env()
+    rec = py("-m", "bags.record", "/bronchoscope/pose_gt", "--out", str(tmp / "gt"), env=env)
+    time.sleep(1.5)
+    t0 = time.monotonic()
+    rep = subprocess.run([sys.executable, "-m", "bags.replay", str(tmp / "in"), "--topics", "/bronchoscope/pose_gt",
+                          "--rate", "3", "--start-offset", "0.49", "--wait-subscribers", "15"], cwd=rf.REPO, env=env, capture_output=True,
+                         text=True, timeout=60)
+    took = time.monotonic() - t0
+    assert rep.returncode == 0, rep.stderr
+    time.sleep(0.5)
+    rec.terminate()   # SIGTERM
+    out = rec.communicate(timeout=20)[0]
+    assert rec.returncode == 0, out
+    n_expected = N - 15                      # frames 0..14 (< 0.49 s) skipped
+    assert f"published {n_expected} messages" in rep.stdout, rep.stdout
+    # (N - 16) frame intervals at 30 fps, 3x faster: ~0.32 s of pacing plus start-up
+    assert took < 15
+    assert bag_topics(tmp / "gt")["/bronchoscope/pose_gt"][1] == n_expected
+    assert not [p for p in tmp.iterdir() if p.name.startswith(".gt.partial")]
+
+
+def test_replay_missing_bag_is_a_clear_error(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "gabl_core.cli", "replay", str(tmp_path / "none")], cwd=rf.REPO,
+                       env=rf.ros_env(), capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "does not exist" in r.stderr and "Traceback" not in r.stderr, r.stderr
