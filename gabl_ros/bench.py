@@ -1,0 +1,148 @@
+"""`gabl bench ros`: a publisher process -> the localizer node (own process) -> this process as the
+subscriber, over real DDS. Per setting: sustained pose rate, latency image stamp -> pose receipt
+(p50, p99), frames dropped, node CPU %. The publisher stamps each frame with the wall clock at publish.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+# name, image size (h, w) or None for the model's input size, reliability of publisher and node
+SETTINGS = [("model input, best effort", None, "best_effort"),
+            ("1280x720, best effort", (720, 1280), "best_effort"),
+            ("1280x720, reliable", (720, 1280), "reliable")]
+
+
+def publish(h: int, w: int, fps: float, seconds: float, reliability: str) -> None:
+    """The publisher role: rgb8 frames of h x w at fps for `seconds`, after a subscriber matched."""
+    from sensor_msgs.msg import Image
+
+    from .conversions import ns_to_stamp, qos
+    from .entry import StopFlag, init_rclpy
+    stop = StopFlag()
+    rclpy = init_rclpy()
+    node = rclpy.create_node("gabl_bench_camera")
+    pub = node.create_publisher(Image, "/bronchoscope/image_raw", qos(reliability, 5))
+    frames = np.random.default_rng(0).integers(0, 256, (8, h, w, 3), dtype=np.uint8)
+    msgs = [Image(height=h, width=w, encoding="rgb8", step=w * 3, data=f.tobytes()) for f in frames]
+    t_end = time.monotonic() + 20
+    while pub.get_subscription_count() == 0 and time.monotonic() < t_end and not stop:
+        time.sleep(0.05)
+    time.sleep(1.0)
+    print("publishing", flush=True)
+    n = int(fps * seconds)
+    t0 = time.monotonic()
+    for i in range(n):
+        if stop:
+            break
+        m = msgs[i % len(msgs)]
+        m.header.stamp = ns_to_stamp(time.time_ns())
+        pub.publish(m)
+        delay = t0 + (i + 1) / fps - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+    print(f"published {i + 1}", flush=True)
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+
+def _cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def run_setting(name, size, reliability, model: Path, prior: Path, fps: float, seconds: float, env) -> dict:
+    import rclpy
+    from geometry_msgs.msg import PoseStamped
+
+    from gabl_core.runtime.onnx_model import load_model
+
+    from .conversions import qos, stamp_to_ns
+    from .procs import Child
+    h, w = size or load_model(model, 1)[2].input_size
+    node = Child("localizer", ["-m", "gabl_ros.localizer", "--ros-args", "-p", f"prior:={prior}", "-p", f"model:={model}",
+                               "-p", f"qos_reliability:={reliability}"], env)
+    pub = None
+    received: list[tuple[int, int]] = []
+    sub_node = None
+    try:
+        node.wait_for("localizing on", 120)
+        sub_node = rclpy.create_node("gabl_bench_subscriber")
+        sub_node.create_subscription(PoseStamped, "/bronchoscope/pose",
+                                     lambda m: received.append((stamp_to_ns(m.header.stamp), time.time_ns())),
+                                     qos("reliable", 100))
+        pub = Child("camera", ["-m", "gabl_ros.bench", "--publisher", f"{h},{w},{fps},{seconds},{reliability}"], env)
+        t_end = time.monotonic() + 60
+        while "publishing" not in pub.output and time.monotonic() < t_end and pub.proc.poll() is None:
+            rclpy.spin_once(sub_node, timeout_sec=0.05)
+        c0, t0 = _cpu_s(node.proc.pid), time.monotonic()
+        while pub.proc.poll() is None:
+            rclpy.spin_once(sub_node, timeout_sec=0.05)
+        t_pub = time.monotonic()
+        t_end = t_pub + 1.0
+        while time.monotonic() < t_end:
+            rclpy.spin_once(sub_node, timeout_sec=0.05)
+        cpu = 100.0 * (_cpu_s(node.proc.pid) - c0) / (t_pub - t0)
+    finally:
+        if pub is not None:
+            pub.stop()
+        node.stop()
+        if sub_node is not None:
+            sub_node.destroy_node()
+    sent = int(fps * seconds)
+    lat = np.array([(r - s) / 1e6 for s, r in received]) if received else np.array([np.nan])
+    stamps = np.array([s for s, _ in received])
+    rate = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e9) if len(stamps) > 1 else 0.0
+    return {"setting": name, "image": f"{w}x{h}", "qos": reliability, "sent": sent, "poses": len(received),
+            "dropped": sent - len(received), "rate_hz": rate, "latency_p50_ms": float(np.percentile(lat, 50)),
+            "latency_p99_ms": float(np.percentile(lat, 99)), "node_cpu_%": cpu}
+
+
+def main(argv: list[str], prog: str = "gabl bench ros") -> int:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    p.add_argument("--model", type=Path, default=None, help="model folder (default: the shipped one)")
+    p.add_argument("--prior", type=Path, default=None, help="prior bundle made for the model (default: bags/demo/prior.npz)")
+    p.add_argument("--fps", type=float, default=30.0, help="camera rate")
+    p.add_argument("--seconds", type=float, default=10.0, help="duration per setting")
+    p.add_argument("--only", type=int, nargs="+", help="run only these settings (0-based)")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--publisher", help=argparse.SUPPRESS)
+    a = p.parse_args(argv)
+    if a.publisher:
+        h, w, fps, seconds, rel = a.publisher.split(",")
+        publish(int(h), int(w), float(fps), float(seconds), rel)
+        return 0
+    from gabl_core.errors import GablError
+    from gabl_core.report import emit, table
+    from gabl_core.runtime.onnx_model import FRAME_STEP, default_model_dir
+
+    from .entry import init_rclpy
+    from .procs import isolated_ros_env
+    model = a.model or default_model_dir()
+    prior = a.prior or Path(__file__).resolve().parents[1] / "bags" / "demo" / "prior.npz"
+    if not (model / FRAME_STEP).is_file():
+        raise GablError(f"no model at {model}", "pass --model MODEL_DIR (an export of `gabl export`)")
+    if not prior.is_file():
+        raise GablError(f"no prior bundle at {prior}", "pass --prior PRIOR.npz made for the model")
+    env = isolated_ros_env()
+    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+    rclpy = init_rclpy()
+    try:
+        rows = [run_setting(*SETTINGS[i], model, prior, a.fps, a.seconds, env)
+                for i in (a.only if a.only is not None else range(len(SETTINGS)))]
+    finally:
+        rclpy.try_shutdown()
+    emit({"fps": a.fps, "seconds": a.seconds, "model": str(model), "rows": rows},
+         table(rows, title=f"{prog}: publisher -> localizer node -> subscriber over DDS, {a.fps:g} fps, {a.seconds:g} s"),
+         a.json)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
