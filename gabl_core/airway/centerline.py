@@ -25,8 +25,10 @@ from .tree import Branch, CenterlineTree
 class CenterlineConf:
     pitch: float = 0.5            # voxel size (mm): 0.5 keeps 2 mm bronchi several voxels wide
     pad: int = 2                  # empty voxels around the airway
-    spur_factor: float = 1.5      # a terminal branch shorter than this x the radius at its junction is a spur
-    min_branch_mm: float = 1.5    # ... or shorter than this (mm)
+    spur_factor: float = 2.0      # a terminal branch shorter than this x the radius at its junction is a spur
+    min_branch_mm: float = 3.0    # ... or shorter than this (mm), from its junction
+    split_factor: float = 1.0     # an inner branch shorter than this x its radius is one split of a
+                                  # trifurcation the skeleton resolved as two: no generation of its own
     root_window_mm: float = 10.0  # mean radius over this length from each tip picks the trachea end
     smooth_iters: int = 3         # passes of [1/4, 1/2, 1/4] smoothing along each branch (fixed ends)
     min_tips: int = 2             # fewer distal tips than this: no tree
@@ -172,7 +174,11 @@ def extract_centerline(airway, conf: CenterlineConf | dict | None = None, timing
 
 
 def build_tree(g: nx.Graph, root: int, points: np.ndarray, radii: np.ndarray, conf: CenterlineConf) -> CenterlineTree:
-    """Relabel nodes in BFS order from the root (root = 0), split into branches, smooth each branch."""
+    """Relabel nodes in BFS order from the root (root = 0), split into branches, smooth each branch.
+
+    A branch's nodes run from the child of its parent's last node to its own last node (a
+    bifurcation or a tip). Generations count bifurcations from the trachea (0), except that the
+    children of a branch shorter than `split_factor` x its radius share its generation."""
     order = [root] + [v for _, v in nx.bfs_edges(g, root)]
     new = {old: i for i, old in enumerate(order)}
     edges = np.array([(new[u], new[v]) for u, v in nx.bfs_edges(g, root)], dtype=np.int64).reshape(-1, 2)
@@ -180,6 +186,8 @@ def build_tree(g: nx.Graph, root: int, points: np.ndarray, radii: np.ndarray, co
     children: list[list[int]] = [[] for _ in order]
     for u, v in edges:
         children[u].append(int(v))
+    parent_of = np.full(len(order), -1)
+    parent_of[edges[:, 1]] = edges[:, 0]
     node_branch = np.full(len(order), -1, dtype=np.int64)
     branches: list[Branch] = []
     stack = [(0, -1, 0)]  # (first node, parent branch, generation)
@@ -191,10 +199,11 @@ def build_tree(g: nx.Graph, root: int, points: np.ndarray, radii: np.ndarray, co
         b = Branch(id=len(branches), parent=parent, generation=gen, nodes=nodes)
         branches.append(b)
         node_branch[nodes] = b.id
-        stack += [(c, b.id, gen + 1) for c in reversed(children[nodes[-1]])]
+        chain = [parent_of[start]] + nodes
+        split = parent >= 0 and (np.linalg.norm(np.diff(pts[chain], axis=0), axis=1).sum()
+                                 < conf.split_factor * np.median(rad[nodes]))
+        stack += [(c, b.id, gen if split else gen + 1) for c in reversed(children[nodes[-1]])]
     # smooth each branch between its fixed ends (the parent junction and its own last node)
-    parent_of = np.full(len(order), -1)
-    parent_of[edges[:, 1]] = edges[:, 0]
     smoothed = pts.copy()
     for b in branches:
         chain = ([parent_of[b.nodes[0]]] if b.parent >= 0 else []) + b.nodes

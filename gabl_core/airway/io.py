@@ -125,7 +125,7 @@ def read_mask(path: Path, threshold: float, msgs: list[str]) -> tuple[np.ndarray
         raise AirwayError(f"{path.name}: the mask is empty (no voxel above {threshold}, max "
                           f"{float(np.nanmax(data)) if data.size else 0:g})",
                           "check the file is the airway segmentation, or lower --threshold")
-    box = ndimage.find_objects(mask.astype(np.uint8))[0]  # label only the occupied box (speed)
+    box = bbox_slices(mask)  # label only the occupied box (speed)
     labels, n = ndimage.label(mask[box], structure=np.ones((3, 3, 3)))
     if n > 1:
         sizes = np.bincount(labels.ravel())[1:]
@@ -137,15 +137,23 @@ def read_mask(path: Path, threshold: float, msgs: list[str]) -> tuple[np.ndarray
     return mask, np.asarray(img.affine, dtype=np.float64), n
 
 
+def bbox_slices(mask: np.ndarray) -> tuple[slice, ...]:
+    """The smallest box holding every True voxel of a non-empty [X, Y, Z] mask."""
+    out = []
+    for axis in range(3):
+        hit = np.flatnonzero(mask.any(axis=tuple(a for a in range(3) if a != axis)))
+        out.append(slice(int(hit[0]), int(hit[-1]) + 1))
+    return tuple(out)
+
+
 def mask_surface(mask: np.ndarray, affine: np.ndarray, step: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Marching cubes on the cropped, zero-padded mask -> vertices: [V, 3] world mm, faces: [F, 3]."""
     from skimage import measure
 
-    lo = np.array([np.flatnonzero(mask.any(axis=tuple(j for j in range(3) if j != i)))[0] for i in range(3)])
-    hi = np.array([np.flatnonzero(mask.any(axis=tuple(j for j in range(3) if j != i)))[-1] for i in range(3)])
-    crop = np.pad(mask[lo[0]:hi[0] + 1, lo[1]:hi[1] + 1, lo[2]:hi[2] + 1], 1).astype(np.float32)
+    box = bbox_slices(mask)
+    crop = np.pad(mask[box], 1).astype(np.float32)
     verts, faces, _, _ = measure.marching_cubes(crop, 0.5, step_size=step, allow_degenerate=False)
-    ijk = verts + lo - 1
+    ijk = verts + np.array([s.start for s in box]) - 1
     xyz = ijk @ affine[:3, :3].T + affine[:3, 3]
     if np.linalg.det(affine[:3, :3]) < 0:  # a mirroring affine flips the winding
         faces = faces[:, ::-1]
