@@ -90,3 +90,19 @@ def test_export_cli_untrained_and_errors(tmp_path):
     assert main(["export", "--out", str(tmp_path / "x")]) == 2          # neither checkpoint nor --untrained
     assert main(["export", str(tmp_path / "nope.pt"), "--out", str(tmp_path / "x")]) == 2
     assert not (tmp_path / "x").exists()
+
+
+def test_groupnorm_setting_exports(tmp_path):
+    from gabl_core.model.presets import PRESETS, ModelConf
+    d = dict(PRESETS["tiny"])
+    d["rgb"] = dict(d["rgb"], norm="group")
+    d["depth"] = dict(d["depth"], norm="group")
+    torch.manual_seed(1)
+    model = GABL(ModelConf.from_dict(d)).eval()
+    out = export_model(model, tmp_path / "gn")
+    c = model.conf
+    x = torch.rand(6, 1, c.depth_size, c.depth_size) * 30
+    p, a = torch.randn(6, 9), torch.zeros(6, 6)
+    o = session(out / "anchor_encoder.onnx").run(None, {"anchor_depth": x.numpy(), "anchor_pose": p.numpy(), "adjacency": a.numpy()})[0]
+    with torch.no_grad():
+        np.testing.assert_allclose(o, model.encode_anchors(x, p, a).numpy(), atol=1e-4, rtol=1e-4)
