@@ -117,3 +117,41 @@ def test_real_centerline_against_vmtk():
     assert tree.points[names["right main bronchus"].nodes[-1]][0] < carina[0]
     assert tree.points[tree.root][2] > carina[2] + 50
     assert 40 <= len(tree.tips()) <= 80
+
+
+def test_procedural_airway_matches_its_exact_tree():
+    from gabl_core.airway.procedural import generate_airway
+
+    mesh, exact = generate_airway(1)
+    tree = extract_centerline(as_airway(mesh, "unknown"))
+    parent = exact.parent_of()
+    lines = [exact.points[([parent[b.nodes[0]]] if parent[b.nodes[0]] >= 0 else []) + b.nodes]
+             for b in exact.branches]
+    acc = centerline_accuracy(tree, lines)
+    assert acc["mean_mm"] < 0.4 and acc["coverage"] > 0.97, acc
+    assert abs(len(tree.tips()) - len(exact.tips())) <= 0.1 * len(exact.tips())
+    gen = {b.id: b.generation for b in tree.branches}
+    gen_exact = {b.id: b.generation for b in exact.branches}
+    ours = np.array([gen[tree.node_branch[t]] for t in tree.tips()])
+    truth = np.array([gen_exact[exact.node_branch[exact.nearest_node(tree.points[t])[0]]] for t in tree.tips()])
+    assert (ours == truth).mean() >= 0.85, "generations follow the true bifurcations (loops cut at contacts)"
+
+
+def test_cli_info_and_centerline(tmp_path, capsys):
+    import json
+
+    from gabl_core.airway.tree import CenterlineTree
+    from gabl_core.cli import main as gabl_main
+
+    mask, affine = tube_mask()
+    path = save_nifti(tmp_path / "y.nii.gz", mask, affine)
+    assert gabl_main(["airway", "info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "2 tips" in out and "watertight True" in out and "right main bronchus" in out
+    assert gabl_main(["airway", "check", str(path)]) == 0
+    npz = tmp_path / "tree.npz"
+    assert gabl_main(["airway", "centerline", str(path), "--out", str(npz)]) == 0
+    with np.load(npz) as z:
+        arrays = {k: z[k] for k in z.files}
+    tree = CenterlineTree.from_arrays(arrays, json.loads(str(arrays.pop("tree_meta"))))
+    assert len(tree.branches) == 3 and tree.root == 0

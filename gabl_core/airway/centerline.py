@@ -71,7 +71,8 @@ def voxelize(mesh: trimesh.Trimesh, pitch: float, pad: int = 2) -> tuple[np.ndar
 
 # --- skeleton graph ------------------------------------------------------------------------
 def skeleton_graph(occ: np.ndarray, origin: np.ndarray, pitch: float) -> tuple[nx.Graph, np.ndarray, np.ndarray]:
-    """-> G (a spanning tree of the largest 26-connected skeleton component), points: [N, 3] mm,
+    """-> G (a minimum spanning tree of the largest 26-connected skeleton component; edge weight
+    length / radius), points: [N, 3] mm,
     radii: [N] mm (Euclidean distance transform: distance from the voxel centre to the nearest
     outside voxel centre, minus half a voxel: the wall lies between the two centres)."""
     from skimage.morphology import skeletonize
@@ -90,7 +91,10 @@ def skeleton_graph(occ: np.ndarray, origin: np.ndarray, pitch: float) -> tuple[n
     pairs = cKDTree(ijk).query_pairs(np.sqrt(3) + 1e-3, output_type="ndarray")
     g = nx.Graph()
     g.add_nodes_from(range(len(ijk)))
-    w = np.linalg.norm(points[pairs[:, 0]] - points[pairs[:, 1]], axis=1)
+    # weight length / radius: a loop (two branches touching, a segmentation bridge) is cut where the
+    # lumen is narrowest, i.e. at the contact, not at an arbitrary point of a real branch
+    w = np.linalg.norm(points[pairs[:, 0]] - points[pairs[:, 1]], axis=1) / np.minimum(
+        radii[pairs[:, 0]], radii[pairs[:, 1]])
     g.add_weighted_edges_from(zip(pairs[:, 0].tolist(), pairs[:, 1].tolist(), w.tolist()))
     g = g.subgraph(max(nx.connected_components(g), key=len))
     return nx.minimum_spanning_tree(g), points, radii
