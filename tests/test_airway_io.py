@@ -175,3 +175,14 @@ def test_real_mask_loads():
     assert a.frame == "RAS" and a.mesh.is_watertight and a.components == 1
     assert 100_000 < len(a.mesh.faces) < 400_000
     assert 150 < np.ptp(a.mesh.bounds, axis=0).max() < 300
+
+
+def test_fine_mask_is_meshed_coarser(tmp_path):
+    mask, affine = tube_mask()
+    path = save_nifti(tmp_path / "y.nii.gz", mask, affine)
+    full = load_airway(path)
+    with pytest.warns(AirwayWarning, match="coarser voxels"):
+        small = load_airway(path, conf={"max_faces": len(full.mesh.faces) // 3})
+    assert small.mesh.is_watertight and len(small.mesh.faces) <= len(full.mesh.faces) // 3
+    assert np.allclose(small.mesh.bounds, full.mesh.bounds, atol=1.0)  # same place in the world
+    assert abs(small.mesh.volume - full.mesh.volume) < 0.05 * full.mesh.volume

@@ -80,6 +80,10 @@ def load_airway(path: str | Path, units: str = "mm", threshold: float = 0.5, con
     if suffix in MASK_SUFFIXES:
         mask, affine, parts = read_mask(path, threshold, msgs)
         vertices, faces = mask_surface(mask, affine, conf["mc_step"])
+        if len(faces) > conf["max_faces"]:  # a fine mask: marching cubes on coarser voxels
+            vertices, faces = mask_surface(mask, affine, conf["mc_step"], zoom=np.sqrt(conf["max_faces"] / len(faces)) * 0.95)
+            _warn(msgs, f"{path.name}: the surface would exceed {conf['max_faces']} faces; made it from "
+                        f"coarser voxels ({len(faces)} faces)")
         frame = "RAS"  # nibabel's affine maps voxels to RAS+ world coordinates
     elif suffix in MESH_SUFFIXES:
         vertices, faces, frame = read_mesh(path)
@@ -146,14 +150,22 @@ def bbox_slices(mask: np.ndarray) -> tuple[slice, ...]:
     return tuple(out)
 
 
-def mask_surface(mask: np.ndarray, affine: np.ndarray, step: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """Marching cubes on the cropped, zero-padded mask -> vertices: [V, 3] world mm, faces: [F, 3]."""
+def mask_surface(mask: np.ndarray, affine: np.ndarray, step: int = 1, zoom: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Marching cubes on the cropped, zero-padded mask (resampled by `zoom` < 1 for fewer faces;
+    step sizes > 1 leave holes) -> vertices: [V, 3] world mm, faces: [F, 3]."""
+    from scipy import ndimage
     from skimage import measure
 
     box = bbox_slices(mask)
     crop = np.pad(mask[box], 1).astype(np.float32)
+    scale = np.ones(3)
+    if zoom < 1.0:
+        n = np.array(crop.shape)
+        n_new = np.maximum(np.round(n * zoom).astype(int), 3)
+        crop = ndimage.zoom(crop, (n_new - 1) / (n - 1), order=1)  # output i' samples input i' * scale
+        scale = (n - 1) / (np.array(crop.shape) - 1)
     verts, faces, _, _ = measure.marching_cubes(crop, 0.5, step_size=step, allow_degenerate=False)
-    ijk = verts + np.array([s.start for s in box]) - 1
+    ijk = verts * scale + np.array([s.start for s in box]) - 1
     xyz = ijk @ affine[:3, :3].T + affine[:3, 3]
     if np.linalg.det(affine[:3, :3]) < 0:  # a mirroring affine flips the winding
         faces = faces[:, ::-1]
