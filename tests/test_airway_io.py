@@ -120,7 +120,8 @@ def test_open_mesh(tmp_path):
 
 def _vtk_text(mesh: trimesh.Trimesh, version5: bool) -> str:
     v, f = mesh.vertices, mesh.faces
-    head = f"# vtk DataFile Version {'5.1' if version5 else '4.2'}\n3D Slicer output. SPACE=LPS\nASCII\nDATASET POLYDATA\n"
+    head = (f"# vtk DataFile Version {'5.1' if version5 else '4.2'}\n3D Slicer output. SPACE=LPS\n"
+            "ASCII\nDATASET POLYDATA\n")
     pts = f"POINTS {len(v)} float\n" + "\n".join(" ".join(f"{x:.6f}" for x in p) for p in v) + "\n"
     if version5:
         cells = (f"POLYGONS {len(f) + 1} {f.size}\nOFFSETS vtktypeint64\n" + " ".join(map(str, range(0, f.size + 1, 3)))

@@ -14,7 +14,6 @@ from dataclasses import dataclass
 import networkx as nx
 import numpy as np
 import trimesh
-from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from ..errors import AirwayError
@@ -85,7 +84,13 @@ def skeleton_graph(occ: np.ndarray, origin: np.ndarray, pitch: float) -> tuple[n
     # the Euclidean distance transform at the skeleton voxels only: the nearest outside voxel always
     # has a 6-neighbour inside (a step towards the point would otherwise be nearer), so a k-d tree
     # of those gives the exact EDT value and skips a whole-grid transform (10x slower here)
-    shell = np.argwhere(ndimage.binary_dilation(occ) & ~occ)
+    near = np.zeros_like(occ)
+    for axis in range(3):  # 6-neighbour dilation by shifted ORs (4x faster than binary_dilation)
+        lo, hi = [slice(None)] * 3, [slice(None)] * 3
+        lo[axis], hi[axis] = slice(None, -1), slice(1, None)
+        near[tuple(lo)] |= occ[tuple(hi)]
+        near[tuple(hi)] |= occ[tuple(lo)]
+    shell = np.argwhere(near & ~occ)
     radii = pitch * cKDTree(shell).query(ijk)[0] - 0.5 * pitch
     points = origin + pitch * ijk
     pairs = cKDTree(ijk).query_pairs(np.sqrt(3) + 1e-3, output_type="ndarray")
@@ -151,8 +156,10 @@ def find_root(g: nx.Graph, points: np.ndarray, radii: np.ndarray, conf: Centerli
 
 
 # --- the tree ------------------------------------------------------------------------------
-def extract_centerline(airway, conf: CenterlineConf | dict | None = None, timings: dict | None = None) -> CenterlineTree:
-    """airway: gabl_core.airway.io.Airway (or anything with a watertight `.mesh` and `.frame`)."""
+def extract_centerline(airway, conf: CenterlineConf | dict | None = None,
+                       timings: dict | None = None) -> CenterlineTree:
+    """airway: gabl_core.airway.io.Airway (or anything with a watertight `.mesh` and `.frame`).
+    timings, if given, receives the seconds per stage (voxelize, skeleton, tree)."""
     if isinstance(conf, dict):
         conf = CenterlineConf(**conf)
     conf = conf or default_conf

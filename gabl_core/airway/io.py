@@ -81,7 +81,8 @@ def load_airway(path: str | Path, units: str = "mm", threshold: float = 0.5, con
         mask, affine, parts = read_mask(path, threshold, msgs)
         vertices, faces = mask_surface(mask, affine, conf["mc_step"])
         if len(faces) > conf["max_faces"]:  # a fine mask: marching cubes on coarser voxels
-            vertices, faces = mask_surface(mask, affine, conf["mc_step"], zoom=np.sqrt(conf["max_faces"] / len(faces)) * 0.95)
+            zoom = 0.95 * np.sqrt(conf["max_faces"] / len(faces))  # faces scale with voxel area
+            vertices, faces = mask_surface(mask, affine, conf["mc_step"], zoom=zoom)
             _warn(msgs, f"{path.name}: the surface would exceed {conf['max_faces']} faces; made it from "
                         f"coarser voxels ({len(faces)} faces)")
         frame = "RAS"  # nibabel's affine maps voxels to RAS+ world coordinates
@@ -150,7 +151,8 @@ def bbox_slices(mask: np.ndarray) -> tuple[slice, ...]:
     return tuple(out)
 
 
-def mask_surface(mask: np.ndarray, affine: np.ndarray, step: int = 1, zoom: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+def mask_surface(mask: np.ndarray, affine: np.ndarray, step: int = 1,
+                 zoom: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Marching cubes on the cropped, zero-padded mask (resampled by `zoom` < 1 for fewer faces;
     step sizes > 1 leave holes) -> vertices: [V, 3] world mm, faces: [F, 3]."""
     from scipy import ndimage
