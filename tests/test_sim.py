@@ -42,8 +42,12 @@ def _conf(**kw):
 def test_trajectory_stays_inside_lumen_and_is_seeded():
     from gabl_core.sim.trajectory import LumenClearance, TrajectoryConf, sample_trajectory
 
+    import trimesh
+
     mesh, tree = y_airway()
     clear = LumenClearance(mesh)
+    probe = np.random.default_rng(0).uniform(mesh.bounds[0], mesh.bounds[1], (200, 3))
+    assert np.allclose(clear.exact(probe), trimesh.proximity.signed_distance(mesh, probe), atol=1e-4)
     speeds = []
     for seed in (0, 1, 2):
         tr = sample_trajectory(tree, clear, 600, seed)

@@ -43,13 +43,16 @@ class TrajectoryConf:
     max_tilt_deg: float = 30.0
     roll_rate_std_deg_s: float = 30.0                 # twisting the scope: smooth random roll rate
     surface_spacing_mm: float = 0.4                   # surface sample for the clearance estimate
-    target_tolerance_mm: float = 3.0                  # a target may lie this far outside the lumen
+    # A target (e.g. a nodule) usually lies outside the airway: the scope drives to the reachable
+    # airway point nearest it. Farther than this from the airway wall, it is refused as unreachable
+    # (med-mpd's nodule targets are 37-50 mm from their segmented airways).
+    target_max_gap_mm: float = 60.0
 
 
 @dataclass
 class Trajectory:
     """poses: [N, 4, 4] T_ct_cam mm; route_s: [N] arc length along the route (mm);
-    speed: [N] mm/s signed; clearance: [N] mm, camera centre to the wall (sampled estimate)."""
+    speed: [N] mm/s signed; clearance: [N] mm, camera centre to the wall (exact, positive inside)."""
     poses: np.ndarray
     route_s: np.ndarray
     speed: np.ndarray
@@ -58,24 +61,60 @@ class Trajectory:
 
 
 class LumenClearance:
-    """Distance from points to the airway wall: KD-tree on a dense surface sample (fast, slightly
-    over-estimating) and the exact signed distance (trimesh.proximity, positive inside)."""
+    """Distance from points to the airway wall. `estimate`: KD-tree on a dense surface sample
+    (fast, over-estimates by at most about the sample spacing, blind to inside/outside). `exact`:
+    signed point-triangle distance over the nearest triangles (positive inside the lumen, needs a
+    watertight mesh with outward normals; trimesh.proximity.signed_distance costs ~75 ms a point
+    on a 160k-face airway, this ~0.1 ms)."""
 
-    def __init__(self, mesh: trimesh.Trimesh, spacing_mm: float = 0.4, seed: int = 0):
-        self.mesh = mesh
+    def __init__(self, mesh: trimesh.Trimesh, spacing_mm: float = 0.4, seed: int = 0,
+                 max_edge_mm: float = 2.0, candidates: int = 24):
+        self.mesh = _refined(mesh, max_edge_mm)  # short triangles: their centroids find the nearest one
         n = int(np.clip(mesh.area / spacing_mm**2, 1000, 2_000_000))
         pts, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
         self.samples = np.vstack([pts, mesh.vertices])
         self.kd = cKDTree(self.samples)
+        self.tri = self.mesh.triangles
+        self.tri_kd = cKDTree(self.tri.mean(axis=1))
+        self.normals = self.mesh.face_normals
+        self.k = min(candidates, len(self.tri))
 
     def estimate(self, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """xyz: [M, 3] -> (distance [M] mm, nearest surface sample [M, 3])."""
         d, i = self.kd.query(xyz)
         return d, self.samples[i]
 
-    def exact(self, xyz: np.ndarray) -> np.ndarray:
-        """xyz: [M, 3] -> signed distance [M] mm, positive inside the lumen (needs a watertight mesh)."""
-        return trimesh.proximity.signed_distance(self.mesh, xyz)
+    def exact(self, xyz: np.ndarray, chunk: int = 4096) -> np.ndarray:
+        """xyz: [M, 3] -> signed distance [M] mm to the wall, positive inside the lumen."""
+        xyz = np.atleast_2d(np.asarray(xyz, np.float64))
+        out = np.empty(len(xyz))
+        for a in range(0, len(xyz), chunk):
+            x = xyz[a:a + chunk]
+            cand = self.tri_kd.query(x, k=self.k)[1].reshape(len(x), -1)
+            cp = trimesh.triangles.closest_point(self.tri[cand].reshape(-1, 3, 3),
+                                                 np.repeat(x, cand.shape[1], axis=0)).reshape(len(x), -1, 3)
+            d = np.linalg.norm(cp - x[:, None], axis=2)
+            dmin = d.min(axis=1)
+            # Sign from the pseudo-normal of the nearest triangles (ties at shared edges/vertices).
+            near = d <= dmin[:, None] + 1e-6
+            n = (self.normals[cand] * near[..., None]).sum(axis=1)
+            j = d.argmin(axis=1)
+            side = np.einsum("ij,ij->i", x - cp[np.arange(len(x)), j], n)
+            out[a:a + chunk] = np.where(side <= 0, dmin, -dmin)
+        return out
+
+
+def _refined(mesh: trimesh.Trimesh, max_edge_mm: float) -> trimesh.Trimesh:
+    """The same surface with edges split to <= max_edge_mm (manifold3d), or the mesh as it is."""
+    import manifold3d
+
+    m = manifold3d.Manifold(manifold3d.Mesh(vert_properties=np.asarray(mesh.vertices, np.float32),
+                                            tri_verts=np.asarray(mesh.faces, np.uint32)))
+    if m.status() != manifold3d.Error.NoError:
+        return mesh
+    r = m.refine_to_length(max_edge_mm).to_mesh()
+    return trimesh.Trimesh(np.asarray(r.vert_properties)[:, :3].astype(np.float64),
+                           np.asarray(r.tri_verts).astype(np.int64), process=False)
 
 
 def _smooth_noise(rng: np.random.Generator, n: int, sigma: float, dims: int = 1) -> np.ndarray:
@@ -137,18 +176,19 @@ class RoutePlanner:
         return int(chain[last])
 
     def target_node(self, target: np.ndarray) -> int:
-        """The reachable centerline node to drive to for a target point (mm); AirwayError when the
-        point lies outside the airway (beyond the local lumen radius + tolerance)."""
+        """The reachable centerline node to drive to for a target point (mm): down the branch nearest
+        the target as far as the scope fits. AirwayError when the point lies farther than
+        conf.target_max_gap_mm outside the airway."""
         target = np.asarray(target, float).reshape(3)
         d = np.linalg.norm(self.tree.points - target, axis=1)
         outside = d - self.tree.radii
         n = int(np.argmin(outside))
-        if outside[n] > self.conf.target_tolerance_mm:
+        if outside[n] > self.conf.target_max_gap_mm:
             raise AirwayError(
                 f"target ({target[0]:.1f}, {target[1]:.1f}, {target[2]:.1f}) mm is {outside[n]:.1f} mm outside "
-                f"the airway (nearest centerline point {self.tree.points[n].round(1).tolist()}, radius "
-                f"{self.tree.radii[n]:.1f} mm)",
-                "give a point inside the airway lumen, in the airway's CT frame (mm), or drop --target")
+                f"the airway, unreachable (more than {self.conf.target_max_gap_mm:g} mm; nearest centerline "
+                f"point {self.tree.points[n].round(1).tolist()})",
+                "give a point in or near the airway, in the airway's CT frame (mm), or drop --target")
         return self._reachable(n)
 
     def route(self, rng: np.random.Generator, length_mm: float, target: int | None = None) -> list[int]:
@@ -266,14 +306,23 @@ def sample_trajectory(tree: CenterlineTree, clearance: LumenClearance, num_frame
         if np.all(d >= need):
             break
     eye = centre + offset * factor[:, None]
-    # Last resort (centerline itself near the wall): step away from the nearest wall point.
-    d, near = clearance.estimate(eye)
-    bad = d < need
-    if bad.any():
-        away = eye[bad] - near[bad]
+    # Check exactly; where the centerline itself is near the wall (real, extracted centerlines),
+    # step away from the nearest wall point until the camera is clear.
+    need_exact = conf.min_clearance_mm
+    d = clearance.exact(eye)
+    for _ in range(10):
+        bad = d < need_exact + 1e-3
+        if not bad.any():
+            break
+        _, near = clearance.estimate(eye[bad])
+        away = eye[bad] - near
         away /= np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-9)
-        eye[bad] += (need - d[bad])[:, None] * away
-        d, _ = clearance.estimate(eye)
+        eye[bad] += np.maximum(need_exact + conf.clearance_margin_mm - d[bad], 0.1)[:, None] * away
+        d[bad] = clearance.exact(eye[bad])
+    if (d < need_exact).any():
+        raise AirwayError(f"{int((d < need_exact).sum())} camera positions could not be kept "
+                          f"{need_exact:g} mm inside the wall (the centerline leaves the lumen)",
+                          "check the airway mesh and its centerline (`gabl prior show`)")
 
     # View: the tangent tilted by a smooth random angle (|tilt| <= max), then a smooth roll.
     tilt = np.radians(conf.tilt_std_deg) * _smooth_noise(rng, n, sigma, 2)
