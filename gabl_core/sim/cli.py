@@ -6,7 +6,7 @@ from pathlib import Path
 
 from ..errors import GablError
 
-DEMO = {"airway_seed": 7, "seed": 7, "frames": 750, "size": 256}  # 25 s at 30 fps
+DEMO = {"airway_seed": 1, "seed": 1, "frames": 750, "size": 256}  # 25 s at 30 fps
 
 
 def parser(prog: str) -> argparse.ArgumentParser:

@@ -17,7 +17,7 @@ from .camera_effects import CameraEffects, EffectsConf
 @dataclass(frozen=True)
 class ScopeConf:
     max_render_faces: int = 60_000   # llvmpipe cost grows with faces: decimate above this
-    max_edge_mm: float = 2.5         # then split longer edges: vertex colours and normals need density
+    max_edge_mm: float = 3.0         # then split longer edges: vertex colours and normals need density
     # Decimation tolerances tried in turn (mm): the rendered surface stays within this of the mesh.
     simplify_tolerance_mm: tuple[float, ...] = (0.02, 0.05, 0.1, 0.2, 0.3)
     znear_mm: float = 0.2
@@ -26,17 +26,24 @@ class ScopeConf:
     appearance: AppearanceConf = field(default_factory=AppearanceConf)
 
 
-def render_geometry(mesh: trimesh.Trimesh, conf: ScopeConf) -> tuple[trimesh.Trimesh, float]:
-    """The mesh to render: error-bounded decimation (manifold3d simplify) to at most
-    conf.max_render_faces where the tolerances allow, then edges split to <= conf.max_edge_mm
-    (long thin triangles would smear vertex colours and normals).
-    -> (mesh, decimation tolerance used in mm, 0 when not decimated)."""
+def _trimesh(m) -> trimesh.Trimesh:
+    out = m.to_mesh()
+    return trimesh.Trimesh(np.asarray(out.vert_properties)[:, :3].astype(np.float64),
+                           np.asarray(out.tri_verts).astype(np.int64), process=False)
+
+
+def render_geometry(mesh: trimesh.Trimesh, conf: ScopeConf) -> tuple[trimesh.Trimesh, trimesh.Trimesh, float]:
+    """The meshes to render: error-bounded decimation (manifold3d simplify) to at most
+    conf.max_render_faces where the tolerances allow (for depth), and the same surface with edges
+    split to <= conf.max_edge_mm for colour (long thin triangles would smear vertex colours and
+    normals; splitting does not move the surface).
+    -> (depth mesh, colour mesh, decimation tolerance used in mm, 0 when not decimated)."""
     import manifold3d
 
     m = manifold3d.Manifold(manifold3d.Mesh(vert_properties=np.asarray(mesh.vertices, np.float32),
                                             tri_verts=np.asarray(mesh.faces, np.uint32)))
     if m.status() != manifold3d.Error.NoError:  # not a valid manifold: render it as it is
-        return mesh, 0.0
+        return mesh, mesh, 0.0
     tol = 0.0
     if len(mesh.faces) > conf.max_render_faces:
         for tol in conf.simplify_tolerance_mm:
@@ -44,9 +51,7 @@ def render_geometry(mesh: trimesh.Trimesh, conf: ScopeConf) -> tuple[trimesh.Tri
             if s.num_tri() <= conf.max_render_faces:
                 break
         m = s
-    out = m.refine_to_length(conf.max_edge_mm).to_mesh()
-    return trimesh.Trimesh(np.asarray(out.vert_properties)[:, :3].astype(np.float64),
-                           np.asarray(out.tri_verts).astype(np.int64), process=False), tol
+    return _trimesh(m), _trimesh(m.refine_to_length(conf.max_edge_mm)), tol
 
 
 class VirtualScope:
@@ -59,14 +64,14 @@ class VirtualScope:
                  conf: ScopeConf = ScopeConf()):
         self.conf, self.appearance, self.fps, self.tree = conf, appearance, fps, tree
         self.intrinsics, self.depth_intrinsics = intrinsics, depth_intrinsics
-        self.mesh, self.tolerance_mm = render_geometry(mesh, conf)
+        self.depth_mesh, self.mesh, self.tolerance_mm = render_geometry(mesh, conf)
 
     def depth(self, poses: np.ndarray, progress: bool = False) -> np.ndarray:
         """poses: [N, 4, 4] -> depth [N, h, w] float32 mm (z-buffer, 0 where nothing is hit)."""
         from ..render.renderer import Renderer
 
         out = np.empty((len(poses), self.depth_intrinsics.height, self.depth_intrinsics.width), np.float32)
-        with Renderer(self.mesh, self.depth_intrinsics, znear=self.conf.znear_mm, zfar=self.conf.zfar_mm) as r:
+        with Renderer(self.depth_mesh, self.depth_intrinsics, znear=self.conf.znear_mm, zfar=self.conf.zfar_mm) as r:
             for i in tqdm(range(len(poses)), desc="depth", unit="frame", disable=not progress, leave=False):
                 out[i] = r.render_depth(poses[i])
         return out

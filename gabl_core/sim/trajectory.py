@@ -23,14 +23,16 @@ from ..geometry import look_at
 @dataclass(frozen=True)
 class TrajectoryConf:
     fps: float = 30.0
-    speed_mm_s: tuple[float, float] = (2.0, 9.0)      # ordinary advance speed
+    speed_mm_s: tuple[float, float] = (3.0, 10.0)     # ordinary advance speed (min 2 mm/s at the slow end, smoothing)
     fast_mm_s: tuple[float, float] = (11.0, 15.0)     # occasional fast moves (max speed 15 mm/s)
     segment_s: tuple[float, float] = (0.6, 2.5)       # duration of one constant-speed stretch
     pause_s: tuple[float, float] = (0.4, 1.5)
     back_mm: tuple[float, float] = (3.0, 12.0)        # a back-and-forth pulls back this far
     p_pause: float = 0.15                             # probability of each kind of stretch
     p_back: float = 0.15
-    p_fast: float = 0.12
+    p_fast: float = 0.15
+    trachea_speedup: float = 2.0                      # bronchoscopists pass the trachea quickly (cap 15 mm/s)
+    max_speed_mm_s: float = 15.0
     speed_smooth_s: float = 0.15                      # Gaussian sigma on the speed (acceleration)
     start_fraction: tuple[float, float] = (0.1, 0.3)  # start this far down the trachea
     min_lumen_radius_mm: float = 2.0                  # the scope does not enter thinner airways
@@ -245,10 +247,21 @@ def sample_trajectory(tree: CenterlineTree, clearance: LumenClearance, num_frame
     planner = RoutePlanner(tree, conf)
     goal = None if target is None else planner.target_node(target)
     n = int(num_frames)
-    speed = _speed_profile(rng, n, conf)
-    s = np.concatenate([[0.0], np.cumsum(speed[:-1] / conf.fps)])
-    s = np.maximum(s, 0.0)
-    walk = planner.route(rng, float(s.max()) + 2 * conf.tangent_window_mm + 1.0, goal)
+    base = _speed_profile(rng, n, conf)
+    reach = float(np.abs(base).sum() / conf.fps) * conf.trachea_speedup
+    walk = planner.route(rng, reach + 2 * conf.tangent_window_mm + 1.0, goal)
+    # Integrate the speed along the route, faster where the route is in the trachea.
+    wp = tree.points[walk]
+    wcum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(wp, axis=0), axis=1))])
+    wgen = planner.gen[walk]
+    s = np.zeros(n)
+    speed = np.zeros(n)
+    for k in range(n):
+        g = wgen[min(np.searchsorted(wcum, s[k - 1] if k else 0.0), len(wgen) - 1)]
+        v = base[k] * (conf.trachea_speedup if g == 0 else 1.0)
+        speed[k] = float(np.clip(v, -conf.max_speed_mm_s, conf.max_speed_mm_s))
+        if k:
+            s[k] = max(s[k - 1] + speed[k - 1] / conf.fps, 0.0)
 
     P = tree.points[walk]
     R = tree.radii[walk]
