@@ -38,6 +38,7 @@ class AppearanceConf:
     gain: tuple[float, float] = (0.85, 1.15)               # camera gain on top of auto-exposure
     noise_std: tuple[float, float] = (0.005, 0.02)         # sensor noise (fraction of full scale)
     jpeg_quality: tuple[int, int] = (60, 95)
+    normal_smoothing_iterations: int = 10                  # Taubin smoothing of the shading normals
 
 
 @dataclass
@@ -70,7 +71,7 @@ def sample_appearance(seed: int, conf: AppearanceConf = AppearanceConf()) -> App
     rng = np.random.default_rng(seed)
     vals = {}
     for name, rng_ in asdict(conf).items():
-        if name == "ring_max_generation":
+        if name in ("ring_max_generation", "normal_smoothing_iterations"):
             continue
         lo, hi = rng_
         vals[name] = int(rng.integers(lo, hi + 1)) if isinstance(lo, int) else float(rng.uniform(lo, hi))
@@ -139,12 +140,15 @@ def render_mesh_for(mesh: trimesh.Trimesh, tree: CenterlineTree, app: Appearance
     import pyrender
 
     inner = trimesh.Trimesh(mesh.vertices, mesh.faces[:, ::-1], process=False)  # normals into the lumen
+    # Shade with the normals of a smoothed copy (voxel terraces of CT masks, cylinder facets) while
+    # the positions, and so the depth, stay exact.
+    smooth = trimesh.smoothing.filter_taubin(inner.copy(), iterations=conf.normal_smoothing_iterations)
     material = pyrender.MetallicRoughnessMaterial(
         baseColorFactor=[1.0, 1.0, 1.0, 1.0], metallicFactor=app.metallic,
         roughnessFactor=app.roughness, doubleSided=False)  # faces point into the lumen
     # Built by hand: pyrender.Mesh.from_trimesh drops vertex colours when a material is given.
     prim = pyrender.Primitive(positions=inner.vertices.astype(np.float32),
-                              normals=inner.vertex_normals.astype(np.float32),
+                              normals=smooth.vertex_normals.astype(np.float32),
                               color_0=mucosa_colors(mesh, tree, app, conf)[:, :3].astype(np.float32) / 255.0,  # RGB: RGBA takes pyrender's slow blended path
                               indices=inner.faces.astype(np.uint32), material=material)
     return pyrender.Mesh([prim])
