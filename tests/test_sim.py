@@ -210,3 +210,17 @@ def test_cli_errors_are_clear(tmp_path, y_case, capsys):
     assert not (tmp_path / "t" / "case_0000").exists()
     assert _cli([*args, "--out", str(tmp_path / "t2"), "--target", "1,2"]) == 2
     assert "not a point" in capsys.readouterr().err
+
+
+def test_parallel_cases_match_the_serial_ones(tmp_path, y_case):
+    """Two spawn workers (one renderer each) write the same cases as one process does."""
+    from gabl_core.sim.dataset import simulate_dataset
+
+    spec, _, _ = y_case
+    specs = [replace(spec, index=i, seed=10 + i, frames=4) for i in range(2)]
+    par = simulate_dataset(specs, tmp_path / "par", _conf(), workers=2, progress=False)
+    ser = simulate_dataset(specs[:1], tmp_path / "ser", _conf(), workers=1, progress=False)
+    assert [p.name for p in par] == ["case_0000", "case_0001"]
+    for name in ("poses.npy", "depth.npy", "rgb.npy"):
+        assert np.array_equal(np.load(par[0] / name), np.load(ser[0] / name)), name
+    assert not np.array_equal(np.load(par[0] / "poses.npy"), np.load(par[1] / "poses.npy"))

@@ -55,7 +55,8 @@ def render_fps(airway: str | None, frames: int, size: int, workers: int) -> dict
     ctx = mp.get_context("spawn")
     with ctx.Manager() as m:
         barrier = m.Barrier(workers)
-        with ctx.Pool(workers) as pool:
+        from .dataset import _init_worker
+        with ctx.Pool(workers, initializer=_init_worker) as pool:
             res = pool.map(_render_fps, [(airway, 0, frames, size, barrier)] * workers)
     start, end = min(r[0] for r in res), max(r[1] for r in res)
     return {"fps": sum(r[2] for r in res) / (end - start), "faces": res[0][3]}

@@ -21,6 +21,10 @@ def parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="trajectory/appearance seed of the first case")
     p.add_argument("--out", help="output folder (cases are OUT/case_XXXX)")
     p.add_argument("--size", type=int, default=256, help="rendered image size (default 256)")
+    p.add_argument("--fov", type=float, help="horizontal field of view in degrees (default: SNRLab's scope, "
+                   "Intrinsics.snrlab() scaled to --size, about 76 degrees)")
+    p.add_argument("--distortion", metavar="K1[,K2]", help="radial distortion of the RGB frames (normalised "
+                   "coordinates; depth stays pinhole; write negative values as --distortion=-0.2,0.05); recorded in meta.json")
     p.add_argument("--bag", action="store_true", help="also write OUT/case_XXXX/bag (rosbag2 MCAP)")
     p.add_argument("--compressed", action="store_true", help="bag images as jpeg CompressedImage")
     p.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
@@ -125,7 +129,18 @@ def main(argv: list[str], prog: str = "gabl simulate") -> int:
     specs = [CaseSpec(index=i, seed=args.seed + i, frames=args.frames, airway=a,
                       airway_seed=args.seed + i if a is None else None, prior=args.prior, target=target)
              for i, a in enumerate(airways)]
-    conf = SimConf(size=args.size, bag=args.bag or args.compressed, compressed=args.compressed)
+    from dataclasses import replace
+
+    from ..camera import Intrinsics
+    conf = SimConf(size=args.size, bag=args.bag or args.compressed, compressed=args.compressed,
+                   intrinsics=None if args.fov is None else Intrinsics.from_fov(args.size, args.fov))
+    if args.distortion:
+        try:
+            k = [float(v) for v in args.distortion.split(",")] + [0.0]
+        except ValueError:
+            raise GablError(f"--distortion '{args.distortion}' is not K1[,K2]", "pass e.g. --distortion=-0.2,0.05") from None
+        effects = replace(conf.scope.effects, distortion_k1=k[0], distortion_k2=k[1])
+        conf = replace(conf, scope=replace(conf.scope, effects=effects))
     done = simulate_dataset(specs, args.out, conf, workers=args.workers, resume=args.resume,
                             overwrite=args.overwrite, progress=progress)
     print(f"{len(done)} case(s) in {args.out}")

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import threading
 import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -121,6 +122,7 @@ def render_case(spec: CaseSpec, conf: SimConf, progress: bool = False) -> dict:
             "fps": conf.fps, "num_frames": n, "seed": int(spec.seed), "airway": source,
             "depth_size": [Kd.height, Kd.width], "stamps_ns": FIRST_STAMP_NS, "appearance": app.to_dict(),
             "target": None if spec.target is None else list(map(float, spec.target)),
+            "distortion": [conf.scope.effects.distortion_k1, conf.scope.effects.distortion_k2],
             "min_clearance_mm": float(traj.clearance.min()), "render_tolerance_mm": float(tol),
             "trajectory": asdict(conf.trajectory)}
     return {"rgb": rgb, "depth": depth, "poses": traj.poses, "branch": branch, "prior": prior,
@@ -181,6 +183,10 @@ def _worker(job: tuple[CaseSpec, str, SimConf, bool]) -> str:
     return str(simulate_case(spec, Path(out), conf, overwrite))
 
 
+def _init_worker() -> None:
+    tqdm.set_lock(threading.RLock())
+
+
 def _clean_partials(out: Path) -> None:
     """Remove what killed runs left behind (hidden partial folders never look complete)."""
     for p in out.glob(".case_*.partial*"):
@@ -211,7 +217,9 @@ def simulate_dataset(specs: list[CaseSpec], out: str | Path, conf: SimConf, work
             done.append(simulate_case(s, out, conf, overwrite, progress=progress and len(todo) == 1))
         return sorted(done)
     jobs = [(s, str(out), conf, overwrite) for s in todo]
-    with mp.get_context("spawn").Pool(min(workers, len(todo))) as pool:
+    # A thread lock keeps tqdm from creating a process semaphore (terminated workers leak it).
+    tqdm.set_lock(threading.RLock())
+    with mp.get_context("spawn").Pool(min(workers, len(todo)), initializer=_init_worker) as pool:
         for p in tqdm(pool.imap_unordered(_worker, jobs), total=len(jobs), desc="cases", unit="case",
                       disable=not progress):
             done.append(Path(p))
