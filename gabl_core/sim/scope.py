@@ -17,7 +17,7 @@ from .camera_effects import CameraEffects, EffectsConf
 @dataclass(frozen=True)
 class ScopeConf:
     max_render_faces: int = 60_000   # llvmpipe cost grows with faces: decimate above this
-    max_edge_mm: float = 3.0         # then split longer edges: vertex colours and normals need density
+    max_edge_mm: float = 4.0         # then split longer edges: vertex colours and normals need density
     # Decimation tolerances tried in turn (mm): the rendered surface stays within this of the mesh.
     simplify_tolerance_mm: tuple[float, ...] = (0.02, 0.05, 0.1, 0.2, 0.3)
     znear_mm: float = 0.2
