@@ -78,13 +78,16 @@ def test_target_inside_is_reached_and_outside_is_an_error():
         sample_trajectory(tree, clear, 10, 3, target=np.array([200.0, 0.0, 50.0]))
 
 
-def test_depth_matches_ray_cast(y_case):
+@pytest.mark.parametrize("max_faces", [100_000, 3000])  # as is, and decimated for rendering
+def test_depth_matches_ray_cast(y_case, max_faces):
     import trimesh
 
     from gabl_core.sim.dataset import render_case
+    from gabl_core.sim.scope import ScopeConf
 
     spec, mesh, _ = y_case
-    case = render_case(spec, _conf())
+    case = render_case(spec, _conf(scope=ScopeConf(max_render_faces=max_faces)))
+    assert (case["meta"]["render_tolerance_mm"] > 0) == (max_faces < len(mesh.faces))
     Kd = case["prior"].intrinsics
     assert case["depth"].shape == (FRAMES, Kd.height, Kd.width) and case["depth"].dtype == np.float16
     assert case["rgb"].shape == (FRAMES, SIZE, SIZE, 3)
