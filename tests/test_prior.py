@@ -111,7 +111,6 @@ def test_depth_camera_from_model_metadata(tmp_path):
 
 
 def test_prior_cli_build_info_show(tmp_path, y_airway, capsys):
-    pytest.importorskip("gabl_core.airway.canonical", reason="gabl_core/airway/canonical.py has not landed yet")
     from gabl_core.airway.procedural import save_generated
 
     mesh, tree = y_airway
@@ -147,7 +146,9 @@ def test_prior_cli_build_info_show(tmp_path, y_airway, capsys):
 
 def test_prior_cli_bad_input(tmp_path, capsys):
     assert gabl(["prior", "build", str(tmp_path / "none.stl"), "--out", str(tmp_path / "o.npz")]) == 2
-    assert "error" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "none.stl does not exist" in err and "Fix:" in err and "Traceback" not in err, err
     assert gabl(["prior", "info", str(tmp_path / "none.npz")]) == 2
-    assert "gabl prior build" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "none.npz does not exist" in err and "gabl prior build" in err, err
     assert not (tmp_path / "o.npz").exists()
