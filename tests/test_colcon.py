@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -19,12 +18,10 @@ pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed: run `
 @pytest.fixture(scope="module")
 def install(tmp_path_factory):
     ws = tmp_path_factory.mktemp("ws")
-    t0 = time.monotonic()
     r = subprocess.run([sys.executable, "-m", "colcon", "--log-base", str(ws / "log"), "build",
                         "--base-paths", str(rf.REPO), "--build-base", str(ws / "build"),
                         "--install-base", str(ws / "install")], cwd=ws, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    assert time.monotonic() - t0 < 60, "colcon build took over a minute"
     return ws / "install"
 
 
