@@ -39,13 +39,16 @@ def _render_fps(job: tuple[str | None, int, int, int, object]) -> tuple[float, f
     traj = sample_trajectory(tree, LumenClearance(mesh), frames, seed)
     scope = VirtualScope(mesh, tree, Intrinsics.snrlab().scaled(size), Intrinsics.snrlab().scaled(64),
                          sample_appearance(seed))
-    scope.rgb(traj.poses[:2], seed)  # warm up (EGL context, shaders)
-    if barrier is not None:
-        barrier.wait()
-    t0 = time.perf_counter()
-    scope.depth(traj.poses)
-    scope.rgb(traj.poses, seed)
-    return t0, time.perf_counter(), frames, len(scope.mesh.faces)
+    with scope:
+        scope.depth(traj.poses[:2])  # warm up (EGL context, shaders, framebuffers)
+        scope.rgb(traj.poses[:2], seed)
+        if barrier is not None:
+            barrier.wait()
+        t0 = time.perf_counter()
+        scope.depth(traj.poses)
+        scope.rgb(traj.poses, seed)
+        t1 = time.perf_counter()
+    return t0, t1, frames, len(scope.mesh.faces)
 
 
 def render_fps(airway: str | None, frames: int, size: int, workers: int) -> dict:

@@ -113,9 +113,9 @@ def render_case(spec: CaseSpec, conf: SimConf, progress: bool = False) -> dict:
                              target=None if spec.target is None else np.asarray(spec.target))
     app = sample_appearance(spec.seed, conf.scope.appearance)
     K, Kd = conf.camera(), prior.intrinsics
-    scope = VirtualScope(mesh, prior.tree, K, Kd, app, conf.fps, conf.scope)
-    depth = scope.depth(traj.poses, progress).astype(np.float16)
-    rgb = scope.rgb(traj.poses, spec.seed, progress)
+    with VirtualScope(mesh, prior.tree, K, Kd, app, conf.fps, conf.scope) as scope:
+        depth = scope.depth(traj.poses, progress).astype(np.float16)
+        rgb = scope.rgb(traj.poses, spec.seed, progress)
     n, tol = len(traj.poses), scope.tolerance_mm
     branch = prior.tree.nearest_branch(traj.poses[:, :3, 3]).astype(np.int64)
     meta = {"version": DATASET_VERSION, "intrinsics": K.to_dict(), "depth_intrinsics": Kd.to_dict(),

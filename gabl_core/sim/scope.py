@@ -1,5 +1,6 @@
 """The virtual scope: renders poses of one airway into camera frames (RGB with camera effects)
-and z-buffer depth at the prior's depth size. One per process (it holds two EGL renderers)."""
+and z-buffer depth at the prior's depth size. One per process (it holds an EGL renderer; close it
+before another renderer in the process is made)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -20,6 +21,8 @@ class ScopeConf:
     max_edge_mm: float = 4.0         # then split longer edges: vertex colours and normals need density
     # Decimation tolerances tried in turn (mm): the rendered surface stays within this of the mesh.
     simplify_tolerance_mm: tuple[float, ...] = (0.02, 0.05, 0.1, 0.2, 0.3)
+    samples: int = 0                 # multisampling of colour (0 = none: 4x costs ~2x per frame on
+                                     # llvmpipe, and the camera effects blur and add noise anyway)
     znear_mm: float = 0.2
     zfar_mm: float = 500.0
     effects: EffectsConf = field(default_factory=EffectsConf)
@@ -56,8 +59,8 @@ def render_geometry(mesh: trimesh.Trimesh, conf: ScopeConf) -> tuple[trimesh.Tri
 
 class VirtualScope:
     """Renders videos of one airway. rgb intrinsics at the simulator size; depth intrinsics at the
-    prior's depth size. Depth and colour are two passes with one renderer alive at a time (two
-    pyrender OffscreenRenderers in one process share the EGL display; closing one ends both)."""
+    prior's depth size. One renderer (one EGL context, made on first use) draws both, depth from the
+    decimated mesh and colour from the refined one; close() it (or use `with`) when done."""
 
     def __init__(self, mesh: trimesh.Trimesh, tree: CenterlineTree, intrinsics: Intrinsics,
                  depth_intrinsics: Intrinsics, appearance: Appearance, fps: float = 30.0,
@@ -65,28 +68,44 @@ class VirtualScope:
         self.conf, self.appearance, self.fps, self.tree = conf, appearance, fps, tree
         self.intrinsics, self.depth_intrinsics = intrinsics, depth_intrinsics
         self.depth_mesh, self.mesh, self.tolerance_mm = render_geometry(mesh, conf)
+        self._renderer = None
+
+    def _r(self):
+        if self._renderer is None:
+            from ..render.renderer import Renderer
+
+            a = self.appearance
+            pm = render_mesh_for(self.mesh, self.tree, a, self.conf.appearance)
+            self._renderer = Renderer(pm, self.intrinsics, znear=self.conf.znear_mm, zfar=self.conf.zfar_mm,
+                                      light_intensity=a.light_intensity, depth_mesh=self.depth_mesh,
+                                      depth_intrinsics=self.depth_intrinsics, samples=self.conf.samples)
+        return self._renderer
 
     def depth(self, poses: np.ndarray, progress: bool = False) -> np.ndarray:
         """poses: [N, 4, 4] -> depth [N, h, w] float32 mm (z-buffer, 0 where nothing is hit)."""
-        from ..render.renderer import Renderer
-
+        r = self._r()
         out = np.empty((len(poses), self.depth_intrinsics.height, self.depth_intrinsics.width), np.float32)
-        with Renderer(self.depth_mesh, self.depth_intrinsics, znear=self.conf.znear_mm, zfar=self.conf.zfar_mm) as r:
-            for i in tqdm(range(len(poses)), desc="depth", unit="frame", disable=not progress, leave=False):
-                out[i] = r.render_depth(poses[i])
+        for i in tqdm(range(len(poses)), desc="depth", unit="frame", disable=not progress, leave=False):
+            out[i] = r.render_depth(poses[i])
         return out
 
     def rgb(self, poses: np.ndarray, seed: int, progress: bool = False) -> np.ndarray:
         """poses: [N, 4, 4] (one video, in order) -> rgb [N, H, W, 3] uint8 with camera effects."""
-        from ..render.renderer import Renderer
-
-        a, K = self.appearance, self.intrinsics
+        a, K, r = self.appearance, self.intrinsics, self._r()
         effects = CameraEffects(K, self.fps, a.gain, a.noise_std, a.jpeg_quality, seed, self.conf.effects)
         out = np.empty((len(poses), K.height, K.width, 3), np.uint8)
-        pm = render_mesh_for(self.mesh, self.tree, a, self.conf.appearance)
-        with Renderer(pm, K, znear=self.conf.znear_mm, zfar=self.conf.zfar_mm,
-                      light_intensity=a.light_intensity) as r:
-            for i in tqdm(range(len(poses)), desc="rgb", unit="frame", disable=not progress, leave=False):
-                rgb, depth = r.render(poses[i])
-                out[i] = effects(rgb, depth, poses[i - 1] if i else None, poses[i])
+        for i in tqdm(range(len(poses)), desc="rgb", unit="frame", disable=not progress, leave=False):
+            rgb, depth = r.render(poses[i])
+            out[i] = effects(rgb, depth, poses[i - 1] if i else None, poses[i])
         return out
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __enter__(self) -> "VirtualScope":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
