@@ -3,6 +3,7 @@ Every frame gets a pose with its stamp, in metres and frame `ct`, and the accura
 run of the same frames; record closes a readable bag on SIGINT; replay's remap and rate work."""
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import time
@@ -91,11 +92,9 @@ def test_record_sigterm_closes_a_readable_bag_and_replay_rate(case):
     env = rf.ros_env()
     rec = py("-m", "bags.record", "/bronchoscope/pose_gt", "--out", str(tmp / "gt"), env=env)
     time.sleep(1.5)
-    t0 = time.monotonic()
     rep = subprocess.run([sys.executable, "-m", "bags.replay", str(tmp / "in"), "--topics", "/bronchoscope/pose_gt",
                           "--rate", "3", "--start-offset", "0.49", "--wait-subscribers", "15"], cwd=rf.REPO, env=env, capture_output=True,
                          text=True, timeout=60)
-    took = time.monotonic() - t0
     assert rep.returncode == 0, rep.stderr
     time.sleep(0.5)
     rec.terminate()   # SIGTERM
@@ -103,8 +102,10 @@ def test_record_sigterm_closes_a_readable_bag_and_replay_rate(case):
     assert rec.returncode == 0, out
     n_expected = N - 15                      # frames 0..14 (< 0.49 s) skipped
     assert f"published {n_expected} messages" in rep.stdout, rep.stdout
-    # (N - 16) frame intervals at 30 fps, 3x faster: ~0.32 s of pacing plus start-up
-    assert took < 15
+    # Paced by log time / rate: frames 15..44 span 0.49..1.47 s of the bag -> 0.33 s at 3x (0.98 s at 1x).
+    # Pacing never runs early, so 0.3 s is a hard floor; the ceiling leaves 0.4 s for a loaded machine.
+    seconds = float(re.search(r"published \d+ messages in ([\d.]+) s", rep.stdout).group(1))
+    assert 0.3 <= seconds < 0.75, rep.stdout
     assert bag_topics(tmp / "gt")["/bronchoscope/pose_gt"][1] == n_expected
     assert not [p for p in tmp.iterdir() if p.name.startswith(".gt.partial")]
 
