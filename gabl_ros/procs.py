@@ -30,10 +30,13 @@ def isolated_ros_env(domain: int | None = None) -> dict[str, str]:
 
 
 class Child:
-    def __init__(self, name: str, args: list[str], env: dict[str, str], echo: bool = False):
+    """`executable args...` (default: this Python) in the repository root, stdout+stderr collected."""
+
+    def __init__(self, name: str, args: list[str], env: dict[str, str], echo: bool = False,
+                 executable: str | None = None):
         self.name = name
-        self.proc = subprocess.Popen([sys.executable, *args], cwd=REPO, env=env, stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, text=True)
+        self.proc = subprocess.Popen([executable or sys.executable, *args], cwd=REPO, env=env,
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self.lines: list[str] = []
         self.echo = echo
         self._t = threading.Thread(target=self._read, daemon=True)
@@ -61,6 +64,7 @@ class Child:
             time.sleep(0.05)
 
     def stop(self, timeout: float = 10.0) -> int:
+        """SIGINT, as Ctrl-C does (SIGKILL after `timeout` s) -> exit code."""
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)
             try:

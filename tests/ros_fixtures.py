@@ -4,10 +4,7 @@ from __future__ import annotations
 
 import os
 import random
-import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -15,18 +12,20 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 import runtime_fixtures as fx  # noqa: E402
 
+from gabl_core.errors import GablError  # noqa: E402
+from gabl_ros.procs import Child, isolated_ros_env  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 UNTRAINED = REPO / "data" / "untrained_realtime"
 
 
 def ros_env() -> dict[str, str]:
-    """os.environ for this test session: one random ROS domain, discovery on localhost only."""
-    if "GABL_TEST_DOMAIN" not in os.environ:
-        os.environ["GABL_TEST_DOMAIN"] = str(random.SystemRandom().randint(20, 200))
-    os.environ["ROS_DOMAIN_ID"] = os.environ["GABL_TEST_DOMAIN"]
+    """os.environ for this test session (set in this process too, for the in-process clients): one
+    random ROS domain (gabl_ros.procs.isolated_ros_env), discovery on localhost only."""
+    os.environ.setdefault("GABL_TEST_DOMAIN", str(random.SystemRandom().randint(20, 200)))
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     os.environ.pop("ROS_LOCALHOST_ONLY", None)   # deprecated in Jazzy; the range above replaces it
-    os.environ["PYTHONUNBUFFERED"] = "1"
+    os.environ.update(isolated_ros_env(int(os.environ["GABL_TEST_DOMAIN"])))
     return dict(os.environ)
 
 
@@ -46,36 +45,21 @@ def model_and_prior(tmp: Path) -> tuple[Path, Path]:
     return model, bundle.save(tmp / "prior.npz")
 
 
-class NodeProcess:
-    """The localizer in its own process; its output is collected on a thread."""
+class NodeProcess(Child):
+    """The localizer in its own process (gabl_ros.procs.Child), with test-side helpers."""
 
     def __init__(self, *ros_params: str, cmd: list[str] | None = None, env=None):
         args = [a for p in ros_params for a in ("-p", p)]
-        self.cmd = (cmd or [sys.executable, "-m", "gabl_ros.localizer"]) + (["--ros-args", *args] if args else [])
-        self.proc = subprocess.Popen(self.cmd, cwd=REPO, env=env or ros_env(), stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, text=True)
-        self.lines: list[str] = []
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self):
-        for line in self.proc.stdout:
-            self.lines.append(line)
-
-    @property
-    def output(self) -> str:
-        return "".join(self.lines)
+        cmd = (cmd or [sys.executable, "-m", "gabl_ros.localizer"]) + (["--ros-args", *args] if args else [])
+        super().__init__("localizer", cmd[1:], env or ros_env(), executable=cmd[0])
 
     def wait_for(self, text: str, timeout: float = 30.0) -> bool:
-        t_end = time.monotonic() + timeout
-        while time.monotonic() < t_end:
-            if text in self.output:
-                return True
-            if self.proc.poll() is not None:
-                time.sleep(0.2)
-                return text in self.output
-            time.sleep(0.05)
-        return False
+        """-> whether `text` appeared before the timeout or the process ended (tests assert on it)."""
+        try:
+            super().wait_for(text, timeout)
+            return True
+        except GablError:
+            return False
 
     def alive(self) -> bool:
         return self.proc.poll() is None
@@ -85,18 +69,6 @@ class NodeProcess:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024
         return float("nan")
-
-    def stop(self, timeout: float = 10.0) -> int:
-        """SIGINT, as Ctrl-C does; -> exit code."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(2)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._reader.join(2.0)
-        return self.proc.returncode
 
 
 def frames(n: int, size=(48, 64), seed: int = 0) -> np.ndarray:
