@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 
 from ..camera import Intrinsics
 from ..errors import ModelError
-from ..geometry import make_pose, matrix_from_rot6d, rot6d_from_matrix
+from ..model.posevec import pose_from_vector, pose_vector   # numpy only: the 9-d vectors of the contract
 from ..prior.bundle import PriorBundle
 from .fusion import Fusion, FusionConfig
 from .onnx_model import ModelInfo, load_model, zeros_state
@@ -39,17 +39,6 @@ class StepResult:
     T_track: np.ndarray       # T_prev_output @ track (the detected pose on the first frame after a reset)
     position: int             # frames seen since reset, as fed to the model
     latency_ms: float         # model + decode + fusion time of this step
-
-
-def pose_from_vec(v: np.ndarray, scale_mm: float) -> np.ndarray:
-    """v: [9] (translation / scale, 6D rotation) -> [4, 4] mm."""
-    v = np.asarray(v, np.float64).reshape(9)
-    return make_pose(matrix_from_rot6d(v[3:]), v[:3] * scale_mm)
-
-
-def vec_from_pose(T: np.ndarray, scale_mm: float) -> np.ndarray:
-    """T: [..., 4, 4] mm -> [..., 9] (translation / scale, 6D rotation)."""
-    return np.concatenate([T[..., :3, 3] / scale_mm, rot6d_from_matrix(T[..., :3, :3])], axis=-1)
 
 
 def covariance_from_logvar(logvar: float, scale_mm: float) -> np.ndarray:
@@ -97,7 +86,7 @@ class Localizer:
             return np.ascontiguousarray(cached, np.float32)
         T_can = b.canonical_from_ct[None] @ b.anchor_poses            # [K, 4, 4] in the canonical airway frame
         feeds = {"anchor_depth": b.anchor_depths[:, None].astype(np.float32),
-                 "anchor_pose": vec_from_pose(T_can, info.anchor_scale_mm).astype(np.float32),
+                 "anchor_pose": pose_vector(T_can, info.anchor_scale_mm),
                  "adjacency": b.anchor_adjacency()}
         emb = self.anchor_sess.run(["anchor_embedding"], feeds)[0]
         if emb.shape != (b.num_anchors, info.embed_dim) or not np.all(np.isfinite(emb)):
@@ -130,13 +119,13 @@ class Localizer:
         self.position += 1
 
         k = int(out["anchor_index"].reshape(-1)[0])
-        T_detect = self.bundle.anchor_poses[k] @ pose_from_vec(out["fine_pose"], info.fine_scale_mm)
+        T_detect = self.bundle.anchor_poses[k] @ pose_from_vector(out["fine_pose"].reshape(9), info.fine_scale_mm)
         cov_detect = covariance_from_logvar(float(out["fine_logvar"].reshape(-1)[0]), info.fine_scale_mm)
         cov_offset = covariance_from_logvar(float(out["track_logvar"].reshape(-1)[0]), info.track_scale_mm)
         if self.T_prev is None:
             T_track = T_detect
         else:
-            T_track = self.T_prev @ pose_from_vec(out["track_pose"], info.track_scale_mm)
+            T_track = self.T_prev @ pose_from_vector(out["track_pose"].reshape(9), info.track_scale_mm)
         T_out, mode, tau = self.fusion.update(T_detect, None if self.T_prev is None else T_track)
         # Tracking composes the previous output with an offset: their (isotropic) variances add.
         cov = cov_detect if mode == "detect" else self.cov_prev + cov_offset
