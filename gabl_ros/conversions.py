@@ -9,10 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from gabl_core.geometry import pose_to_quat_xyzw
+from bags.io import MM_PER_M, pose_msg_fields_mm_to_m   # the one mm -> m pose conversion (bags and nodes)
 from gabl_core.runtime.preprocess import decode_compressed, decode_raw
-
-MM_PER_M = 1000.0
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 
@@ -93,8 +91,7 @@ def intrinsics_of(info: Any):
 def pose_msg(T_mm: np.ndarray):
     """T: [4, 4] mm -> geometry_msgs/Pose in metres."""
     from geometry_msgs.msg import Pose
-    t, q = pose_to_quat_xyzw(np.asarray(T_mm, dtype=np.float64))
-    t = t / MM_PER_M
+    t, q = pose_msg_fields_mm_to_m(T_mm)
     p = Pose()
     p.position.x, p.position.y, p.position.z = (float(v) for v in t)
     p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w = (float(v) for v in q)
