@@ -28,28 +28,31 @@ def publish(h: int, w: int, fps: float, seconds: float, reliability: str) -> Non
     stop = StopFlag()
     rclpy = init_rclpy()
     node = rclpy.create_node("gabl_bench_camera")
-    pub = node.create_publisher(Image, "/bronchoscope/image_raw", qos(reliability, 5))
-    frames = np.random.default_rng(0).integers(0, 256, (8, h, w, 3), dtype=np.uint8)
-    msgs = [Image(height=h, width=w, encoding="rgb8", step=w * 3, data=f.tobytes()) for f in frames]
-    t_end = time.monotonic() + 20
-    while pub.get_subscription_count() == 0 and time.monotonic() < t_end and not stop:
-        time.sleep(0.05)
-    time.sleep(1.0)
-    print("publishing", flush=True)
-    n = int(fps * seconds)
-    t0 = time.monotonic()
-    for i in range(n):
-        if stop:
-            break
-        m = msgs[i % len(msgs)]
-        m.header.stamp = ns_to_stamp(time.time_ns())
-        pub.publish(m)
-        delay = t0 + (i + 1) / fps - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
-    print(f"published {i + 1}", flush=True)
-    node.destroy_node()
-    rclpy.try_shutdown()
+    try:
+        pub = node.create_publisher(Image, "/bronchoscope/image_raw", qos(reliability, 5))
+        frames = np.random.default_rng(0).integers(0, 256, (8, h, w, 3), dtype=np.uint8)
+        msgs = [Image(height=h, width=w, encoding="rgb8", step=w * 3, data=f.tobytes()) for f in frames]
+        t_end = time.monotonic() + 20
+        while pub.get_subscription_count() == 0 and time.monotonic() < t_end and not stop:
+            time.sleep(0.05)
+        time.sleep(1.0)
+        print("publishing", flush=True)
+        n, sent = int(fps * seconds), 0
+        t0 = time.monotonic()
+        for i in range(n):
+            if stop:
+                break
+            m = msgs[i % len(msgs)]
+            m.header.stamp = ns_to_stamp(time.time_ns())
+            pub.publish(m)
+            sent += 1
+            delay = t0 + (i + 1) / fps - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+        print(f"published {sent}", flush=True)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
 
 
 def _cpu_s(pid: int) -> float:
@@ -121,6 +124,12 @@ def main(argv: list[str], prog: str = "gabl bench ros") -> int:
     from gabl_core.errors import GablError
     from gabl_core.report import emit, table
     from gabl_core.runtime.onnx_model import FRAME_STEP, default_model_dir
+
+    if a.fps <= 0 or a.seconds <= 0:
+        raise GablError(f"--fps {a.fps:g} and --seconds {a.seconds:g} must be > 0", "pass e.g. --fps 30 --seconds 10")
+    if a.only is not None and (bad := [i for i in a.only if not 0 <= i < len(SETTINGS)]):
+        raise GablError(f"--only {' '.join(map(str, bad))}: no such setting",
+                        f"choose from 0..{len(SETTINGS) - 1} ({'; '.join(f'{i}: {s[0]}' for i, s in enumerate(SETTINGS))})")
 
     from .entry import init_rclpy
     from .procs import isolated_ros_env
