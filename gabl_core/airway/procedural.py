@@ -23,12 +23,16 @@ import copy
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..errors import GablError
 from ..fileio import atomic_path
 from .tree import Branch, CenterlineTree
+
+if TYPE_CHECKING:
+    import trimesh
 
 FORMAT_VERSION = 1
 
@@ -357,7 +361,7 @@ def _mesh(segs: list[_Seg], conf: dict):
                            np.asarray(m.tri_verts).astype(np.int64), process=False)
 
 
-def generate_airway(seed: int, conf: dict | None = None):
+def generate_airway(seed: int, conf: dict | None = None) -> tuple["trimesh.Trimesh", CenterlineTree]:
     """A synthetic patient for `seed` -> (mesh: trimesh.Trimesh in mm, RAS, watertight, one
     component; tree: CenterlineTree, nodes every ~centerline_step_mm, rooted at the trachea top).
 
@@ -399,7 +403,7 @@ def save_generated(out: str | Path, mesh, tree: CenterlineTree, meta: dict, over
     return out
 
 
-def load_generated(path: str | Path):
+def load_generated(path: str | Path) -> tuple["trimesh.Trimesh", CenterlineTree, dict]:
     """DIR written by `gabl airway generate` -> (mesh, tree, meta)."""
     import trimesh
 

@@ -7,11 +7,15 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..camera import Intrinsics
 from ..errors import ModelError
+
+if TYPE_CHECKING:
+    import onnxruntime as ort
 
 ANCHOR_ENCODER = "anchor_encoder.onnx"
 FRAME_STEP = "frame_step.onnx"
@@ -74,7 +78,7 @@ class ModelInfo:
             raise ModelError(f"{where} has unreadable metadata ({type(e).__name__}: {e})", EXPORT_FIX) from None
 
 
-def open_session(path: Path, threads: int = 2):
+def open_session(path: Path, threads: int = 2) -> "ort.InferenceSession":
     """An onnxruntime session: `threads` intra-op threads, one inter-op, sequential (batch 1, low latency)."""
     import onnxruntime as ort
     if not path.is_file():
@@ -101,7 +105,8 @@ def _check_io(sess, path: Path, inputs: tuple[str, ...], outputs: tuple[str, ...
                          "(docs/architecture.md)", EXPORT_FIX)
 
 
-def load_model(model_dir: str | Path | None, threads: int = 2):
+def load_model(model_dir: str | Path | None, threads: int = 2
+               ) -> tuple["ort.InferenceSession", "ort.InferenceSession", ModelInfo]:
     """model_dir (None: the shipped model) -> (anchor session, frame session, ModelInfo).
 
     Raises ModelError naming the problem when a graph is missing or corrupt, lacks the contract's
