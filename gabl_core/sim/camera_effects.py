@@ -44,6 +44,8 @@ class CameraEffects:
         self.rng = np.random.default_rng(seed)
         H, W = intrinsics.height, intrinsics.width
         self.mask = circle_mask(H, W, conf.fov_radius)
+        self._mask_u8 = self.mask.astype(np.uint8)  # for cv2.mean and zeroing outside (faster than indexing)
+        self._noise = np.empty((H, W * 3), np.float32)  # one channel: cv2 reads scalar std as (std, 0, 0, 0)
         v, u = np.mgrid[:H, :W]
         r = np.hypot((u - (W - 1) / 2) / (W / 2), (v - (H - 1) / 2) / (H / 2)) / conf.fov_radius
         self.vignette = (1 - conf.vignetting * np.clip(r, 0, 1) ** 2.5)[..., None].astype(np.float32)
@@ -91,18 +93,21 @@ class CameraEffects:
         if T_prev is not None:
             img = self._blur(img, depth, T_prev, T_cur)
         img *= self.vignette
-        mean = float(img[self.mask].mean()) + 1e-4
+        mean = float(np.mean(cv2.mean(img, mask=self._mask_u8)[:3])) + 1e-4
         want = float(np.clip(self.conf.target_mean / mean, 1 / self.conf.max_gain, self.conf.max_gain))
         self.auto_gain = want if self.auto_gain is None else \
             self.auto_gain * (want / self.auto_gain) ** self.conf.gain_adapt
         img *= self.auto_gain * self.gain
         # Poisson-Gaussian sensor noise (shot noise grows with the signal).
         sigma = self.noise_std * np.sqrt(0.25 + np.clip(img, 0, 1))
-        img = img + sigma * self.rng.standard_normal(img.shape).astype(np.float32)
+        # cv2.randn is 4x faster than numpy's normals; its generator is per thread, so it is seeded
+        # from this video's rng on every frame (reproducible, independent of other videos).
+        cv2.setRNGSeed(int(self.rng.integers(2**31)))
+        img = img + sigma * cv2.randn(self._noise, 0.0, 1.0).reshape(img.shape)
         out = (np.clip(img, 0, 1) * 255).round().astype(np.uint8)
         if self.maps is not None:
             out = cv2.remap(out, self.maps[0], self.maps[1], cv2.INTER_LINEAR, borderValue=0)
-        out[~self.mask] = 0
+        out *= self._mask_u8[..., None]
         if self.conf.jpeg:
             ok, buf = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(self.jpeg_quality)])
             out = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
