@@ -51,9 +51,14 @@ def _header(stamp_ns: int, frame_id: str):
     return Header(stamp=Time(sec=sec, nanosec=nsec), frame_id=frame_id)
 
 
+def stamp_to_ns(stamp: Any) -> int:
+    """builtin_interfaces/Time (rosbags or rclpy) -> int ns."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
 def stamp_ns_of(msg: Any) -> int:
     """header.stamp of a message (rosbags or rclpy) -> int ns."""
-    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+    return stamp_to_ns(msg.header.stamp)
 
 
 def pose_msg_fields_mm_to_m(T_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -9,7 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from bags.io import MM_PER_M, pose_msg_fields_mm_to_m   # the one mm -> m pose conversion (bags and nodes)
+# One mm -> m pose conversion and one stamp -> ns for bags and nodes (stamp_to_ns re-exported here).
+from bags.io import MM_PER_M, pose_msg_fields_mm_to_m, stamp_to_ns  # noqa: F401
 from gabl_core.runtime.preprocess import decode_compressed, decode_raw
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
@@ -50,10 +51,6 @@ def qos(reliability: str = "reliable", depth: int = 10, durability: str = "volat
 
 
 # --- time -----------------------------------------------------------------------------
-def stamp_to_ns(stamp: Any) -> int:
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
 def ns_to_stamp(ns: int):
     from builtin_interfaces.msg import Time
     sec, nsec = divmod(int(ns), 1_000_000_000)
