@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -82,6 +83,9 @@ class PriorBundle:
         if not path.is_file():
             raise BundleError(f"prior bundle {path} does not exist",
                               "build one with `gabl prior build AIRWAY --out FILE`")
+        if not zipfile.is_zipfile(path):   # else np.load suggests unpickling it (never for a bundle)
+            raise BundleError(f"{path} is not a readable prior bundle (not an .npz archive)",
+                              "rebuild it with `gabl prior build`")
         try:
             with np.load(path, allow_pickle=False) as z:
                 arrays = {k: z[k] for k in z.files}
