@@ -8,7 +8,7 @@ setup(
     name=package_name,
     version="0.1.0",
     packages=find_packages(include=["gabl_ros*", "gabl_core*", "training*", "bags*"]),
-    package_data={"bags": ["demo/*", "demo/*/*"], "gabl_core": ["models/*", "models/*/*"]},
+    package_data={"bags": ["demo/*", "demo/*/*"], "gabl_core": ["models/*", "models/*/*", "render/shaders/*.frag"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),

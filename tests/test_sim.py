@@ -227,3 +227,27 @@ def test_parallel_cases_match_the_serial_ones(tmp_path, y_case):
     for name in ("poses.npy", "depth.npy", "rgb.npy"):
         assert np.array_equal(np.load(par[0] / name), np.load(ser[0] / name)), name
     assert not np.array_equal(np.load(par[0] / "poses.npy"), np.load(par[1] / "poses.npy"))
+
+
+def test_specialised_shader_renders_as_pyrenders_own(y_case):
+    """gabl_core.render swaps pyrender's PBR mesh.frag for a point-light specialisation: same image."""
+    from pyrender.shader_program import ShaderProgramCache
+
+    from gabl_core.camera import Intrinsics
+    from gabl_core.render.renderer import Renderer
+    from gabl_core.sim.appearance import render_mesh_for, sample_appearance
+    from gabl_core.sim.trajectory import LumenClearance, sample_trajectory
+
+    _, mesh, tree = y_case
+    poses = sample_trajectory(tree, LumenClearance(mesh), 6, 3).poses
+    K = Intrinsics.snrlab().scaled(SIZE)
+    for seed in (0, 1):  # two appearances (roughness, metallic, light)
+        a = sample_appearance(seed)
+        imgs = []
+        for own in (False, True):
+            with Renderer(render_mesh_for(mesh, tree, a), K, light_intensity=a.light_intensity) as r:
+                if own:
+                    r._r._renderer._program_cache = ShaderProgramCache()  # pyrender's shaders
+                imgs.append(np.stack([r.render(T)[0] for T in poses]).astype(int))
+        assert imgs[0].mean() > 10  # lit, not black
+        assert np.abs(imgs[0] - imgs[1]).max() <= 1

@@ -5,9 +5,12 @@ two pyrender OffscreenRenderers in one process share the EGL display, and closin
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pyrender
 import trimesh
+from pyrender.shader_program import ShaderProgramCache
 
 from ..camera import Intrinsics
 from ..errors import GablError
@@ -16,6 +19,21 @@ from ..errors import GablError
 _GL_FROM_OPTICAL = np.diag([1.0, -1.0, -1.0, 1.0])
 # _FramebufferRenderer replaces private framebuffer code of exactly this pyrender (requirements.txt).
 PYRENDER_VERSION = "0.1.45"
+_POINT_LIGHT_FRAG = Path(__file__).with_name("shaders") / "mesh_point_light.frag"
+
+
+class _ShaderCache(ShaderProgramCache):
+    """pyrender's shader cache with its PBR mesh.frag swapped for shaders/mesh_point_light.frag
+    (same formulas and output, half the per-pixel cost on llvmpipe) where that specialisation
+    holds: metallic-roughness material with normals, no textures, no shadow maps. It has no
+    directional or spot lights: only Renderer uses it, and its scene has one point light."""
+
+    def get_program(self, vertex_shader, fragment_shader, geometry_shader=None, defines=None):
+        d = defines or {}
+        if (fragment_shader == "mesh.frag" and "USE_METALLIC_MATERIAL" in d and "NORMAL_LOC" in d
+                and not any(k.startswith("HAS_") or k.endswith("_SHADOWS") for k in d)):
+            fragment_shader = str(_POINT_LIGHT_FRAG)  # absolute: os.path.join keeps it
+        return super().get_program(vertex_shader, fragment_shader, geometry_shader, defines)
 
 
 class _FramebufferRenderer(pyrender.renderer.Renderer):
@@ -25,12 +43,14 @@ class _FramebufferRenderer(pyrender.renderer.Renderer):
       frame's cost on llvmpipe; with 0 every pixel is one sample at its centre;
     - one framebuffer pair is kept per viewport size, so one context renders 256x256 colour and
       64x64 depth in turn without pyrender reallocating its buffers on every size change.
+    Its shaders come from _ShaderCache.
     pyrender's _read_main_framebuffer is kept: it blits the render target (`_main_fb_ms`, sampled
     `samples` times) into a single-sample one (`_main_fb`) and reads that."""
 
     def __init__(self, viewport_width: int, viewport_height: int, samples: int):
         super().__init__(viewport_width, viewport_height)
         self.samples = samples
+        self._program_cache = _ShaderCache()
         self._fbs: dict[tuple[int, int], tuple[int, ...]] = {}  # (w, h) -> (fb, cb, db, fb_ms, cb_ms, db_ms)
 
     @staticmethod
