@@ -21,7 +21,7 @@ class ScopeConf:
     max_edge_mm: float = 4.0         # then split longer edges: vertex colours and normals need density
     # Decimation tolerances tried in turn (mm): the rendered surface stays within this of the mesh.
     simplify_tolerance_mm: tuple[float, ...] = (0.02, 0.05, 0.1, 0.2, 0.3)
-    samples: int = 0                 # multisampling of colour (0 = none: 4x costs ~2x per frame on
+    samples: int = 0                 # multisampling of colour (0 = none: 4x made a frame 1.7x slower on
                                      # llvmpipe, and the camera effects blur and add noise anyway)
     znear_mm: float = 0.2
     zfar_mm: float = 500.0
