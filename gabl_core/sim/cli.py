@@ -6,7 +6,8 @@ from pathlib import Path
 
 from ..errors import GablError
 
-DEMO = {"airway_seed": 1, "seed": 1, "frames": 750, "size": 256}  # 25 s at 30 fps
+# The demo airway is held out: training uses procedural seeds 0-31, evaluation 5000-5003.
+DEMO = {"airway_seed": 9001, "seed": 9001, "frames": 750, "size": 256}  # 25 s at 30 fps
 
 
 def parser(prog: str) -> argparse.ArgumentParser:
