@@ -54,3 +54,18 @@ class Intrinsics:
         u, v = np.meshgrid(np.arange(self.width), np.arange(self.height))
         d = np.stack([(u - self.cx) / self.fx, (v - self.cy) / self.fy, np.ones_like(u, float)], -1)
         return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+# The scope's image is a centred circle; the simulator masks it and the runtime crops to it.
+FOV_RADIUS = 0.98   # mask radius, fraction of half the image size
+
+
+def fov_radius_map(height: int, width: int) -> np.ndarray:
+    """[H, W] float: each pixel's distance from the image centre, in units of half the image size."""
+    v, u = np.ogrid[:height, :width]
+    return np.hypot((u - (width - 1) / 2) / (width / 2), (v - (height - 1) / 2) / (height / 2))
+
+
+def fov_mask(height: int, width: int, radius: float = FOV_RADIUS) -> np.ndarray:
+    """[H, W] bool: the bronchoscope's circular field of view."""
+    return fov_radius_map(height, width) <= radius

@@ -7,6 +7,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from .. import camera
+from ..camera import FOV_RADIUS
 from ..errors import GablError
 
 # ROS sensor_msgs/Image encodings we read: channels per pixel and the cv2 conversion to RGB.
@@ -28,14 +30,9 @@ def _size2(size: int | tuple[int, int]) -> tuple[int, int]:
     return int(h), int(w)
 
 
-FOV_RADIUS = 0.98   # mask radius, fraction of half the image size: the simulator's (sim/camera_effects.py) value
-
-
 def fov_mask(size: int | tuple[int, int], radius: float = FOV_RADIUS) -> np.ndarray:
-    """[H, W] bool: the bronchoscope's circular field of view, centred, `radius` x half the image size."""
-    h, w = _size2(size)
-    v, u = np.ogrid[:h, :w]
-    return np.hypot((u - (w - 1) / 2) / (w / 2), (v - (h - 1) / 2) / (h / 2)) <= radius
+    """[H, W] bool: the bronchoscope's circular field of view (the simulator's mask, gabl_core.camera)."""
+    return camera.fov_mask(*_size2(size), radius)
 
 
 def prepare_image(img: np.ndarray, out_size: int | tuple[int, int], circle: bool = True) -> np.ndarray:

@@ -9,13 +9,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..camera import Intrinsics
+from ..camera import FOV_RADIUS, Intrinsics, fov_mask, fov_radius_map
 from ..geometry import invert
 
 
 @dataclass(frozen=True)
 class EffectsConf:
-    fov_radius: float = 0.98           # circular mask radius, fraction of half the image size
+    fov_radius: float = FOV_RADIUS     # circular mask radius, fraction of half the image size
     vignetting: float = 0.45           # brightness lost at the mask edge (cos^4-like falloff)
     target_mean: float = 0.30          # auto-gain drives the mean in-mask intensity here
     gain_adapt: float = 0.25           # auto-gain: per-frame step towards the target (1 = instant)
@@ -27,13 +27,6 @@ class EffectsConf:
     jpeg: bool = True                  # JPEG artefacts
 
 
-def circle_mask(height: int, width: int, radius: float = 0.98) -> np.ndarray:
-    """[H, W] bool, the circular field of view of a bronchoscope."""
-    v, u = np.mgrid[:height, :width]
-    r = np.hypot((u - (width - 1) / 2) / (width / 2), (v - (height - 1) / 2) / (height / 2))
-    return r <= radius
-
-
 class CameraEffects:
     """Call per frame in order: effects(rgb, depth, T_prev, T_cur) -> rgb uint8 [H, W, 3]."""
 
@@ -43,11 +36,10 @@ class CameraEffects:
         self.gain, self.noise_std, self.jpeg_quality = gain, noise_std, jpeg_quality
         self.rng = np.random.default_rng(seed)
         H, W = intrinsics.height, intrinsics.width
-        self.mask = circle_mask(H, W, conf.fov_radius)
+        self.mask = fov_mask(H, W, conf.fov_radius)
         self._mask_u8 = self.mask.astype(np.uint8)  # for cv2.mean and zeroing outside (faster than indexing)
         self._noise = np.empty((H, W * 3), np.float32)  # one channel: cv2 reads scalar std as (std, 0, 0, 0)
-        v, u = np.mgrid[:H, :W]
-        r = np.hypot((u - (W - 1) / 2) / (W / 2), (v - (H - 1) / 2) / (H / 2)) / conf.fov_radius
+        r = fov_radius_map(H, W) / conf.fov_radius
         self.vignette = (1 - conf.vignetting * np.clip(r, 0, 1) ** 2.5)[..., None].astype(np.float32)
         self.auto_gain = None
         self.maps = self._distortion_maps() if (conf.distortion_k1 or conf.distortion_k2) else None
