@@ -116,15 +116,20 @@ def run_demo(bag: Path, prior: Path, model: Path | None, rate: float = 1.0, keep
                                "--wait-subscribers", "10"], env, echo=verbose)
         children.append(rep)
         t0 = time.monotonic()
+        tty, ticks = sys.stdout.isatty(), 0
         while rep.proc.poll() is None and not stop:
-            print("\r" + monitor.line(), end="", flush=True)
+            if tty:   # one live line, rewritten in place
+                print("\r" + monitor.line() + "\x1b[K", end="", flush=True)
+            elif ticks % 6 == 0:   # a log (CI, a pipe): a line every 3 s
+                print(monitor.line(), flush=True)
+            ticks += 1
             stop.wait(0.5)
         if stop:
             raise KeyboardInterrupt
         if rep.proc.returncode != 0:
             raise GablError(f"replay failed:\n{rep.output.strip()}", "see the message above")
         time.sleep(1.0)   # the last poses
-        print("\r" + monitor.line(), flush=True)
+        print(("\r" if tty else "") + monitor.line() + ("\x1b[K" if tty else ""), flush=True)
         wall = time.monotonic() - t0
         diag = dict(monitor.diag)
         rec.stop()
