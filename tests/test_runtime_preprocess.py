@@ -93,3 +93,12 @@ def test_to_model_input_layout():
     x = to_model_input(IMG)
     assert x.shape == (1, 3, 6, 5) and x.dtype == np.float32
     assert x[0, 1, 2, 3] == pytest.approx(IMG[2, 3, 1] / 255.0)
+
+
+def test_prepare_image_at_model_size_leaves_input_untouched():
+    """A frame already at the model size (a read-only memory map in the evaluator) is copied, not masked in place."""
+    img = np.full((64, 64, 3), 200, np.uint8)
+    img.setflags(write=False)
+    out = prepare_image(img, 64)
+    assert out[0, 0].tolist() == [0, 0, 0] and out[32, 32].tolist() == [200, 200, 200]
+    assert img[0, 0].tolist() == [200, 200, 200]

@@ -53,8 +53,8 @@ def prepare_image(img: np.ndarray, out_size: int | tuple[int, int], circle: bool
     y0, x0 = (h - s) // 2, (w - s) // 2
     crop = img[y0:y0 + s, x0:x0 + s]
     oh, ow = _size2(out_size)
-    out = crop if (s, s) == (oh, ow) else cv2.resize(crop, (ow, oh), interpolation=cv2.INTER_AREA)
-    out = np.ascontiguousarray(out)
+    # A copy where no resize is needed: never write into the caller's (possibly read-only) frame.
+    out = crop.copy() if (s, s) == (oh, ow) else cv2.resize(crop, (ow, oh), interpolation=cv2.INTER_AREA)
     if circle:
         out[~fov_mask((oh, ow))] = 0
     return out
