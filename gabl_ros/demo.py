@@ -45,6 +45,7 @@ class Monitor:
         self.diag: dict[str, str] = {}
         self.poses = 0
         self.branch = ""
+        self.streaming_rate_hz = 0.0   # the node's rate while frames came (it reports 0 once they stop)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, qos("reliable", 10))
         self.node.create_subscription(PoseStamped, "/bronchoscope/pose", self._on_pose, qos("reliable", 100))
         from std_msgs.msg import String
@@ -58,6 +59,9 @@ class Monitor:
         for st in msg.status:
             if st.name == "gabl_ros: localizer":
                 self.diag = {kv.key: kv.value for kv in st.values}
+                rate = float(self.diag.get("rate_hz", 0) or 0)
+                if rate > 0:
+                    self.streaming_rate_hz = rate
 
     def _on_pose(self, msg):
         self.poses += 1
@@ -137,7 +141,7 @@ def run_demo(bag: Path, prior: Path, model: Path | None, rate: float = 1.0, keep
             raise GablError(f"record failed:\n{rec.output.strip()}", "see the message above")
         loc_rc = loc.stop()
         row = evaluate_bag(out, "/bronchoscope/pose", "/bronchoscope/pose_gt", Path(prior))
-        row.update({"node_rate_hz": float(diag.get("rate_hz", 0) or 0),
+        row.update({"node_rate_hz": monitor.streaming_rate_hz,
                     "latency_p50_ms": float(diag.get("latency_ms_p50", 0) or 0),
                     "latency_p99_ms": float(diag.get("latency_ms_p99", 0) or 0),
                     "drops": int(diag.get("drops", 0) or 0)})
