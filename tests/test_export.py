@@ -106,3 +106,17 @@ def test_groupnorm_setting_exports(tmp_path):
     o = session(out / "anchor_encoder.onnx").run(None, {"anchor_depth": x.numpy(), "anchor_pose": p.numpy(), "adjacency": a.numpy()})[0]
     with torch.no_grad():
         np.testing.assert_allclose(o, model.encode_anchors(x, p, a).numpy(), atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("switch", ["use_gcn", "use_regressor", "use_tracker", "use_matcher"])
+def test_ablation_exports_keep_the_contract(tmp_path, switch):
+    """An ablation's export has every contract input and output (the exporter drops unused inputs)."""
+    from gabl_core.model.presets import PRESETS, ModelConf
+    torch.manual_seed(0)
+    model = GABL(ModelConf.from_dict(dict(PRESETS["tiny"], **{switch: False}))).eval()
+    out = export_model(model, tmp_path / switch)
+    anchor = [i.name for i in session(out / "anchor_encoder.onnx").get_inputs()]
+    step = session(out / "frame_step.onnx")
+    assert set(ANCHOR_INPUTS) <= set(anchor)
+    assert set(STEP_INPUTS) <= {i.name for i in step.get_inputs()}
+    assert set(STEP_OUTPUTS) <= {o.name for o in step.get_outputs()}

@@ -35,4 +35,8 @@ class AnchorGraphEncoder(nn.Module):
                 x = d * (adjacency @ (d * x)) + d * d * x
             if i < len(self.layers) - 1:
                 x = self.act(x)
+        if d is None:
+            # Keep `adjacency` a graph input of the ablation's ONNX export (the exporter drops unused
+            # inputs), so every export has the same contract.
+            x = x + 0.0 * adjacency.sum()
         return x
