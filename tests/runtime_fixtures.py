@@ -53,10 +53,12 @@ def make_bundle(num_anchors: int = 12, depth: int = DEPTH, seed: int = 0) -> Pri
                        source={"name": "y", "sha256": "0", "frame": "unknown", "units": "mm"})
 
 
-def export_tiny_model(out: Path, model_hash: str = "tiny0000", input_size: int = INPUT) -> Path:
+def export_tiny_model(out: Path, model_hash: str = "tiny0000", input_size: int = INPUT,
+                      fine_frame: str | None = None) -> Path:
     """Two ONNX graphs with the contract's names, shapes and metadata, from tiny torch modules:
     anchor logits from the image, constant fine/track offsets (FINE_VEC, TRACK_VEC) so decoding can be
-    checked exactly, and a sliding-window KV cache that shifts in one new entry per frame."""
+    checked exactly, and a sliding-window KV cache that shifts in one new entry per frame.
+    fine_frame: the metadata key's value (None: absent, as in exports that predate it)."""
     import onnx
     import torch
 
@@ -98,6 +100,8 @@ def export_tiny_model(out: Path, model_hash: str = "tiny0000", input_size: int =
             "embed_dim": str(D), "window": str(WIN), "num_layers": str(L), "kv_heads": str(HKV),
             "head_dim": str(DH), "model_hash": model_hash,
             "pose_scale": json.dumps({"fine_mm": 10.0, "track_mm": 1.0, "pose_input_mm": 100.0})}
+    if fine_frame is not None:
+        meta["fine_frame"] = fine_frame
     kv = torch.zeros(L, HKV, WIN, DH)
     graphs = [
         (Anchor(), (torch.rand(K, 1, DEPTH, DEPTH), torch.rand(K, 9), torch.zeros(K, K)),

@@ -117,3 +117,24 @@ def test_anchors_keep_clear_of_the_tips(y_airway):
     assert nodes[0] == tree.root and d[nodes].min() >= 2.0
     # FPS still reaches out to (near) the tips.
     assert np.sort(d[nodes])[:2].max() < 2.6
+
+
+def test_reference_frames_drop_the_sampled_roll(y_airway):
+    """The fine regressor's reference frames: same centre and optical axis as the anchors, a roll that does
+    not depend on the sampled one, and invariant to the patient's CT frame (they move with the anatomy)."""
+    from gabl_core.airway.canonical import canonical_from_ct
+    from gabl_core.geometry import make_pose
+    from gabl_core.prior.anchors import reference_poses
+    from scipy.spatial.transform import Rotation
+    _, tree = y_airway
+    C = canonical_from_ct(tree)
+    a = make_anchors(tree, AnchorConf(num_anchors=32, seed=1))[2]
+    b = make_anchors(tree, AnchorConf(num_anchors=32, seed=2))[2]          # same anchors, other rolls
+    ref_a, ref_b = reference_poses(a, C), reference_poses(b, C)
+    assert not np.allclose(a, b) and np.allclose(ref_a, ref_b)
+    np.testing.assert_allclose(ref_a[:, :3, 2:], a[:, :3, 2:], atol=1e-9)   # optical axis and centre kept
+    assert np.allclose(np.swapaxes(ref_a[:, :3, :3], 1, 2) @ ref_a[:, :3, :3], np.eye(3), atol=1e-9)
+    # the same airway in another CT frame: reference frames move with it
+    M = make_pose(Rotation.from_euler("xyz", [20, -35, 80], degrees=True).as_matrix(), [5.0, -7.0, 30.0])
+    ref_m = reference_poses(M[None] @ a, C @ np.linalg.inv(M))
+    np.testing.assert_allclose(ref_m, M[None] @ ref_a, atol=1e-9)

@@ -44,6 +44,7 @@ def test_contract_names_and_metadata(exported):
         assert meta["input_size"] == f"{c.input_size},{c.input_size}" and meta["window"] == str(c.transformer.window)
         assert json.loads(meta["intrinsics"])["width"] == c.input_size
         assert json.loads(meta["pose_scale"])["fine_mm"] == 10.0
+        assert meta["fine_frame"] == c.fine_frame == "reference"
     assert a.get_modelmeta().custom_metadata_map["model_hash"] == s.get_modelmeta().custom_metadata_map["model_hash"]
     assert not list(out.parent.glob(".*partial*"))
 

@@ -25,6 +25,21 @@ def frames(n, seed=0):
     return [prepare_image(rng.integers(0, 256, (48, 64, 3), dtype=np.uint8), fx.INPUT) for _ in range(n)]
 
 
+def test_fine_offsets_are_relative_to_the_reference_frames(tmp_path):
+    """A model exported with fine_frame 'reference' decodes T_detect = reference_poses[k] @ fine;
+    an unknown value is a clear model error."""
+    from gabl_core.prior.anchors import reference_poses
+    bundle = fx.make_bundle()
+    loc = Localizer(fx.export_tiny_model(tmp_path / "ref", fine_frame="reference"), bundle)
+    fine = make_pose(matrix_from_rot6d(fx.FINE_VEC[3:].astype(float)), fx.FINE_VEC[:3] * 10.0)
+    ref = reference_poses(bundle.anchor_poses, bundle.canonical_from_ct)
+    for rgb in frames(3):
+        out = loc.step(rgb)
+        assert np.allclose(out.T_detect, ref[out.anchor] @ fine)
+    with pytest.raises(ModelError, match="fine_frame"):
+        Localizer(fx.export_tiny_model(tmp_path / "bad", fine_frame="camera"), bundle)
+
+
 def test_decode_follows_the_contract(model_dir):
     bundle = fx.make_bundle()
     loc = Localizer(model_dir, bundle, fusion=FusionConfig(base_mm=100.0))   # always agree -> detect

@@ -74,3 +74,26 @@ def test_paper_preset_trains_and_exports(tmp_path):
                  "--batch", "1", "--clip-len", "4", "--log-every", "1", "--no-progress"]) == 0
     assert main(["export", str(run / "checkpoint.pt"), "--out", str(tmp_path / "paper_model")]) == 0
     assert (tmp_path / "paper_model" / "frame_step.onnx").stat().st_size > 100e6
+
+
+def test_soft_anchor_targets():
+    """The soft coarse target peaks at the hard label, sums to 1, and is one-hot at sigma 0;
+    cross-entropy against a one-hot target is the hard-label loss."""
+    import numpy as np
+    import torch.nn.functional as F
+
+    from gabl_core.geometry import look_at
+    from training.data import anchor_labels, soft_anchor_targets
+    rng = np.random.default_rng(0)
+    eye_a = np.stack([np.zeros(20), np.zeros(20), np.arange(20) * 3.0], 1)       # anchors every 3 mm on z
+    A = look_at(eye_a, eye_a + [0, 0, 1], rng.uniform(0, 6, 20))
+    eye = np.stack([rng.normal(0, 1, 7), rng.normal(0, 1, 7), rng.uniform(0, 57, 7)], 1)
+    T = look_at(eye, eye + [0.1, 0, 1], rng.uniform(0, 6, 7))
+    hard = anchor_labels(T, A, 5.0)
+    soft = soft_anchor_targets(T, A, 5.0, 4.0)
+    assert soft.shape == (7, 20) and np.allclose(soft.sum(1), 1) and (soft.argmax(1) == hard).all()
+    assert (soft > 0.01).sum(1).min() >= 3           # neighbours a few mm away share the credit
+    onehot = soft_anchor_targets(T, A, 5.0, 0.0)
+    assert (onehot.argmax(1) == hard).all() and onehot.sum() == 7 and onehot.max() == 1
+    logits = torch.randn(7, 20)
+    assert torch.allclose(F.cross_entropy(logits, torch.as_tensor(onehot)), F.cross_entropy(logits, torch.as_tensor(hard)))

@@ -18,6 +18,7 @@ from gabl_core.camera import Intrinsics
 from gabl_core.errors import GablError
 from gabl_core.model.posevec import pose_vector, relative_vector
 from gabl_core.model.presets import ModelConf
+from gabl_core.prior.anchors import reference_poses
 from gabl_core.prior.bundle import PriorBundle
 
 
@@ -29,22 +30,50 @@ class ClipConf:
     clips_per_batch: int = 2    # B
     cases_per_batch: int = 1    # distinct cases per batch (anchor encoder runs once per case)
     label_view_mm: float = 5.0  # anchor label cost: |dt| mm + this * (1 - cos(view angle))
+    label_sigma_mm: float = 4.0  # soft coarse target exp(-cost^2 / 2 sigma^2) over anchors; 0: one-hot (docs/model.md)
 
 
-def anchor_labels(poses: np.ndarray, anchor_poses: np.ndarray, view_mm: float) -> np.ndarray:
-    """poses: [N, 4, 4], anchor_poses: [K, 4, 4] -> [N] index of the nearest anchor.
+def anchor_costs(poses: np.ndarray, anchor_poses: np.ndarray, view_mm: float) -> np.ndarray:
+    """poses: [N, 4, 4], anchor_poses: [K, 4, 4] -> [N, K] label cost (mm).
 
-    Distance = camera-centre distance (mm) + view_mm * (1 - cos angle between the optical axes), so at a
+    Cost = camera-centre distance (mm) + view_mm * (1 - cos angle between the optical axes), so at a
     bifurcation the anchor looking the same way wins over one equally near looking elsewhere. Roll is
     ignored (anchor rolls are random).
     """
     t, z = poses[:, :3, 3], poses[:, :3, 2]
     ta, za = anchor_poses[:, :3, 3], anchor_poses[:, :3, 2]
+    return np.linalg.norm(t[:, None] - ta[None], axis=-1) + view_mm * (1 - z @ za.T)
+
+
+def anchor_labels(poses: np.ndarray, anchor_poses: np.ndarray, view_mm: float) -> np.ndarray:
+    """poses: [N, 4, 4], anchor_poses: [K, 4, 4] -> [N] index of the lowest-cost anchor (anchor_costs)."""
     out = np.empty(len(poses), dtype=np.int64)
     for s in range(0, len(poses), 4096):
-        d = np.linalg.norm(t[s:s + 4096, None] - ta[None], axis=-1) + view_mm * (1 - z[s:s + 4096] @ za.T)
-        out[s:s + 4096] = d.argmin(1)
+        out[s:s + 4096] = anchor_costs(poses[s:s + 4096], anchor_poses, view_mm).argmin(1)
     return out
+
+
+def soft_anchor_targets(poses: np.ndarray, anchor_poses: np.ndarray, view_mm: float, sigma_mm: float) -> np.ndarray:
+    """poses: [N, 4, 4], anchor_poses: [K, 4, 4] -> [N, K] float32 rows summing to 1.
+
+    The coarse target: exp(-cost^2 / 2 sigma^2) normalised over the anchors, so the anchors a few mm
+    from the camera share the credit with the nearest one (sigma 0: one-hot at anchor_labels).
+    """
+    cost = anchor_costs(poses, anchor_poses, view_mm)
+    if sigma_mm <= 0:
+        out = np.zeros(cost.shape, np.float32)
+        out[np.arange(len(cost)), cost.argmin(1)] = 1.0
+        return out
+    logit = -0.5 * (cost / sigma_mm) ** 2
+    w = np.exp(logit - logit.max(1, keepdims=True))
+    return (w / w.sum(1, keepdims=True)).astype(np.float32)
+
+
+def fine_frames(prior: PriorBundle, model: ModelConf) -> np.ndarray:
+    """[K, 4, 4] the frames the fine offsets are relative to (ModelConf.fine_frame)."""
+    if model.fine_frame == "reference":
+        return reference_poses(prior.anchor_poses, prior.canonical_from_ct)
+    return prior.anchor_poses
 
 
 class Case:
@@ -77,7 +106,7 @@ class Case:
         self.labels = anchor_labels(self.poses, self.prior.anchor_poses, clip.label_view_mm)
         self.pose_in = pose_vector(C @ self.poses, model.translation_scale_mm)
         self.match_pose = pose_vector(C @ self.poses, model.match_scale_mm)
-        self.fine_target = relative_vector(self.prior.anchor_poses[self.labels], self.poses, model.fine_scale_mm)
+        self.fine_target = relative_vector(fine_frames(self.prior, model)[self.labels], self.poses, model.fine_scale_mm)
         self.anchor_pose = pose_vector(C @ self.prior.anchor_poses, model.translation_scale_mm)
         self.adjacency = self.prior.anchor_adjacency()
         self.anchor_depth = self.prior.anchor_depths.astype(np.float32)[:, None]
@@ -118,13 +147,13 @@ def make_batch(cases: list[Case], rng: np.random.Generator, model: ModelConf, cl
     """Draw a batch of clips_per_batch clips from cases_per_batch distinct cases.
 
     -> numpy dict: rgb [B, S, 3, H, W], depth [B, S, 1, h, w], pose [B, S, 9], match_pose [B, S, 9],
-    anchor_label [B, S], fine_target [B, S, 9], track_target [B, S, 9], track_valid [B, S],
+    anchor_label [B, S], anchor_target [B, S, K] (soft coarse target), fine_target [B, S, 9], track_target [B, S, 9], track_valid [B, S],
     case_slot [B] (index into `anchors`), anchors: list of (anchor_depth [K,1,h,w], anchor_pose [K,9],
     adjacency [K,K]) per distinct case.
     """
     chosen = rng.choice(len(cases), size=min(clip.cases_per_batch, len(cases)), replace=False)
     slots = np.arange(clip.clips_per_batch) % len(chosen)
-    cols: dict[str, list] = {k: [] for k in ("rgb", "depth", "pose", "match_pose", "anchor_label",
+    cols: dict[str, list] = {k: [] for k in ("rgb", "depth", "pose", "match_pose", "anchor_label", "anchor_target",
                                              "fine_target", "track_target", "track_valid")}
     for slot in slots:
         c = cases[chosen[slot]]
@@ -139,6 +168,7 @@ def make_batch(cases: list[Case], rng: np.random.Generator, model: ModelConf, cl
         cols["pose"].append(c.pose_in[idx])
         cols["match_pose"].append(c.match_pose[idx])
         cols["anchor_label"].append(c.labels[idx])
+        cols["anchor_target"].append(soft_anchor_targets(T, c.prior.anchor_poses, clip.label_view_mm, clip.label_sigma_mm))
         cols["fine_target"].append(c.fine_target[idx])
         cols["track_target"].append(track)
         cols["track_valid"].append(valid)

@@ -41,7 +41,7 @@ def metadata(model) -> dict[str, str]:
             "kv_heads": str(t.kv_heads), "head_dim": str(t.head_dim), "model_hash": model_hash(model),
             "pose_scale": json.dumps({"fine_mm": c.fine_scale_mm, "track_mm": c.track_scale_mm,
                                       "pose_input_mm": c.translation_scale_mm}),
-            "model_conf": json.dumps(c.to_dict())}
+            "fine_frame": c.fine_frame, "model_conf": json.dumps(c.to_dict())}
 
 
 def export_model(model, out_dir: Path, opset: int = 17, num_anchors: int = 8) -> Path:

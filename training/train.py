@@ -218,6 +218,7 @@ def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, r
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
+    from .data import ClipConf
     p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", default="realtime", help="model preset (gabl_core/model/presets.py)")
     p.add_argument("--data", required=True, type=Path, help="dataset folder written by `gabl simulate`")
@@ -232,6 +233,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--cases-per-batch", type=int, default=1)
     p.add_argument("--checkpoint-every", type=int, default=TrainConf.checkpoint_every)
     p.add_argument("--log-every", type=int, default=TrainConf.log_every)
+    p.add_argument("--label-sigma", type=float, default=ClipConf.label_sigma_mm,
+                   help="soft coarse target width (mm); 0: one-hot nearest anchor")
     p.add_argument("--fine-anchor", choices=("gt", "pred"), default="gt")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     p.add_argument("--no-progress", action="store_true")
@@ -259,7 +262,10 @@ def main(argv: list[str], prog: str = "gabl train") -> int:
         print(f"note: clips of {args.clip_len} frames exceed the window {model_conf.transformer.window}", file=sys.stderr)
     train_conf = replace(TrainConf(), steps=args.steps, seed=args.seed, lr=args.lr, warmup=args.warmup,
                          checkpoint_every=args.checkpoint_every, log_every=args.log_every, fine_anchor=args.fine_anchor)
-    clip_conf = ClipConf(clip_len=args.clip_len, clips_per_batch=args.batch, cases_per_batch=args.cases_per_batch)
+    if not args.label_sigma >= 0:
+        raise GablError(f"--label-sigma must be >= 0 mm (got {args.label_sigma})", "pass 0 for one-hot labels or a width in mm")
+    clip_conf = ClipConf(clip_len=args.clip_len, clips_per_batch=args.batch, cases_per_batch=args.cases_per_batch,
+                         label_sigma_mm=args.label_sigma)
     train(args.data, args.out, model_conf, train_conf, clip_conf, resume=args.resume, progress=not args.no_progress)
     return 0
 

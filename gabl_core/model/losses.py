@@ -1,6 +1,7 @@
 """The four losses of the paper, weighted 1:1:1:1 (section 3.3).
 
-- coarse: cross-entropy over the K anchors of the clip's case.
+- coarse: cross-entropy over the K anchors of the clip's case, against the soft target `anchor_target`
+  (anchors a few mm from the camera share the credit; training/data.py) or, without it, the one-hot label.
 - fine / track: uncertainty-weighted MSE (Kendall & Gal) on 9-d offset vectors,
   mean_i( ||v_hat_i - v_i||^2 * exp(-s_i) + s_i ), s = log variance.
 - match: BCE between sigmoid(matcher logit) and the soft label exp(-||P_i - P_j||^2), where P is the
@@ -28,11 +29,12 @@ def match_labels(pose_i: torch.Tensor, pose_j: torch.Tensor) -> torch.Tensor:
 
 
 def gabl_losses(model, out: dict, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-    """out: GABL.forward outputs; batch: anchor_label [B, S], fine_target [B, S, 9], track_target
+    """out: GABL.forward outputs; batch: anchor_label [B, S], anchor_target [B, S, K] (optional), fine_target [B, S, 9], track_target
     [B, S, 9], track_valid [B, S], depth [B, S, 1, h, w] mm, match_pose [B, S, 9]
     -> {"coarse", "fine", "track", "match", "total"} scalars (switched-off parts are absent)."""
     logits = out["anchor_logits"]
-    losses = {"coarse": F.cross_entropy(logits.flatten(0, 1), batch["anchor_label"].flatten())}
+    target = batch.get("anchor_target")
+    losses = {"coarse": F.cross_entropy(logits.flatten(0, 1), (batch["anchor_label"] if target is None else target).flatten(0, 1))}
     if "fine_pose" in out:
         losses["fine"] = uncertainty_mse(out["fine_pose"], out["fine_logvar"], batch["fine_target"])
     if "track_pose" in out:

@@ -34,6 +34,9 @@ class TransformerConf:
     eps: float = 1e-6               # RMSNorm
 
 
+FINE_FRAMES = ("reference", "anchor")
+
+
 @dataclass
 class ModelConf:
     preset: str = "realtime"
@@ -53,9 +56,15 @@ class ModelConf:
     depth_scale_mm: float = 10.0    # depth normalised inside the model as log(1 + d / scale)
     translation_scale_mm: float = 100.0   # pose-encoder input: canonical translation / this
     fine_scale_mm: float = 10.0     # fine offsets: translation / this (docs/architecture.md)
+    fine_frame: str = "reference"   # fine offsets relative to: "reference" (the anchor's roll-free frame,
+                                    # prior/anchors.py: reference_poses) or "anchor" (its pose, sampled roll)
     track_scale_mm: float = 1.0     # tracker offsets: translation / this
     match_scale_mm: float = 5.0     # matcher soft label exp(-d^2), d^2 = |dt/scale|^2 + |d rot6d|^2
     logvar_clamp: float = 10.0      # |log variance| bound (numerical safety)
+
+    def __post_init__(self):
+        if self.fine_frame not in FINE_FRAMES:
+            raise GablError(f"unknown fine_frame '{self.fine_frame}'", f"use one of {', '.join(FINE_FRAMES)}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -63,6 +72,7 @@ class ModelConf:
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConf":
         d = copy.deepcopy(d)
+        d.setdefault("fine_frame", "anchor")   # configurations saved before fine_frame existed
         sub = {"rgb": EncoderConf, "depth": EncoderConf, "transformer": TransformerConf}
         known = {f.name for f in fields(cls)}
         unknown = set(d) - known
@@ -113,6 +123,6 @@ def get_preset(name: str, **overrides) -> ModelConf:
     """A preset's ModelConf, with top-level fields overridden (e.g. use_gcn=False)."""
     if name not in PRESETS:
         raise GablError(f"unknown model preset '{name}'", f"choose one of {', '.join(PRESETS)}")
-    d = copy.deepcopy(PRESETS[name])
+    d = {"fine_frame": ModelConf.fine_frame, **copy.deepcopy(PRESETS[name])}
     d.update(overrides)
     return ModelConf.from_dict(d)

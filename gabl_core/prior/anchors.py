@@ -159,6 +159,25 @@ def anchor_poses(tree: CenterlineTree, anchor_nodes: np.ndarray, anchor_edges: n
     return look_at(eye, target, roll), roll
 
 
+def reference_poses(anchor_poses: np.ndarray, canonical_from_ct: np.ndarray) -> np.ndarray:
+    """The anchors' roll-free reference frames, which the fine regressor's offsets are relative to.
+
+    anchor_poses: [K, 4, 4] T_ct_cam; canonical_from_ct: [4, 4] -> [K, 4, 4] T_ct_ref: each anchor's centre
+    and optical axis with the sampled roll replaced by an anatomical one: camera "up" as near as possible
+    to the canonical airway frame's +y (the axis across the carina's plane), or its -z (towards the
+    trachea) where the view runs within 8 degrees of that axis. The same in every patient (the canonical
+    frame is anatomical, unlike CT axes) and independent of the random anchor roll, so the offset's roll
+    and lateral translation mean the same thing in every airway (docs/model.md).
+    """
+    anchor_poses = np.asarray(anchor_poses, dtype=np.float64)
+    R_can = np.asarray(canonical_from_ct, dtype=np.float64)[:3, :3]
+    y_ct, up_z_ct = R_can.T @ np.array([0.0, 1.0, 0.0]), R_can.T @ np.array([0.0, 0.0, -1.0])
+    eye, view = anchor_poses[:, :3, 3], anchor_poses[:, :3, 2]
+    near_y = np.abs(view @ y_ct) > 0.99
+    up = np.where(near_y[:, None], up_z_ct[None], y_ct[None])
+    return look_at(eye, eye + view, 0.0, up_hint=up)
+
+
 def distance_to_tip(tree: CenterlineTree) -> np.ndarray:
     """[N] arc length (mm) from each node distally to its nearest tip (0 at the tips)."""
     order, parent = _topological_parents(tree)

@@ -18,6 +18,7 @@ from scipy.spatial import cKDTree
 from ..camera import Intrinsics
 from ..errors import ModelError
 from ..model.posevec import pose_from_vector, pose_vector   # numpy only: the 9-d vectors of the contract
+from ..prior.anchors import reference_poses
 from ..prior.bundle import PriorBundle
 from .fusion import Fusion, FusionConfig
 from .onnx_model import ModelInfo, load_model, zeros_state
@@ -35,7 +36,7 @@ class StepResult:
     anchor: int               # selected anchor index k
     branch: int               # branch id of the output camera centre (nearest centerline node)
     branch_name: str
-    T_detect: np.ndarray      # T_anchor[k] @ fine
+    T_detect: np.ndarray      # T_frame[k] @ fine (the anchor's reference frame, or its pose: ModelInfo.fine_frame)
     T_track: np.ndarray       # T_prev_output @ track (the detected pose on the first frame after a reset)
     position: int             # frames seen since reset, as fed to the model
     latency_ms: float         # model + decode + fusion time of this step
@@ -65,6 +66,9 @@ class Localizer:
         self._branches = {b.id: b for b in bundle.tree.branches}
         # CenterlineTree.nearest_branch, with its KD-tree built once instead of per frame (~1 ms each).
         self._nodes = cKDTree(bundle.tree.points)
+        # What the fine offsets are relative to, per anchor (training/data.py: fine_frames, the same rule).
+        self.fine_frames = (reference_poses(bundle.anchor_poses, bundle.canonical_from_ct)
+                            if info.fine_frame == "reference" else bundle.anchor_poses)
         self.embedding = self._anchor_embedding()
         self.reset()
 
@@ -119,7 +123,7 @@ class Localizer:
         self.position += 1
 
         k = int(out["anchor_index"].reshape(-1)[0])
-        T_detect = self.bundle.anchor_poses[k] @ pose_from_vector(out["fine_pose"].reshape(9), info.fine_scale_mm)
+        T_detect = self.fine_frames[k] @ pose_from_vector(out["fine_pose"].reshape(9), info.fine_scale_mm)
         cov_detect = covariance_from_logvar(float(out["fine_logvar"].reshape(-1)[0]), info.fine_scale_mm)
         cov_offset = covariance_from_logvar(float(out["track_logvar"].reshape(-1)[0]), info.track_scale_mm)
         if self.T_prev is None:

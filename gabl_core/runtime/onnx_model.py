@@ -51,6 +51,7 @@ class ModelInfo:
     anchor_scale_mm: float
     fine_scale_mm: float
     track_scale_mm: float
+    fine_frame: str = "anchor"   # "reference" | "anchor" (exports before the key existed: "anchor")
 
     @property
     def kv_shape(self) -> tuple[int, int, int, int]:
@@ -65,6 +66,8 @@ class ModelInfo:
         try:
             hw = lambda s: tuple(int(v) for v in s.split(","))  # noqa: E731
             scale = json.loads(meta["pose_scale"])
+            if meta.get("fine_frame", "anchor") not in ("reference", "anchor"):
+                raise ValueError(f"fine_frame '{meta['fine_frame']}' is neither 'reference' nor 'anchor'")
             return cls(gabl_version=meta["gabl_version"], preset=meta["preset"], input_size=hw(meta["input_size"]),
                        depth_size=hw(meta["depth_size"]),
                        intrinsics=Intrinsics.from_dict(json.loads(meta["intrinsics"])),
@@ -73,7 +76,7 @@ class ModelInfo:
                        num_layers=int(meta["num_layers"]), kv_heads=int(meta["kv_heads"]),
                        head_dim=int(meta["head_dim"]), model_hash=meta["model_hash"],
                        anchor_scale_mm=float(scale["pose_input_mm"]), fine_scale_mm=float(scale["fine_mm"]),
-                       track_scale_mm=float(scale["track_mm"]))
+                       track_scale_mm=float(scale["track_mm"]), fine_frame=meta.get("fine_frame", "anchor"))
         except (ValueError, KeyError, TypeError) as e:
             raise ModelError(f"{where} has unreadable metadata ({type(e).__name__}: {e})", EXPORT_FIX) from None
 
