@@ -45,13 +45,18 @@ def test_evaluate_table_json_and_plots(model_dir, dataset, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "ATE_trans" in out and "SR-10" in out and "branch_acc" in out and "case_0001" in out
     rows = {(r["case"], r["estimate"]): r for r in last_json(out)["rows"]}
-    assert set(rows) == {(c, e) for c in ("case_0000", "case_0001", "mean") for e in ("fused", "detect", "track")}
+    assert set(rows) == {(c, e) for c in ("case_0000", "case_0001", "mean") for e in ("fused", "detect", "track", "carina")}
     a, b, m = rows["case_0000", "detect"], rows["case_0001", "detect"], rows["mean", "detect"]
     assert a["ATE_trans"] == pytest.approx(3.0) and a["SR-5"] == 100.0 and a["SR-10"] == 100.0
     assert b["ATE_trans"] == pytest.approx(7.0) and b["SR-5"] == 0.0 and b["SR-10"] == 100.0
     assert m["frames"] == 40 and m["ATE_trans"] == pytest.approx(5.0) and m["SR-5"] == 50.0
     assert a["ATE_rot"] == pytest.approx(0.0, abs=1e-4)
     assert rows["case_0000", "fused"]["fps"] > 0 and 0 <= rows["mean", "fused"]["track_%"] <= 100
+    # the model-free reference: a constant pose at the carina
+    from gabl_core.prior.bundle import PriorBundle
+    T = np.load(dataset / "case_0000" / "poses.npy")
+    carina = np.linalg.inv(PriorBundle.load(dataset / "case_0000" / "prior.npz").canonical_from_ct)[:3, 3]
+    assert rows["case_0000", "carina"]["ATE_trans"] == pytest.approx(np.linalg.norm(T[:, :3, 3] - carina, axis=1).mean())
     assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == [
         "case_0000_error.png", "case_0000_trajectory.png", "case_0001_error.png", "case_0001_trajectory.png"]
 

@@ -6,7 +6,9 @@
 --data is one case or a folder of cases (docs/architecture.md, "Dataset on disk"). Each case runs
 through the onnxruntime Localizer frame by frame, exactly as the ROS node does (prepare_image ->
 step -> fusion). Rows per case: the fused output, and from the same run the detector alone and the
-tracker alone (the tracker's offsets chained from the first detection). The mean row pools all frames.
+tracker alone (the tracker's offsets chained from the first detection), and a model-free reference,
+"carina": a constant pose at the carina looking down the trachea (what a model must beat to know anything
+about where the scope is). The mean row pools all frames.
 --bag compares /bronchoscope/pose with /bronchoscope/pose_gt by header stamp (metres -> mm).
 """
 from __future__ import annotations
@@ -89,11 +91,18 @@ def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_
                    np.asarray(branch_gt[:n]), seconds, bundle)
 
 
+def estimates(run: CaseRun) -> dict[str, np.ndarray]:
+    """name -> [N, 4, 4] poses: the three of the run and the constant carina reference."""
+    carina = np.linalg.inv(run.bundle.canonical_from_ct)     # the canonical frame: at the carina, z distal
+    return {"fused": run.T_fused, "detect": run.T_detect, "track": run.T_track_only,
+            "carina": np.broadcast_to(carina, run.T_gt.shape)}
+
+
 def case_rows(run: CaseRun) -> list[dict]:
     from gabl_core.runtime.metrics import summarize
     fps = len(run.T_gt) / max(run.seconds, 1e-9)
     rows = []
-    for name, T in (("fused", run.T_fused), ("detect", run.T_detect), ("track", run.T_track_only)):
+    for name, T in estimates(run).items():
         row = {"case": run.name, "estimate": name, **summarize(T, run.T_gt, run.bundle.tree, run.branch_gt)}
         if name == "fused":
             row.update({"track_%": 100.0 * float(run.tracked.mean()), "fps": fps})
@@ -105,10 +114,11 @@ def mean_rows(runs: list[CaseRun]) -> list[dict]:
     """Pooled over all frames of all cases (branch accuracy per case tree, frame-weighted)."""
     from gabl_core.runtime.metrics import branch_hits, summarize
     rows = []
-    for name, attr in (("fused", "T_fused"), ("detect", "T_detect"), ("track", "T_track_only")):
-        est = np.concatenate([getattr(r, attr) for r in runs])
+    per_run = [estimates(r) for r in runs]
+    for name in per_run[0]:
+        est = np.concatenate([e[name] for e in per_run])
         row = {"case": "mean", "estimate": name, **summarize(est, np.concatenate([r.T_gt for r in runs]))}
-        hits = np.concatenate([branch_hits(getattr(r, attr), r.bundle.tree, r.branch_gt) for r in runs])
+        hits = np.concatenate([branch_hits(e[name], r.bundle.tree, r.branch_gt) for e, r in zip(per_run, runs)])
         row["branch_acc"] = 100.0 * float(hits.mean())
         if name == "fused":
             row["track_%"] = 100.0 * float(np.concatenate([r.tracked for r in runs]).mean())
