@@ -39,6 +39,23 @@ def test_train_and_resume(data, tmp_path):
     assert main(args + ["--steps", "8", "--resume", "--no-gcn"]) == 2
 
 
+def test_init_starts_from_a_checkpoints_weights(data, tmp_path):
+    """--init: weights from another run, step 0, a new schedule; another configuration is refused."""
+    args = ["train", "--preset", "tiny", "--data", str(data), "--clip-len", "8", "--log-every", "1", "--no-progress"]
+    assert main(args + ["--out", str(tmp_path / "a"), "--steps", "2"]) == 0
+    first = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)
+    assert main(args + ["--out", str(tmp_path / "b"), "--steps", "1", "--lr", "0",
+                        "--init", str(tmp_path / "a" / "checkpoint.pt")]) == 0
+    second = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)
+    assert second["step"] == 1
+    # lr 0 (warmup from 0): the weights are the initial checkpoint's
+    for k, v in first["model"].items():
+        if v.dtype.is_floating_point and "running" not in k:
+            assert torch.equal(v, second["model"][k]), k
+    assert main(args + ["--out", str(tmp_path / "c"), "--steps", "1", "--no-gcn",
+                        "--init", str(tmp_path / "a" / "checkpoint.pt")]) == 2
+
+
 def test_ablation_switches_train(data, tmp_path):
     run = tmp_path / "abl"
     assert main(["train", "--preset", "tiny", "--data", str(data), "--out", str(run), "--clip-len", "8",

@@ -93,8 +93,12 @@ def load_checkpoint(path: Path) -> dict:
 
 
 def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, resume: bool = False,
-          progress: bool = True) -> dict:
-    """Train; returns {"step", "frames_per_s", "losses"} of the last logged window (rank 0)."""
+          progress: bool = True, init: Path | None = None) -> dict:
+    """Train; returns {"step", "frames_per_s", "losses"} of the last logged window (rank 0).
+
+    init: a checkpoint whose weights start this run (fine-tuning or continuing across sessions with a
+    new schedule: fresh optimiser, step 0); `resume` continues this run's own checkpoint instead.
+    """
     import numpy as np
     import torch
     import torch.distributed as dist
@@ -121,6 +125,14 @@ def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, r
     optim = torch.optim.AdamW(model.parameters(), lr=train_conf.lr, betas=tuple(train_conf.betas),
                               weight_decay=train_conf.weight_decay)
     start = 0
+    if init is not None and not (resume and ckpt_path.is_file()):
+        state = load_checkpoint(init)
+        if state["model_conf"] != model_conf.to_dict():
+            raise GablError(f"{init} was trained with another model configuration",
+                            "pass --init a checkpoint of the same --preset and switches")
+        model.load_state_dict(state["model"])
+        if rank == 0:
+            print(f"weights from {init} (step {state['step']}); new optimiser and schedule")
     if resume and ckpt_path.is_file():
         state = load_checkpoint(ckpt_path)
         if state["model_conf"] != model_conf.to_dict():
@@ -225,6 +237,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, type=Path, help="RUN_DIR: checkpoint.pt, log.csv, config.json")
     p.add_argument("--steps", type=int, default=TrainConf.steps)
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
+    p.add_argument("--init", type=Path, default=None,
+                   help="start from this checkpoint's weights (same preset), with a new optimiser and lr schedule")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--lr", type=float, default=TrainConf.lr)
     p.add_argument("--warmup", type=int, default=TrainConf.warmup)
@@ -266,7 +280,8 @@ def main(argv: list[str], prog: str = "gabl train") -> int:
         raise GablError(f"--label-sigma must be >= 0 mm (got {args.label_sigma})", "pass 0 for one-hot labels or a width in mm")
     clip_conf = ClipConf(clip_len=args.clip_len, clips_per_batch=args.batch, cases_per_batch=args.cases_per_batch,
                          label_sigma_mm=args.label_sigma)
-    train(args.data, args.out, model_conf, train_conf, clip_conf, resume=args.resume, progress=not args.no_progress)
+    train(args.data, args.out, model_conf, train_conf, clip_conf, resume=args.resume, progress=not args.no_progress,
+          init=args.init)
     return 0
 
 
