@@ -66,6 +66,30 @@ def test_trajectory_stays_inside_lumen_and_is_seeded():
     assert not np.allclose(a, sample_trajectory(tree, clear, 50, 8).poses)
 
 
+def test_clips_that_start_later_reach_the_bronchi():
+    """start_s: the clip begins seconds into the procedure (beyond the trachea), still inside the lumen."""
+    from dataclasses import replace as dc_replace
+
+    from gabl_core.sim.trajectory import LumenClearance, TrajectoryConf, sample_trajectory
+    mesh, tree = y_airway()
+    clear = LumenClearance(mesh)
+    trachea = tree.branches[[b.parent for b in tree.branches].index(-1)].id
+    late = dc_replace(TrajectoryConf(), start_s=(8.0, 20.0))
+    share = []
+    for conf in (TrajectoryConf(), late):
+        in_trachea = []
+        for seed in range(4):
+            tr = sample_trajectory(tree, clear, 90, seed, conf)
+            assert len(tr.poses) == len(tr.speed) == 90
+            assert clear.exact(tr.poses[:, :3, 3]).min() >= conf.min_clearance_mm
+            in_trachea.append(tree.nearest_branch(tr.poses[:, :3, 3]) == trachea)
+        share.append(np.mean(in_trachea))
+    assert share[0] > 0.9 and share[1] < 0.6, share
+    # the default stream is untouched by the option's existence
+    assert np.array_equal(sample_trajectory(tree, clear, 30, 5).poses,
+                          sample_trajectory(tree, clear, 30, 5, dc_replace(TrajectoryConf(), start_s=(0.0, 0.0))).poses)
+
+
 def test_target_inside_is_reached_and_outside_is_an_error():
     from gabl_core.sim.trajectory import LumenClearance, sample_trajectory
 
@@ -213,6 +237,8 @@ def test_cli_errors_are_clear(tmp_path, y_case, capsys):
     assert not (tmp_path / "t" / "case_0000").exists()
     assert _cli([*args, "--out", str(tmp_path / "t2"), "--target", "1,2"]) == 2
     assert "not a point" in capsys.readouterr().err
+    assert _cli([*args, "--out", str(tmp_path / "t3"), "--start-s", "5,1"]) == 2
+    assert "--start-s" in capsys.readouterr().err
 
 
 def test_parallel_cases_match_the_serial_ones(tmp_path, y_case):

@@ -24,6 +24,9 @@ def parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--size", type=int, default=256, help="rendered image size (default 256)")
     p.add_argument("--fov", type=float, help="horizontal field of view in degrees (default: SNRLab's scope, "
                    "Intrinsics.snrlab() scaled to --size, about 76 degrees)")
+    p.add_argument("--start-s", metavar="MIN[,MAX]",
+                   help="each clip starts this many seconds into the procedure (uniform; default 0: in the upper "
+                        "trachea). Training data: 0,60, so the clips cover the bronchi, not only the trachea")
     p.add_argument("--distortion", metavar="K1[,K2]", help="radial distortion of the RGB frames (normalised "
                    "coordinates; depth stays pinhole; write negative values as --distortion=-0.2,0.05); recorded in meta.json")
     p.add_argument("--bag", action="store_true", help="also write OUT/case_XXXX/bag (rosbag2 MCAP)")
@@ -135,6 +138,15 @@ def main(argv: list[str], prog: str = "gabl simulate") -> int:
     from ..camera import Intrinsics
     conf = SimConf(size=args.size, bag=args.bag or args.compressed, compressed=args.compressed,
                    intrinsics=None if args.fov is None else Intrinsics.from_fov(args.size, args.fov))
+    if args.start_s:
+        try:
+            lo, hi = ([float(v) for v in args.start_s.split(",")] * 2)[:2]
+        except ValueError:
+            lo = hi = float("nan")
+        if not (0 <= lo <= hi < float("inf")):
+            raise GablError(f"--start-s '{args.start_s}' is not MIN[,MAX] seconds with 0 <= MIN <= MAX",
+                            "pass e.g. --start-s 0,60")
+        conf = replace(conf, trajectory=replace(conf.trajectory, start_s=(lo, hi)))
     if args.distortion:
         try:
             k = [float(v) for v in args.distortion.split(",")] + [0.0]

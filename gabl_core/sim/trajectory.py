@@ -35,6 +35,10 @@ class TrajectoryConf:
     max_speed_mm_s: float = 15.0
     speed_smooth_s: float = 0.15                      # Gaussian sigma on the speed (acceleration)
     start_fraction: tuple[float, float] = (0.1, 0.3)  # start this far down the trachea
+    # The recorded clip begins this many seconds into the procedure (uniform in [min, max]; (0, 0): at
+    # the start, in the upper trachea). Short clips from the start stay in the trachea (97% of frames
+    # for 8 s clips), so training data starts 0-60 s in.
+    start_s: tuple[float, float] = (0.0, 0.0)
     min_lumen_radius_mm: float = 2.0                  # the scope does not enter thinner airways
     min_clearance_mm: float = 1.0                     # camera centre to the wall, always
     clearance_margin_mm: float = 0.5                  # kept on top, for the sampled-surface estimate
@@ -246,7 +250,9 @@ def sample_trajectory(tree: CenterlineTree, clearance: LumenClearance, num_frame
     rng = np.random.default_rng(seed)
     planner = RoutePlanner(tree, conf)
     goal = None if target is None else planner.target_node(target)
-    n = int(num_frames)
+    # Frames before the clip are simulated, not rendered (drawn only when asked: default streams unchanged).
+    skip = int(rng.uniform(*conf.start_s) * conf.fps) if conf.start_s[1] > 0 else 0
+    n = int(num_frames) + skip
     base = _speed_profile(rng, n, conf)
     reach = float(np.abs(base).sum() / conf.fps) * conf.trachea_speedup
     walk = planner.route(rng, reach + 2 * conf.tangent_window_mm + 1.0, goal)
@@ -348,4 +354,4 @@ def sample_trajectory(tree: CenterlineTree, clearance: LumenClearance, num_frame
     roll = rng.uniform(0, 2 * np.pi) + np.cumsum(
         np.radians(conf.roll_rate_std_deg_s) * _smooth_noise(rng, n, sigma)[:, 0]) / conf.fps
     poses = look_at(eye, eye + view, roll, up_hint=up)
-    return Trajectory(poses=poses, route_s=s, speed=speed, clearance=d, fps=conf.fps)
+    return Trajectory(poses=poses[skip:], route_s=s[skip:], speed=speed[skip:], clearance=d[skip:], fps=conf.fps)
