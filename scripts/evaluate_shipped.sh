@@ -1,16 +1,20 @@
 #!/usr/bin/env bash
-# The model card's accuracy tables: the shipped model on held-out simulated cases.
+# The model card's accuracy tables: the shipped model (or MODEL_DIR=...) on held-out simulated cases.
 # Reproduce the data first (see docs/model_card.md):
-#   gabl simulate --cases 4 --frames 300 --seed 5000 --size 128 --out data/eval_procedural
+#   gabl simulate --cases 4 --frames 1800 --seed 5000 --size 128 --out data/eval_procedural_60s
+#   gabl simulate --airways data/real_airways.txt --frames 1800 --seed 7000 --size 128 --out data/eval_real_60s
+#   gabl simulate --cases 4 --frames 300 --seed 5000 --size 128 --out data/eval_procedural    # the first, short sets
 #   gabl simulate --airways data/real_airways.txt --frames 300 --seed 7000 --size 128 --out data/eval_real
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
 mkdir -p docs/results
-for set in eval_procedural eval_real; do
-  out=docs/results/$set.txt
-  { echo "# gabl evaluate --data data/$set --json   ($(date -u '+%Y-%m-%d %H:%M UTC'), $(hostname), $(nproc) cores)"
-    gabl evaluate --data "data/$set" --plots "data/plots_$set" --json; } > "$out.partial"
+model=()
+[[ -n "${MODEL_DIR:-}" ]] && model=(--model "$MODEL_DIR")
+for set in ${SETS:-eval_procedural_60s eval_real_60s eval_procedural eval_real}; do
+  out=docs/results/${PREFIX:-}$set.txt
+  { echo "# gabl evaluate ${model[*]} --data data/$set --json   ($(date -u '+%Y-%m-%d %H:%M UTC'), $(hostname), $(nproc) cores)"
+    gabl evaluate "${model[@]}" --data "data/$set" --plots "data/plots_${PREFIX:-}$set" --json; } > "$out.partial"
   mv "$out.partial" "$out"
-  cat "$out"
+  grep -E "^(mean|case) " "$out"
 done

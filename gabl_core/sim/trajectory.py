@@ -268,6 +268,8 @@ def sample_trajectory(tree: CenterlineTree, clearance: LumenClearance, num_frame
         speed[k] = float(np.clip(v, -conf.max_speed_mm_s, conf.max_speed_mm_s))
         if k:
             s[k] = max(s[k - 1] + speed[k - 1] / conf.fps, 0.0)
+    # Only the recorded clip gets poses (the clearance checks are the costly part).
+    s, speed, n = s[skip:], speed[skip:], int(num_frames)
 
     P = tree.points[walk]
     R = tree.radii[walk]
@@ -354,4 +356,4 @@ def sample_trajectory(tree: CenterlineTree, clearance: LumenClearance, num_frame
     roll = rng.uniform(0, 2 * np.pi) + np.cumsum(
         np.radians(conf.roll_rate_std_deg_s) * _smooth_noise(rng, n, sigma)[:, 0]) / conf.fps
     poses = look_at(eye, eye + view, roll, up_hint=up)
-    return Trajectory(poses=poses[skip:], route_s=s[skip:], speed=speed[skip:], clearance=d[skip:], fps=conf.fps)
+    return Trajectory(poses=poses, route_s=s, speed=speed, clearance=d, fps=conf.fps)
