@@ -114,3 +114,23 @@ def test_soft_anchor_targets():
     assert (onehot.argmax(1) == hard).all() and onehot.sum() == 7 and onehot.max() == 1
     logits = torch.randn(7, 20)
     assert torch.allclose(F.cross_entropy(logits, torch.as_tensor(onehot)), F.cross_entropy(logits, torch.as_tensor(hard)))
+
+
+def test_coarse_loss_uses_the_soft_target():
+    """gabl_losses: with anchor_target in the batch the coarse term is -sum q log p, not the hard CE."""
+    import torch.nn.functional as F
+
+    from gabl_core.model.losses import gabl_losses
+
+    class NoHeads:
+        matcher = None
+    torch.manual_seed(0)
+    logits = torch.randn(1, 5, 7)
+    label = torch.randint(0, 7, (1, 5))
+    q = torch.softmax(torch.randn(1, 5, 7), -1)
+    out = {"anchor_logits": logits}
+    soft = gabl_losses(NoHeads(), out, {"anchor_label": label, "anchor_target": q})["coarse"]
+    hard = gabl_losses(NoHeads(), out, {"anchor_label": label})["coarse"]
+    expect = -(q * F.log_softmax(logits, -1)).sum(-1).mean()
+    assert torch.allclose(soft, expect) and not torch.allclose(soft, hard)
+    assert torch.allclose(hard, F.cross_entropy(logits[0], label[0]))

@@ -18,7 +18,7 @@ from gabl_core.camera import Intrinsics
 from gabl_core.errors import GablError
 from gabl_core.model.posevec import pose_vector, relative_vector
 from gabl_core.model.presets import ModelConf
-from gabl_core.prior.anchors import reference_poses
+from gabl_core.prior.anchors import fine_frames
 from gabl_core.prior.bundle import PriorBundle
 
 
@@ -69,13 +69,6 @@ def soft_anchor_targets(poses: np.ndarray, anchor_poses: np.ndarray, view_mm: fl
     return (w / w.sum(1, keepdims=True)).astype(np.float32)
 
 
-def fine_frames(prior: PriorBundle, model: ModelConf) -> np.ndarray:
-    """[K, 4, 4] the frames the fine offsets are relative to (ModelConf.fine_frame)."""
-    if model.fine_frame == "reference":
-        return reference_poses(prior.anchor_poses, prior.canonical_from_ct)
-    return prior.anchor_poses
-
-
 class Case:
     """One simulated case, memory-mapped. Frame arrays: rgb [N, H, W, 3] uint8, depth [N, h, w] mm,
     poses [N, 4, 4] T_ct_cam; prior: its PriorBundle."""
@@ -106,7 +99,7 @@ class Case:
         self.labels = anchor_labels(self.poses, self.prior.anchor_poses, clip.label_view_mm)
         self.pose_in = pose_vector(C @ self.poses, model.translation_scale_mm)
         self.match_pose = pose_vector(C @ self.poses, model.match_scale_mm)
-        self.fine_target = relative_vector(fine_frames(self.prior, model)[self.labels], self.poses, model.fine_scale_mm)
+        self.fine_target = relative_vector(fine_frames(self.prior.anchor_poses, C, model.fine_frame)[self.labels], self.poses, model.fine_scale_mm)
         self.anchor_pose = pose_vector(C @ self.prior.anchor_poses, model.translation_scale_mm)
         self.adjacency = self.prior.anchor_adjacency()
         self.anchor_depth = self.prior.anchor_depths.astype(np.float32)[:, None]

@@ -178,6 +178,16 @@ def reference_poses(anchor_poses: np.ndarray, canonical_from_ct: np.ndarray) -> 
     return look_at(eye, eye + view, 0.0, up_hint=up)
 
 
+def fine_frames(anchor_poses: np.ndarray, canonical_from_ct: np.ndarray, fine_frame: str) -> np.ndarray:
+    """[K, 4, 4] the frames the fine offsets are relative to: reference_poses for "reference", the anchor
+    poses themselves for "anchor" (ModelConf.fine_frame; the ONNX metadata of the same name)."""
+    if fine_frame == "reference":
+        return reference_poses(anchor_poses, canonical_from_ct)
+    if fine_frame == "anchor":
+        return np.asarray(anchor_poses, dtype=np.float64)
+    raise ValueError(f"fine_frame must be 'reference' or 'anchor', got '{fine_frame}'")
+
+
 def distance_to_tip(tree: CenterlineTree) -> np.ndarray:
     """[N] arc length (mm) from each node distally to its nearest tip (0 at the tips)."""
     order, parent = _topological_parents(tree)

@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 from ..camera import Intrinsics
 from ..errors import ModelError
 from ..model.posevec import pose_from_vector, pose_vector   # numpy only: the 9-d vectors of the contract
-from ..prior.anchors import reference_poses
+from ..prior.anchors import fine_frames
 from ..prior.bundle import PriorBundle
 from .fusion import Fusion, FusionConfig
 from .onnx_model import ModelInfo, load_model, zeros_state
@@ -66,9 +66,8 @@ class Localizer:
         self._branches = {b.id: b for b in bundle.tree.branches}
         # CenterlineTree.nearest_branch, with its KD-tree built once instead of per frame (~1 ms each).
         self._nodes = cKDTree(bundle.tree.points)
-        # What the fine offsets are relative to, per anchor (training/data.py: fine_frames, the same rule).
-        self.fine_frames = (reference_poses(bundle.anchor_poses, bundle.canonical_from_ct)
-                            if info.fine_frame == "reference" else bundle.anchor_poses)
+        # What the fine offsets are relative to, per anchor (the function training uses too).
+        self.fine_frames = fine_frames(bundle.anchor_poses, bundle.canonical_from_ct, info.fine_frame)
         self.embedding = self._anchor_embedding()
         self.reset()
 
