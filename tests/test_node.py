@@ -144,11 +144,15 @@ def pose_mm(msg) -> np.ndarray:
     return pose_from_msg_m_to_mm(msg.pose)
 
 
-def send_paced(client, rgbs, stamps, period=1 / 30):
-    t0 = time.monotonic()
-    for i, (f, s) in enumerate(zip(rgbs, stamps)):
+def send_in_step(client, rgbs, stamps, timeout=5.0):
+    """Send each frame once the previous one has its pose.
+
+    The node drops frames that arrive while it is busy (by design, see the burst test), so a
+    test that needs every frame processed in order must not depend on the machine keeping up.
+    """
+    for f, s in zip(rgbs, stamps):
         client.send(f, int(s))
-        time.sleep(max(0.0, t0 + (i + 1) * period - time.monotonic()))
+        assert client.wait(lambda: int(s) in client.stamps()[-3:], timeout), f"frame {int(s)} got no pose in {timeout} s"
 
 
 def test_outputs_match_offline_runtime(node, client, assets):
@@ -156,7 +160,7 @@ def test_outputs_match_offline_runtime(node, client, assets):
     rgbs = rf.frames(20, seed=1)
     stamps = STAMP0 + np.arange(20) * DT
     n0 = len(client.poses)
-    send_paced(client, rgbs, stamps)
+    send_in_step(client, rgbs, stamps)
     assert client.wait(lambda: len(client.poses) >= n0 + 20), f"{len(client.poses) - n0} of 20 poses"
     got = client.poses[n0:n0 + 20]
     assert client.stamps()[n0:n0 + 20] == stamps.tolist()
@@ -246,17 +250,17 @@ def test_time_going_back_resets_state_and_reset_service(node, client, assets):
     resets0 = int(client.diag["resets"])
     base = STAMP0 + 50_000 * DT
     n0 = len(client.poses)
-    send_paced(client, rgbs, base + np.arange(6) * DT)
+    send_in_step(client, rgbs, base + np.arange(6) * DT)
     assert client.wait(lambda: len(client.poses) >= n0 + 6)
     # A looped bag: the stamps start again from an earlier time.
     back = base - 1000 * DT + np.arange(6) * DT
-    send_paced(client, rgbs, back)
+    send_in_step(client, rgbs, back)
     assert client.wait(lambda: len(client.poses) >= n0 + 12), node.output[-3000:]
     assert client.wait(lambda: int(client.diag["resets"]) == resets0 + 1, 3), client.diag
     T_fresh = offline(*assets, rgbs)      # what a localizer that starts at this frame outputs
     np.testing.assert_allclose(np.stack([pose_mm(m) for m in client.poses[n0 + 6:n0 + 12]]), T_fresh, atol=1e-3)
     client.reset_state()    # ~/reset (std_srvs/Trigger)
-    send_paced(client, rgbs[:1], [back[-1] + DT])
+    send_in_step(client, rgbs[:1], [back[-1] + DT])
     assert client.wait(lambda: int(client.diag["resets"]) == resets0 + 2, 3), client.diag
     assert node.alive()
 
