@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("training.train", "train a GABL model (torch; torchrun for several processes)"),
     "export": ("training.export", "export a checkpoint to the two ONNX graphs"),
     "evaluate": ("training.evaluate", "accuracy of a model on simulated cases or a recorded bag"),
+    "diagnose": ("training.diagnose", "does a trained checkpoint use the images (collapse, image gain)"),
     "replay": ("bags.replay", "publish a rosbag2 MCAP with its original timing"),
     "record": ("bags.record", "record topics to a rosbag2 MCAP"),
     "demo": ("gabl_ros.demo", "the localizer on the bundled demo, end to end"),

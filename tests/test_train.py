@@ -56,6 +56,20 @@ def test_init_starts_from_a_checkpoints_weights(data, tmp_path):
                         "--init", str(tmp_path / "a" / "checkpoint.pt")]) == 2
 
 
+def test_fine_frame_option_and_checkpoints_that_predate_it(data, tmp_path):
+    """--fine-frame picks the fine offsets' frame; a checkpoint saved before the setting existed (no
+    key: 'anchor') continues with --fine-frame anchor and is refused for the presets' 'reference'."""
+    args = ["train", "--preset", "tiny", "--data", str(data), "--clip-len", "8", "--log-every", "1",
+            "--no-progress", "--steps", "1"]
+    assert main(args + ["--out", str(tmp_path / "a"), "--fine-frame", "anchor"]) == 0
+    state = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)
+    assert state["model_conf"]["fine_frame"] == "anchor"
+    del state["model_conf"]["fine_frame"]
+    torch.save(state, tmp_path / "old.pt")
+    assert main(args + ["--out", str(tmp_path / "b"), "--fine-frame", "anchor", "--init", str(tmp_path / "old.pt")]) == 0
+    assert main(args + ["--out", str(tmp_path / "c"), "--init", str(tmp_path / "old.pt")]) == 2
+
+
 def test_ablation_switches_train(data, tmp_path):
     run = tmp_path / "abl"
     assert main(["train", "--preset", "tiny", "--data", str(data), "--out", str(run), "--clip-len", "8",

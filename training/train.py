@@ -92,6 +92,12 @@ def load_checkpoint(path: Path) -> dict:
         raise GablError(f"{path} is not a readable checkpoint ({type(e).__name__})", "pass a RUN_DIR/checkpoint.pt") from None
 
 
+def _same_conf(saved: dict, model_conf) -> bool:
+    """Compare as ModelConf, so a checkpoint saved before a setting existed reads with its default."""
+    from gabl_core.model.presets import ModelConf
+    return ModelConf.from_dict(saved).to_dict() == model_conf.to_dict()
+
+
 def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, resume: bool = False,
           progress: bool = True, init: Path | None = None) -> dict:
     """Train; returns {"step", "frames_per_s", "losses"} of the last logged window (rank 0).
@@ -127,7 +133,7 @@ def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, r
     start = 0
     if init is not None and not (resume and ckpt_path.is_file()):
         state = load_checkpoint(init)
-        if state["model_conf"] != model_conf.to_dict():
+        if not _same_conf(state["model_conf"], model_conf):
             raise GablError(f"{init} was trained with another model configuration",
                             "pass --init a checkpoint of the same --preset and switches")
         model.load_state_dict(state["model"])
@@ -135,7 +141,7 @@ def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, r
             print(f"weights from {init} (step {state['step']}); new optimiser and schedule")
     if resume and ckpt_path.is_file():
         state = load_checkpoint(ckpt_path)
-        if state["model_conf"] != model_conf.to_dict():
+        if not _same_conf(state["model_conf"], model_conf):
             raise GablError(f"{ckpt_path} was trained with another model configuration",
                             "resume with the same --preset and switches, or choose another --out")
         model.load_state_dict(state["model"])
@@ -230,6 +236,8 @@ def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, r
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
+    from gabl_core.model.presets import FINE_FRAMES
+
     from .data import ClipConf
     p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", default="realtime", help="model preset (gabl_core/model/presets.py)")
@@ -250,6 +258,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--label-sigma", type=float, default=ClipConf.label_sigma_mm,
                    help="soft coarse target width (mm); 0: one-hot nearest anchor")
     p.add_argument("--fine-anchor", choices=("gt", "pred"), default="gt")
+    p.add_argument("--fine-frame", choices=FINE_FRAMES, default=None,
+                   help="fine offsets relative to the anchor's roll-free 'reference' frame (the presets') or its 'anchor' pose")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     p.add_argument("--no-progress", action="store_true")
     for s in ("gcn", "regressor", "tracker", "matcher"):
@@ -270,8 +280,9 @@ def main(argv: list[str], prog: str = "gabl train") -> int:
                     ("--cases-per-batch", args.cases_per_batch)):
         if v < 1:
             raise GablError(f"{name} must be at least 1 (got {v})", f"pass a positive {name}")
+    frame = {} if args.fine_frame is None else {"fine_frame": args.fine_frame}
     model_conf = get_preset(args.preset, use_gcn=not args.no_gcn, use_regressor=not args.no_regressor,
-                            use_tracker=not args.no_tracker, use_matcher=not args.no_matcher)
+                            use_tracker=not args.no_tracker, use_matcher=not args.no_matcher, **frame)
     if args.clip_len > model_conf.transformer.window:
         print(f"note: clips of {args.clip_len} frames exceed the window {model_conf.transformer.window}", file=sys.stderr)
     train_conf = replace(TrainConf(), steps=args.steps, seed=args.seed, lr=args.lr, warmup=args.warmup,

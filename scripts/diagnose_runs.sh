@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# The model card's collapse table: `gabl diagnose` for each training run on held-out airways.
+# RUNS: run folders under data/runs (their checkpoint.pt); DATA: the held-out cases
+# (gabl simulate --cases 4 --frames 900 --seed 6000 --size 128 --out data/val_procedural_60s).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source scripts/env.sh
+data=${DATA:-data/val_procedural_60s}
+out=docs/results/diagnose_$(basename "$data").txt
+mkdir -p docs/results
+{ echo "# gabl diagnose --checkpoint data/runs/RUN/checkpoint.pt --data $data   ($(date -u '+%Y-%m-%d %H:%M UTC'), $(hostname), $(nproc) cores)"
+  for run in ${RUNS:-rt_main rt_v2 rt_v3 rt_v4 probeA probeE probeF}; do
+    echo "## $run"
+    gabl diagnose --checkpoint "data/runs/$run/checkpoint.pt" --data "$data"
+  done; } > "$out.partial"
+mv "$out.partial" "$out"
+cat "$out"

@@ -1,0 +1,56 @@
+"""`gabl diagnose`: it tells a model that uses the frames from one whose output ignores them."""
+import json
+
+import torch
+
+from gabl_core.cli import main
+from gabl_core.model.gabl import GABL
+from gabl_core.model.presets import get_preset
+from model_data import make_dataset
+from training.data import Case, ClipConf, find_cases
+from training.diagnose import diagnose
+
+
+def _cases(tmp_path, n=2):
+    conf, clip = get_preset("tiny"), ClipConf(clip_len=8)
+    return [Case(p, conf, clip) for p in find_cases(make_dataset(tmp_path / "d", cases=n))], conf, clip
+
+
+def test_a_collapsed_model_reads_zero_and_a_live_one_does_not(tmp_path):
+    cases, conf, clip = _cases(tmp_path)
+    torch.manual_seed(0)
+    live = GABL(conf)
+    with torch.no_grad():    # random weights that let the frames through strongly
+        live.rgb_encoder.fc.weight.mul_(30.0)
+        live.graph_encoder.layers[-1].weight.mul_(300.0)   # anchor embeddings large enough for sharp logits
+        live.tracker.mlp[-1].weight.normal_()               # the head starts at zero (heads.PoseHead)
+    res = diagnose(live, cases, conf, clip, batches=2)
+    assert res["z_video_variation"] > 0.05 and res["residual_frame_norm"] > 0.05 * res["residual_constant_norm"]
+    assert abs(res["image_gain_nats"]) > 1e-3 and abs(res["track_image_gain"]) > 1e-4
+    # The RGB encoder's output zeroed: every frame gives the same z_video, so the frames are worth nothing.
+    with torch.no_grad():
+        live.rgb_encoder.fc.weight.zero_()
+        live.rgb_encoder.fc.bias.zero_()
+    res = diagnose(live, cases, conf, clip, batches=2)
+    assert res["z_video_variation"] < 1e-5 and res["residual_frame_norm"] < 1e-4 * res["residual_constant_norm"]
+    assert abs(res["image_gain_nats"]) < 1e-5 and abs(res["track_image_gain"]) < 1e-6
+    assert res["anchor_error_mm"] >= 0
+
+
+def test_cli_table_json_and_errors(tmp_path, capsys):
+    data = make_dataset(tmp_path / "data", cases=2)
+    run = tmp_path / "run"
+    assert main(["train", "--preset", "tiny", "--data", str(data), "--out", str(run), "--clip-len", "8",
+                 "--steps", "2", "--log-every", "1", "--no-progress"]) == 0
+    capsys.readouterr()
+    args = ["diagnose", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data), "--batches", "1"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "(step 2) on 2 cases" in out and "image_gain_nats" in out and "z_video_variation" in out
+    assert main(args + ["--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["step"] == 2 and res["cases"] == 2 and "track_image_gain" in res
+    assert main(["diagnose", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data / "case_0000")]) == 2
+    assert "at least 2 cases" in capsys.readouterr().err
+    assert main(["diagnose", "--checkpoint", str(tmp_path / "none.pt"), "--data", str(data)]) == 2
+    assert "does not exist" in capsys.readouterr().err

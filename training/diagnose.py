@@ -1,0 +1,144 @@
+"""`gabl diagnose`: does a trained model use the images at all?
+
+    gabl diagnose --checkpoint RUN_DIR/checkpoint.pt --data DIR [--batches 8] [--json]
+
+A model that only learned where scopes usually are scores like a constant guess (`gabl evaluate`'s
+`carina` row), and the losses alone do not tell that apart from slow learning. This command measures
+it directly, on clips drawn as in training, in eval mode (as exported):
+
+- `z_video_variation`: mean over frames of |z_video - mean| / |mean| (mean over the batch's frames).
+  Near 0: the Transformer's output is the same vector whatever the frame (collapsed).
+- `coarse_ce` and `coarse_ce_other_frames`: the coarse cross-entropy against the soft targets with the
+  clip's own frames, and with the frames of a clip of another case in their place (same anchors,
+  same targets). `image_gain_nats` is the difference: about 0 means the coarse head ignores the image.
+- `residual_constant_norm`, `residual_frame_norm`: the Transformer's residual stream before its final
+  RMSNorm, split into the part common to the batch's frames and the rest (a large common part is how
+  the output collapses: the norm divides both by the total).
+- `anchor_error_mm`: median distance from the predicted anchor to the camera.
+- `track_mse` and `track_mse_other_frames`, `track_image_gain`: the same for the tracker's offsets.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from gabl_core.errors import GablError
+
+
+def diagnose(model, cases: list, model_conf, clip_conf, batches: int = 8, seed: int = 0) -> dict[str, float]:
+    """model: GABL (eval mode is set here); cases: training.data.Case list (at least 2)
+    -> {figure name: value}, means over `batches` batches."""
+    if len(cases) < 2:
+        raise GablError(f"{len(cases)} case given; the diagnosis swaps in frames of another case",
+                        "pass a dataset folder with at least 2 cases")
+    model.eval()
+    clip_conf = replace(clip_conf, cases_per_batch=1)   # one case's anchors per batch
+    rng = np.random.default_rng(seed)
+    acc: dict[str, list[float]] = {}
+    seen: dict = {}   # the final norm's input, by a forward hook
+    hook = model.transformer.norm.register_forward_hook(lambda mod, inp, out: seen.__setitem__("residual", inp[0]))
+    try:
+        _run(model, cases, model_conf, clip_conf, batches, rng, acc, seen)
+    finally:
+        hook.remove()
+    res = {k: float(np.mean(v)) for k, v in acc.items()}
+    res["image_gain_nats"] = res["coarse_ce_other_frames"] - res["coarse_ce"]
+    if "track_mse" in res:
+        res["track_image_gain"] = res["track_mse_other_frames"] - res["track_mse"]
+    return res
+
+
+def _run(model, cases, model_conf, clip_conf, batches, rng, acc: dict, seen: dict) -> None:
+    """Accumulate each batch's figures into `acc`."""
+    import torch
+    import torch.nn.functional as F
+
+    from .data import make_batch
+    with torch.no_grad():
+        for _ in range(batches):
+            b = make_batch(cases, rng, model_conf, clip_conf)
+            other = b
+            while other["anchors"][0][0] is b["anchors"][0][0]:    # frames of another case
+                other = make_batch(cases, rng, model_conf, clip_conf)
+            t = {k: torch.as_tensor(v) for k, v in b.items() if k != "anchors"}
+            emb = model.encode_anchors(*(torch.as_tensor(x) for x in b["anchors"][0]))
+            emb = emb[None].expand(t["rgb"].shape[0], -1, -1)
+            target = t["anchor_target"].flatten(0, 1)
+            valid = t["track_valid"].flatten()
+            for suffix, rgb in (("", t["rgb"]), ("_other_frames", torch.as_tensor(other["rgb"]))):
+                out = model(rgb, emb, None, None, t["anchor_label"])
+                logits = out["anchor_logits"].flatten(0, 1)
+                acc.setdefault("coarse_ce" + suffix, []).append(F.cross_entropy(logits, target).item())
+                if "track_pose" in out:
+                    err = (out["track_pose"] - t["track_target"]).pow(2).sum(-1).flatten()[valid]
+                    acc.setdefault("track_mse" + suffix, []).append(err.mean().item())
+                if not suffix:
+                    z = out["z_video"].flatten(0, 1)
+                    mean = z.mean(0)
+                    acc.setdefault("z_video_variation", []).append(((z - mean).norm(dim=1).mean() / mean.norm()).item())
+                    r = seen["residual"].flatten(0, 1)
+                    r_mean = r.mean(0)
+                    acc.setdefault("residual_constant_norm", []).append(r_mean.norm().item())
+                    acc.setdefault("residual_frame_norm", []).append((r - r_mean).norm(dim=1).mean().item())
+                    scale = model_conf.translation_scale_mm
+                    anchors = torch.as_tensor(b["anchors"][0][1])[:, :3] * scale
+                    cam = t["pose"].flatten(0, 1)[:, :3] * scale
+                    acc.setdefault("anchor_error_mm", []).append((anchors[logits.argmax(1)] - cam).norm(dim=1).median().item())
+
+
+def main(argv: list[str], prog: str = "gabl diagnose") -> int:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", required=True, type=Path, help="RUN_DIR/checkpoint.pt of `gabl train`")
+    p.add_argument("--data", required=True, type=Path, help="cases written by `gabl simulate` (at least 2)")
+    p.add_argument("--batches", type=int, default=8, help="batches of training-shaped clips to average")
+    p.add_argument("--max-cases", type=int, default=20, help="load at most this many cases")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    if args.batches < 1 or args.max_cases < 2:
+        raise GablError("--batches must be >= 1 and --max-cases >= 2", "pass larger values")
+    import torch
+
+    from gabl_core.model.gabl import GABL
+    from gabl_core.model.presets import ModelConf
+
+    from .data import Case, ClipConf, find_cases
+    from .train import load_checkpoint
+    torch.set_num_threads(args.threads)
+    state = load_checkpoint(args.checkpoint)
+    model_conf = ModelConf.from_dict(state["model_conf"])
+    clip_conf = ClipConf(**{k: v for k, v in state.get("clip_conf", {}).items() if k in ClipConf.__dataclass_fields__})
+    model = GABL(model_conf)
+    model.load_state_dict(state["model"])
+    cases = [Case(c, model_conf, clip_conf) for c in find_cases(args.data)[:args.max_cases]]
+    res = diagnose(model, cases, model_conf, clip_conf, args.batches, args.seed)
+    res.update(checkpoint=str(args.checkpoint), step=int(state["step"]), cases=len(cases))
+    if args.json:
+        print(json.dumps(res, indent=1))
+        return 0
+    print(f"{args.checkpoint} (step {state['step']}) on {len(cases)} cases, {args.batches} batches, eval mode")
+    rows = [("z_video_variation", "Transformer output: |z - mean| / |mean| over frames (~0: collapsed)"),
+            ("residual_constant_norm", "before the final RMSNorm: norm of the part common to all frames"),
+            ("residual_frame_norm", "... and of the part that varies with the frame"),
+            ("coarse_ce", "coarse cross-entropy, own frames"),
+            ("coarse_ce_other_frames", "coarse cross-entropy, another case's frames"),
+            ("image_gain_nats", "what the frames are worth to the coarse head (~0: ignored)"),
+            ("anchor_error_mm", "median distance predicted anchor - camera (mm)"),
+            ("track_mse", "tracker offset MSE, own frames"),
+            ("track_mse_other_frames", "tracker offset MSE, another case's frames"),
+            ("track_image_gain", "what the frames are worth to the tracker (~0: ignored)")]
+    for k, text in rows:
+        if k in res:
+            print(f"  {k:<24} {res[k]:9.4f}   {text}")
+    return 0
+
+
+if __name__ == "__main__":
+    from gabl_core.cli import run_module
+    sys.exit(run_module("training.diagnose", sys.argv[1:], prog="gabl diagnose"))
