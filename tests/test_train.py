@@ -81,7 +81,7 @@ def test_ablation_switches_train(data, tmp_path):
 
 def test_bad_data_is_a_clear_error(tmp_path, capsys):
     assert main(["train", "--preset", "tiny", "--data", str(tmp_path), "--out", str(tmp_path / "r")]) == 2
-    assert "no cases in" in capsys.readouterr().err
+    assert "holds no case" in capsys.readouterr().err
 
 
 def test_ddp_two_processes_gloo(data, tmp_path):

@@ -109,12 +109,17 @@ class Case:
 
 
 def find_cases(data: Path) -> list[Path]:
+    """One case folder, or the complete case folders inside `data` (a partial one, still being written by
+    `gabl simulate`, starts with '.'). Used by train, evaluate and diagnose."""
     data = Path(data)
+    if not data.is_dir():
+        raise GablError(f"dataset {data} does not exist", "pass a folder written by `gabl simulate`")
     if (data / "meta.json").is_file():
         return [data]
-    cases = sorted(p for p in data.glob("case_*") if p.is_dir() and (p / "meta.json").is_file())
+    cases = sorted(p for p in data.iterdir() if p.is_dir() and not p.name.startswith(".") and (p / "meta.json").is_file())
     if not cases:
-        raise GablError(f"no cases in {data}", "simulate a dataset with `gabl simulate --out DIR` and pass --data DIR")
+        raise GablError(f"{data} holds no case (no meta.json in it or its subfolders)",
+                        "pass a case folder or a dataset folder written by `gabl simulate`")
     return cases
 
 

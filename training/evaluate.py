@@ -23,6 +23,8 @@ import numpy as np
 
 from gabl_core.errors import GablError
 
+from .data import find_cases
+
 CASE_FILES = ("meta.json", "rgb.npy", "poses.npy", "prior.npz")
 COLUMNS = ("case", "estimate", "frames", "ATE_trans", "ATE_rot", "SR-5", "SR-10", "branch_acc", "track_%", "fps")
 
@@ -39,20 +41,6 @@ class CaseRun:
     branch_gt: np.ndarray     # [N] true branch ids
     seconds: float            # prepare_image + step, all frames
     bundle: object            # the case's PriorBundle
-
-
-def find_cases(data: Path) -> list[Path]:
-    """One case folder, or the complete case folders inside `data` (partial ones start with '.')."""
-    data = Path(data)
-    if not data.is_dir():
-        raise GablError(f"dataset {data} does not exist", "pass a folder written by `gabl simulate`")
-    if (data / "meta.json").is_file():
-        return [data]
-    cases = sorted(p for p in data.iterdir() if p.is_dir() and not p.name.startswith(".") and (p / "meta.json").is_file())
-    if not cases:
-        raise GablError(f"{data} holds no case (no meta.json in it or its subfolders)",
-                        "pass a case folder or a dataset folder written by `gabl simulate`")
-    return cases
 
 
 def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_frames: int | None = None) -> CaseRun:
