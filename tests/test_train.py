@@ -70,6 +70,16 @@ def test_fine_frame_option_and_checkpoints_that_predate_it(data, tmp_path):
     assert main(args + ["--out", str(tmp_path / "c"), "--init", str(tmp_path / "old.pt")]) == 2
 
 
+def test_pose_keep_prob_option(data, tmp_path, capsys):
+    """--pose-keep-prob sets the pose-dropout keep probability (the paper's dropout ablation)."""
+    args = ["train", "--preset", "tiny", "--data", str(data), "--clip-len", "8", "--log-every", "1",
+            "--no-progress", "--steps", "1"]
+    assert main(args + ["--out", str(tmp_path / "a"), "--pose-keep-prob", "0"]) == 0
+    assert torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)["model_conf"]["pose_keep_prob"] == 0.0
+    assert main(args + ["--out", str(tmp_path / "b"), "--pose-keep-prob", "1.5"]) == 2
+    assert "--pose-keep-prob must be in [0, 1]" in capsys.readouterr().err
+
+
 def test_ablation_switches_train(data, tmp_path):
     run = tmp_path / "abl"
     assert main(["train", "--preset", "tiny", "--data", str(data), "--out", str(run), "--clip-len", "8",

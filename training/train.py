@@ -258,6 +258,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--label-sigma", type=float, default=ClipConf.label_sigma_mm,
                    help="soft coarse target width (mm); 0: one-hot nearest anchor")
     p.add_argument("--fine-anchor", choices=("gt", "pred"), default="gt")
+    p.add_argument("--pose-keep-prob", type=float, default=None,
+                   help="Bernoulli keep probability of the pose tokens (preset: 0.25, the paper's; its dropout ablation)")
     p.add_argument("--fine-frame", choices=FINE_FRAMES, default=None,
                    help="fine offsets relative to the anchor's roll-free 'reference' frame (the presets') or its 'anchor' pose")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
@@ -280,9 +282,13 @@ def main(argv: list[str], prog: str = "gabl train") -> int:
                     ("--cases-per-batch", args.cases_per_batch)):
         if v < 1:
             raise GablError(f"{name} must be at least 1 (got {v})", f"pass a positive {name}")
-    frame = {} if args.fine_frame is None else {"fine_frame": args.fine_frame}
+    overrides = {} if args.fine_frame is None else {"fine_frame": args.fine_frame}
+    if args.pose_keep_prob is not None:
+        if not 0.0 <= args.pose_keep_prob <= 1.0:
+            raise GablError(f"--pose-keep-prob must be in [0, 1] (got {args.pose_keep_prob})", "pass a probability")
+        overrides["pose_keep_prob"] = args.pose_keep_prob
     model_conf = get_preset(args.preset, use_gcn=not args.no_gcn, use_regressor=not args.no_regressor,
-                            use_tracker=not args.no_tracker, use_matcher=not args.no_matcher, **frame)
+                            use_tracker=not args.no_tracker, use_matcher=not args.no_matcher, **overrides)
     if args.clip_len > model_conf.transformer.window:
         print(f"note: clips of {args.clip_len} frames exceed the window {model_conf.transformer.window}", file=sys.stderr)
     train_conf = replace(TrainConf(), steps=args.steps, seed=args.seed, lr=args.lr, warmup=args.warmup,
