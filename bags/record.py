@@ -73,8 +73,13 @@ def record(out: str | Path, topics: list[str], duration_s: float = 0.0, max_mess
         log(f"record: recording {', '.join(topics)} -> {out}")
         t_end = time.monotonic() + duration_s if duration_s > 0 else None
         t_graph = 0.0
+        announced: set[str] = set()
         while not stop and (t_end is None or time.monotonic() < t_end):
             rclpy.spin_once(node, timeout_sec=0.05)
+            for t in subs:   # say when a topic has a source: messages sent before that are not recorded
+                if t not in announced and (n := node.count_publishers(t)) > 0:
+                    announced.add(t)
+                    log(f"record: {t}: {n} publisher(s)")
             if len(subs) < len(topics) and time.monotonic() - t_graph > 0.5:
                 subscribe_new()
                 t_graph = time.monotonic()

@@ -53,19 +53,21 @@ def test_replayed_bag_every_frame_gets_its_pose(case):
     rec = None
     try:
         assert node.wait_for("localizing on", 60), node.output
-        rec = py("-m", "bags.record", "/bronchoscope/pose", "/bronchoscope/pose_gt", "/diagnostics", "--out", str(tmp / "out"), env=env)
-        time.sleep(1.5)
+        rec = rf.NodeProcess(cmd=[sys.executable, "-m", "bags.record", "/bronchoscope/pose", "/bronchoscope/pose_gt",
+                                  "/diagnostics", "--out", str(tmp / "out")], env=env)
+        # The recorder must have found the node's pose publisher before the first frame, or the first
+        # poses are published before anyone records them (seen once in a full run: 40 of 45).
+        assert rec.wait_for("record: /bronchoscope/pose: ", 30), rec.output
+        time.sleep(0.3)
         rep = subprocess.run([sys.executable, "-m", "bags.replay", str(tmp / "in"), "--remap",
                               "/cam/image:=/bronchoscope/image_raw", "--wait-subscribers", "15"],
                              cwd=rf.REPO, env=env, capture_output=True, text=True, timeout=60)
         assert rep.returncode == 0 and f"published {2 * N} messages" in rep.stdout, rep.stdout + rep.stderr
         time.sleep(1.0)
     finally:
-        if rec is not None:
-            rec.send_signal(2)
-            out = rec.communicate(timeout=20)[0]
+        rec_rc = rec.stop() if rec is not None else None
         node_rc = node.stop()
-    assert rec.returncode == 0, out
+    assert rec_rc == 0, rec.output
     assert node_rc == 0, node.output
     s_est, T_est = read_poses(tmp / "out", "/bronchoscope/pose")
     s_gt, _ = read_poses(tmp / "out", "/bronchoscope/pose_gt")
