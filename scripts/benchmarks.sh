@@ -5,6 +5,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
+# A failed command leaves no half-written results file behind.
+trap 'rm -f "${out:-}.partial"' EXIT
 mkdir -p docs/results
 names=("$@"); [ ${#names[@]} -eq 0 ] && names=(model ros simulate priors airways)
 for name in "${names[@]}"; do

@@ -5,6 +5,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
+# A failed command leaves no half-written results file behind.
+trap 'rm -f "${out:-}.partial"' EXIT
 data=${DATA:-data/val_procedural_60s}
 out=docs/results/diagnose_$(basename "$data").txt
 mkdir -p docs/results

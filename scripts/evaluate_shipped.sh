@@ -8,6 +8,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
+# A failed command leaves no half-written results file behind.
+trap 'rm -f "${out:-}.partial"' EXIT
 mkdir -p docs/results
 model=()
 [[ -n "${MODEL_DIR:-}" ]] && model=(--model "$MODEL_DIR")

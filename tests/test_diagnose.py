@@ -54,3 +54,12 @@ def test_cli_table_json_and_errors(tmp_path, capsys):
     assert "at least 2 cases" in capsys.readouterr().err
     assert main(["diagnose", "--checkpoint", str(tmp_path / "none.pt"), "--data", str(data)]) == 2
     assert "does not exist" in capsys.readouterr().err
+    state = torch.load(run / "checkpoint.pt", weights_only=False)
+    state["model"].pop(next(iter(state["model"])))       # weights that do not fit the configuration
+    torch.save(state, tmp_path / "broken.pt")
+    for cmd in (["diagnose", "--checkpoint", str(tmp_path / "broken.pt"), "--data", str(data)],
+                ["export", str(tmp_path / "broken.pt"), "--out", str(tmp_path / "model")]):
+        assert main(cmd) == 2
+        assert "do not fit its configuration" in capsys.readouterr().err
+    assert not (tmp_path / "model").exists()
+    assert main(args + ["--threads", "0"]) == 2

@@ -101,21 +101,16 @@ def main(argv: list[str], prog: str = "gabl diagnose") -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
-    if args.batches < 1 or args.max_cases < 2:
-        raise GablError("--batches must be >= 1 and --max-cases >= 2", "pass larger values")
+    if args.batches < 1 or args.max_cases < 2 or args.threads < 1:
+        raise GablError("--batches and --threads must be >= 1 and --max-cases >= 2", "pass larger values")
     import torch
 
-    from gabl_core.model.gabl import GABL
-    from gabl_core.model.presets import ModelConf
-
     from .data import Case, ClipConf, find_cases
-    from .train import load_checkpoint
+    from .train import load_trained
     torch.set_num_threads(args.threads)
-    state = load_checkpoint(args.checkpoint)
-    model_conf = ModelConf.from_dict(state["model_conf"])
+    model, state = load_trained(args.checkpoint)
+    model_conf = model.conf
     clip_conf = ClipConf(**{k: v for k, v in state.get("clip_conf", {}).items() if k in ClipConf.__dataclass_fields__})
-    model = GABL(model_conf)
-    model.load_state_dict(state["model"])
     cases = [Case(c, model_conf, clip_conf) for c in find_cases(args.data)[:args.max_cases]]
     res = diagnose(model, cases, model_conf, clip_conf, args.batches, args.seed)
     res.update(checkpoint=str(args.checkpoint), step=int(state["step"]), cases=len(cases))

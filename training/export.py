@@ -117,9 +117,9 @@ def main(argv: list[str], prog: str = "gabl export") -> int:
     import torch
 
     from gabl_core.model.gabl import GABL, parameter_counts
-    from gabl_core.model.presets import ModelConf, get_preset
+    from gabl_core.model.presets import get_preset
 
-    from .train import load_checkpoint
+    from .train import load_trained
     if args.opset < 17:
         raise GablError(f"opset {args.opset} is too old", "pass --opset 17 or newer")
     if args.untrained == (args.checkpoint is not None):
@@ -128,9 +128,7 @@ def main(argv: list[str], prog: str = "gabl export") -> int:
         torch.manual_seed(args.seed)
         model = GABL(get_preset(args.preset))
     else:
-        state = load_checkpoint(args.checkpoint)
-        model = GABL(ModelConf.from_dict(state["model_conf"]))
-        model.load_state_dict(state["model"])
+        model, _ = load_trained(args.checkpoint)
     counts = parameter_counts(model)
     out = export_model(model, args.out, args.opset)
     sizes = ", ".join(f"{f.name} {f.stat().st_size / 1e6:.1f} MB" for f in sorted(out.glob("*.onnx")))

@@ -92,6 +92,20 @@ def load_checkpoint(path: Path) -> dict:
         raise GablError(f"{path} is not a readable checkpoint ({type(e).__name__})", "pass a RUN_DIR/checkpoint.pt") from None
 
 
+def load_trained(path: Path):
+    """-> (GABL with the checkpoint's configuration and weights, the checkpoint dict)."""
+    from gabl_core.model.gabl import GABL
+    from gabl_core.model.presets import ModelConf
+    state = load_checkpoint(path)
+    model = GABL(ModelConf.from_dict(state["model_conf"]))
+    try:
+        model.load_state_dict(state["model"])
+    except RuntimeError as e:
+        raise GablError(f"{path}: its weights do not fit its configuration ({str(e).splitlines()[0]})",
+                        "pass a checkpoint written by this version of `gabl train`") from None
+    return model, state
+
+
 def _same_conf(saved: dict, model_conf) -> bool:
     """Compare as ModelConf, so a checkpoint saved before a setting existed reads with its default."""
     from gabl_core.model.presets import ModelConf
