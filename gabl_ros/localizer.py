@@ -2,9 +2,10 @@
 
     ros2 run gabl_ros localizer --ros-args -p prior:=PRIOR.npz [-p model:=MODEL_DIR]
 
-Subscription callbacks never run the model: they keep only the newest frame (a replaced frame is
-counted as dropped) and a worker thread decodes, crops the circular field of view, runs one ONNX
-step and publishes with the input's stamp. Parameters: config/localizer.yaml (descriptions below).
+Subscription callbacks never run the model: they queue the frame (at most `frame_queue` of them;
+by default 1, so the newest frame replaces an unprocessed one, which is counted as dropped) and a
+worker thread decodes, crops the circular field of view, runs one ONNX step and publishes with the
+input's stamp. Parameters: config/localizer.yaml (descriptions below).
 """
 from __future__ import annotations
 
@@ -42,6 +43,8 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
     "threads": (2, "onnxruntime intra-op threads", (1, 64)),
     "qos_reliability": ("best_effort", "image subscription reliability: best_effort (sensor data) or reliable", None),
     "qos_depth": (5, "image subscription queue depth", (1, 1000)),
+    "frame_queue": (1, "frames waiting for the model: 1 = always the newest (live video; an older one is dropped), "
+                       "more = every frame in order while the node catches up (bag replay, offline runs)", (1, 10000)),
     "path_length": (1000, "poses kept in the published path", (1, 100000)),
     "publish_tf": (False, "also broadcast frame_id -> camera_frame_id on /tf (needs tf2_ros)", None),
     "diagnostics_period_s": (1.0, "how often /diagnostics is published (s)", (0.05, 60.0)),
@@ -89,7 +92,9 @@ def _load_node_class():
             self.loc.reset()
             self.stats = Stats()
             self._lock = threading.Condition()
-            self._slot = None          # (msg, receipt monotonic time): the newest unprocessed frame
+            # (msg, receipt monotonic time) of the unprocessed frames, oldest first
+            self._pending: collections.deque = collections.deque()
+            self._queue_len = int(p["frame_queue"])
             self._reset_requested = False
             self._last_stamp: int | None = None
             self._running = True
@@ -157,9 +162,10 @@ def _load_node_class():
         def _on_image(self, msg) -> None:
             with self._lock:
                 self.stats.frames += 1
-                if self._slot is not None:
-                    self.stats.drops += 1   # the worker is busy: the older frame is never processed
-                self._slot = (msg, time.monotonic())
+                if len(self._pending) >= self._queue_len:
+                    self._pending.popleft()
+                    self.stats.drops += 1   # the worker is behind: the oldest frame is never processed
+                self._pending.append((msg, time.monotonic()))
                 self._lock.notify()
 
         def _on_info(self, msg) -> None:
@@ -191,11 +197,11 @@ def _load_node_class():
             from gabl_core.runtime import ImageError, prepare_image
             while True:
                 with self._lock:
-                    while self._running and self._slot is None:
+                    while self._running and not self._pending:
                         self._lock.wait(0.5)
                     if not self._running:
                         return
-                    (msg, t_recv), self._slot = self._slot, None
+                    msg, t_recv = self._pending.popleft()
                     reset, self._reset_requested = self._reset_requested, False
                 stamp = cv.stamp_to_ns(msg.header.stamp)
                 if reset or (self._last_stamp is not None and stamp < self._last_stamp):
@@ -296,21 +302,30 @@ def with_default_params(args: list[str]) -> list[str]:
 
 
 def main(args: list[str] | None = None) -> int:
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
+    import faulthandler
 
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
+    # A crash inside a native library (DDS, onnxruntime) then prints every thread's Python stack.
+    faulthandler.enable()
     args = list(sys.argv if args is None else args)
     rclpy.init(args=with_default_params(args))
+    # Our own executor, not rclpy's global one, so that it is shut down here, in order, before the
+    # node is destroyed (CI once saw a SIGSEGV on exit after Ctrl-C with the global executor).
+    executor = SingleThreadedExecutor()
     node = None
     try:
         node = _load_node_class()()
-        rclpy.spin(node)
+        executor.add_node(node)
+        executor.spin()
     except GablError as e:
         print(f"localizer: error: {e}", file=sys.stderr, flush=True)
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        executor.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

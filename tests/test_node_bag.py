@@ -1,5 +1,5 @@
-"""End to end over real DDS: a bag replayed at 30 fps -> the node (own process) -> recorded to MCAP.
-Every frame gets a pose with its stamp, in metres and frame `ct`, and the accuracy equals the offline
+"""End to end over real DDS: a bag replayed at 5x its 30 fps -> the node (own process, with a frame
+queue and reliable images) -> recorded to MCAP. Every frame gets a pose with its stamp, in metres and frame `ct`, and the accuracy equals the offline
 run of the same frames; record closes a readable bag on SIGINT; replay's remap and rate work."""
 from __future__ import annotations
 
@@ -49,7 +49,10 @@ def py(*args, env):
 def test_replayed_bag_every_frame_gets_its_pose(case):
     tmp, model, prior, rgbs, T_gt, stamps = case
     env = rf.ros_env()
-    node = rf.NodeProcess(f"prior:={prior}", f"model:={model}", "frame_id:=ct_test")
+    # A queue, so that no frame is lost while the node falls behind: the default (1) keeps only the
+    # newest frame, and a loaded CI machine then drops a few of 45 (seen: 4).
+    node = rf.NodeProcess(f"prior:={prior}", f"model:={model}", "frame_id:=ct_test", "frame_queue:=100",
+                          "qos_reliability:=reliable", "qos_depth:=100")
     rec = None
     try:
         assert node.wait_for("localizing on", 60), node.output
@@ -60,7 +63,8 @@ def test_replayed_bag_every_frame_gets_its_pose(case):
         assert rec.wait_for("record: /bronchoscope/pose: ", 30), rec.output
         time.sleep(0.3)
         rep = subprocess.run([sys.executable, "-m", "bags.replay", str(tmp / "in"), "--remap",
-                              "/cam/image:=/bronchoscope/image_raw", "--wait-subscribers", "15"],
+                              "/cam/image:=/bronchoscope/image_raw", "--wait-subscribers", "15",
+                              "--rate", "5", "--image-qos", "reliable", "--image-depth", "100"],
                              cwd=rf.REPO, env=env, capture_output=True, text=True, timeout=60)
         assert rep.returncode == 0 and f"published {2 * N} messages" in rep.stdout, rep.stdout + rep.stderr
         time.sleep(1.0)
@@ -75,6 +79,7 @@ def test_replayed_bag_every_frame_gets_its_pose(case):
     diag = [m for _, _, _, m in read_messages(tmp / "out", ["/diagnostics"])]
     last = {kv.key: kv.value for kv in diag[-1].status[0].values} if diag else {}
     assert s_est.tolist() == stamps.tolist(), f"{len(s_est)} poses for {N} frames; diagnostics {last}"
+    assert last.get("drops") == "0", last
     frame_ids = {m.header.frame_id for _, _, _, m in read_messages(tmp / "out", ["/bronchoscope/pose"])}
     assert frame_ids == {"ct_test"}
     # The offline runtime on the same frames: same poses (mm), same accuracy.
