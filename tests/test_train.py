@@ -80,6 +80,39 @@ def test_pose_keep_prob_option(data, tmp_path, capsys):
     assert "--pose-keep-prob must be in [0, 1]" in capsys.readouterr().err
 
 
+def test_frame_coarse_weight_option(data, tmp_path, capsys):
+    """--frame-coarse-weight adds the coarse loss on z_rgb (logged unweighted in coarse_frame, in the total)."""
+    args = ["train", "--preset", "tiny", "--data", str(data), "--clip-len", "8", "--log-every", "1",
+            "--no-progress", "--steps", "1"]
+    assert main(args + ["--out", str(tmp_path / "a")]) == 0
+    assert rows(tmp_path / "a")[0]["coarse_frame"] == ""
+    assert main(args + ["--out", str(tmp_path / "b"), "--frame-coarse-weight", "0.5"]) == 0
+    r = rows(tmp_path / "b")[0]
+    parts = sum(float(r[k]) for k in ("coarse", "fine", "track", "match"))
+    assert float(r["coarse_frame"]) > 0
+    assert float(r["total"]) == pytest.approx(parts + 0.5 * float(r["coarse_frame"]), rel=1e-4)
+    assert torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)["train_conf"]["frame_coarse_weight"] == 0.5
+    assert main(args + ["--out", str(tmp_path / "c"), "--frame-coarse-weight", "-1"]) == 2
+    assert "--frame-coarse-weight must be >= 0" in capsys.readouterr().err
+
+
+def test_frame_coarse_loss_is_the_coarse_loss_of_z_rgb():
+    from gabl_core.model.heads import coarse_logits
+    from gabl_core.model.losses import gabl_losses
+
+    class NoHeads:
+        matcher = None
+    torch.manual_seed(0)
+    z_rgb, z_anchor = torch.randn(2, 5, 16), torch.randn(2, 7, 16)
+    label = torch.randint(0, 7, (2, 5))
+    out = {"anchor_logits": torch.randn(2, 5, 7), "z_rgb": z_rgb}
+    losses = gabl_losses(NoHeads(), out, {"anchor_label": label}, None, 2.0, z_anchor)
+    expect = torch.nn.functional.cross_entropy(coarse_logits(z_rgb, z_anchor[:, None]).flatten(0, 1), label.flatten())
+    assert torch.allclose(losses["coarse_frame"], expect)
+    assert torch.allclose(losses["total"], losses["coarse"] + 2.0 * expect)
+    assert "coarse_frame" not in gabl_losses(NoHeads(), out, {"anchor_label": label})
+
+
 def test_ablation_switches_train(data, tmp_path):
     run = tmp_path / "abl"
     assert main(["train", "--preset", "tiny", "--data", str(data), "--out", str(run), "--clip-len", "8",

@@ -33,6 +33,8 @@ class TrainConf:
     log_every: int = 10
     seed: int = 0
     fine_anchor: str = "gt"   # regressor conditioned on the GT anchor in training (docs/model.md)
+    frame_coarse_weight: float = 0.0   # extra coarse loss on each frame's RGB embedding, before the
+                                       # Transformer (0: the paper's four losses; docs/model.md)
 
 
 def lr_at(step: int, conf: TrainConf) -> float:
@@ -53,12 +55,13 @@ def _train_step_module(model):
             super().__init__()
             self.model = model
 
-        def forward(self, batch: dict, keep: torch.Tensor, generator: torch.Generator, fine_anchor: str):
+        def forward(self, batch: dict, keep: torch.Tensor, generator: torch.Generator, fine_anchor: str,
+                    frame_coarse_weight: float = 0.0):
             m = self.model
             emb = torch.stack([m.encode_anchors(d, p, a) for d, p, a in batch["anchors"]])   # [C, K, D]
             out = m(batch["rgb"], emb[batch["case_slot"]], batch["pose"], keep,
                     batch["anchor_label"] if fine_anchor == "gt" else None)
-            losses = gabl_losses(m, out, batch, generator)
+            losses = gabl_losses(m, out, batch, generator, frame_coarse_weight, emb[batch["case_slot"]])
             losses["anchor_acc"] = (out["anchor_index"] == batch["anchor_label"]).float().mean().detach()
             return losses
 
@@ -175,7 +178,7 @@ def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, r
         (out / "config.json").write_text(json.dumps({"model": model_conf.to_dict(), "train": asdict(train_conf),
                                                       "clip": asdict(clip_conf), "world_size": world}, indent=1))
     log_path = out / "log.csv"
-    fields = ["step", "total", "coarse", "fine", "track", "match", "anchor_acc", "lr", "frames_per_s", "elapsed_s"]
+    fields = ["step", "total", "coarse", "fine", "track", "match", "coarse_frame", "anchor_acc", "lr", "frames_per_s", "elapsed_s"]
     log_file = None
     if rank == 0:
         new = not (resume and log_path.is_file())
@@ -206,7 +209,7 @@ def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, r
         keep = (torch.rand(B, S, generator=gen) < model_conf.pose_keep_prob).to(device)
         for g in optim.param_groups:
             g["lr"] = lr_at(step, train_conf)
-        losses = step_module(batch, keep, gen, train_conf.fine_anchor)
+        losses = step_module(batch, keep, gen, train_conf.fine_anchor, train_conf.frame_coarse_weight)
         optim.zero_grad(set_to_none=True)
         losses["total"].backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), train_conf.grad_clip)
@@ -276,6 +279,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                    help="Bernoulli keep probability of the pose tokens (preset: 0.25, the paper's; its dropout ablation)")
     p.add_argument("--fine-frame", choices=FINE_FRAMES, default=None,
                    help="fine offsets relative to the anchor's roll-free 'reference' frame (the presets') or its 'anchor' pose")
+    p.add_argument("--frame-coarse-weight", type=float, default=TrainConf.frame_coarse_weight,
+                   help="weight of an extra coarse loss on each frame's RGB embedding before the Transformer "
+                        "(0: the paper's losses only)")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     p.add_argument("--no-progress", action="store_true")
     for s in ("gcn", "regressor", "tracker", "matcher"):
@@ -306,7 +312,10 @@ def main(argv: list[str], prog: str = "gabl train") -> int:
     if args.clip_len > model_conf.transformer.window:
         print(f"note: clips of {args.clip_len} frames exceed the window {model_conf.transformer.window}", file=sys.stderr)
     train_conf = replace(TrainConf(), steps=args.steps, seed=args.seed, lr=args.lr, warmup=args.warmup,
-                         checkpoint_every=args.checkpoint_every, log_every=args.log_every, fine_anchor=args.fine_anchor)
+                         checkpoint_every=args.checkpoint_every, log_every=args.log_every, fine_anchor=args.fine_anchor,
+                         frame_coarse_weight=args.frame_coarse_weight)
+    if not args.frame_coarse_weight >= 0:
+        raise GablError(f"--frame-coarse-weight must be >= 0 (got {args.frame_coarse_weight})", "pass 0 to switch it off")
     if not args.label_sigma >= 0:
         raise GablError(f"--label-sigma must be >= 0 mm (got {args.label_sigma})", "pass 0 for one-hot labels or a width in mm")
     clip_conf = ClipConf(clip_len=args.clip_len, clips_per_batch=args.batch, cases_per_batch=args.cases_per_batch,

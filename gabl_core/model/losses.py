@@ -7,11 +7,15 @@
 - match: BCE between sigmoid(matcher logit) and the soft label exp(-||P_i - P_j||^2), where P is the
   canonical pose vector with translation in units of `match_scale_mm` (5 mm) and the 6D rotation
   as is: two views 5 mm apart with the same rotation get 1/e.
+- coarse_frame (not in the paper; off unless weighted): the coarse loss on each frame's RGB embedding
+  z_rgb before the Transformer, so that the encoder is pushed to localize single frames (docs/model.md).
 """
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+
+from .heads import coarse_logits
 
 
 def uncertainty_mse(pred: torch.Tensor, logvar: torch.Tensor, target: torch.Tensor,
@@ -28,13 +32,16 @@ def match_labels(pose_i: torch.Tensor, pose_j: torch.Tensor) -> torch.Tensor:
     return torch.exp(-(pose_i - pose_j).pow(2).sum(-1))
 
 
-def gabl_losses(model, out: dict, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+def gabl_losses(model, out: dict, batch: dict, generator: torch.Generator | None = None,
+                frame_coarse_weight: float = 0.0, anchor_embedding: torch.Tensor | None = None
+                ) -> dict[str, torch.Tensor]:
     """out: GABL.forward outputs; batch: anchor_label [B, S], anchor_target [B, S, K] (optional), fine_target [B, S, 9], track_target
-    [B, S, 9], track_valid [B, S], depth [B, S, 1, h, w] mm, match_pose [B, S, 9]
-    -> {"coarse", "fine", "track", "match", "total"} scalars (switched-off parts are absent)."""
-    logits = out["anchor_logits"]
+    [B, S, 9], track_valid [B, S], depth [B, S, 1, h, w] mm, match_pose [B, S, 9]; anchor_embedding: [B, K, D]
+    (needed when frame_coarse_weight > 0) -> {"coarse", "fine", "track", "match", "coarse_frame", "total"}
+    scalars (switched-off parts are absent; "coarse_frame" is reported unweighted)."""
     target = batch.get("anchor_target")
-    losses = {"coarse": F.cross_entropy(logits.flatten(0, 1), (batch["anchor_label"] if target is None else target).flatten(0, 1))}
+    target = (batch["anchor_label"] if target is None else target).flatten(0, 1)
+    losses = {"coarse": F.cross_entropy(out["anchor_logits"].flatten(0, 1), target)}
     if "fine_pose" in out:
         losses["fine"] = uncertainty_mse(out["fine_pose"], out["fine_logvar"], batch["fine_target"])
     if "track_pose" in out:
@@ -52,5 +59,10 @@ def gabl_losses(model, out: dict, batch: dict, generator: torch.Generator | None
         pose = batch["match_pose"].flatten(0, 1)
         labels = match_labels(pose, pose[j])
         losses["match"] = F.binary_cross_entropy_with_logits(model.matcher(z_rgb, z_depth), labels)
-    losses["total"] = sum(losses.values())
+    total = sum(losses.values())
+    if frame_coarse_weight > 0:
+        frame_logits = coarse_logits(out["z_rgb"], anchor_embedding[:, None])   # [B, S, K]
+        losses["coarse_frame"] = F.cross_entropy(frame_logits.flatten(0, 1), target)
+        total = total + frame_coarse_weight * losses["coarse_frame"]
+    losses["total"] = total
     return losses
