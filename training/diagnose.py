@@ -16,6 +16,9 @@ it directly, on clips drawn as in training, in eval mode (as exported):
   the output collapses: the norm divides both by the total).
 - `anchor_error_mm`: median distance from the predicted anchor to the camera.
 - `track_mse` and `track_mse_other_frames`, `track_image_gain`: the same for the tracker's offsets.
+- `frame_coarse_ce`, `frame_coarse_ce_other_frames`, `frame_image_gain_nats`, `frame_anchor_error_mm`:
+  the same coarse figures for each frame's RGB embedding alone (z_rgb against the anchors, before the
+  Transformer): what `gabl train --frame-coarse-weight` trains. Meaningful only for such checkpoints.
 """
 from __future__ import annotations
 
@@ -28,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from gabl_core.errors import GablError
+from gabl_core.model.heads import coarse_logits
 
 
 def diagnose(model, cases: list, model_conf, clip_conf, batches: int = 8, seed: int = 0) -> dict[str, float]:
@@ -48,6 +52,7 @@ def diagnose(model, cases: list, model_conf, clip_conf, batches: int = 8, seed: 
         hook.remove()
     res = {k: float(np.mean(v)) for k, v in acc.items()}
     res["image_gain_nats"] = res["coarse_ce_other_frames"] - res["coarse_ce"]
+    res["frame_image_gain_nats"] = res["frame_coarse_ce_other_frames"] - res["frame_coarse_ce"]
     if "track_mse" in res:
         res["track_image_gain"] = res["track_mse_other_frames"] - res["track_mse"]
     return res
@@ -70,10 +75,15 @@ def _run(model, cases, model_conf, clip_conf, batches, rng, acc: dict, seen: dic
             emb = emb[None].expand(t["rgb"].shape[0], -1, -1)
             target = t["anchor_target"].flatten(0, 1)
             valid = t["track_valid"].flatten()
+            scale = model_conf.translation_scale_mm
+            anchors = torch.as_tensor(b["anchors"][0][1])[:, :3] * scale
+            cam = t["pose"].flatten(0, 1)[:, :3] * scale
             for suffix, rgb in (("", t["rgb"]), ("_other_frames", torch.as_tensor(other["rgb"]))):
                 out = model(rgb, emb, None, None, t["anchor_label"])
                 logits = out["anchor_logits"].flatten(0, 1)
                 acc.setdefault("coarse_ce" + suffix, []).append(F.cross_entropy(logits, target).item())
+                frame_logits = coarse_logits(out["z_rgb"], emb[:, None]).flatten(0, 1)
+                acc.setdefault("frame_coarse_ce" + suffix, []).append(F.cross_entropy(frame_logits, target).item())
                 if "track_pose" in out:
                     err = (out["track_pose"] - t["track_target"]).pow(2).sum(-1).flatten()[valid]
                     acc.setdefault("track_mse" + suffix, []).append(err.mean().item())
@@ -85,10 +95,8 @@ def _run(model, cases, model_conf, clip_conf, batches, rng, acc: dict, seen: dic
                     r_mean = r.mean(0)
                     acc.setdefault("residual_constant_norm", []).append(r_mean.norm().item())
                     acc.setdefault("residual_frame_norm", []).append((r - r_mean).norm(dim=1).mean().item())
-                    scale = model_conf.translation_scale_mm
-                    anchors = torch.as_tensor(b["anchors"][0][1])[:, :3] * scale
-                    cam = t["pose"].flatten(0, 1)[:, :3] * scale
-                    acc.setdefault("anchor_error_mm", []).append((anchors[logits.argmax(1)] - cam).norm(dim=1).median().item())
+                    for name, lg in (("anchor_error_mm", logits), ("frame_anchor_error_mm", frame_logits)):
+                        acc.setdefault(name, []).append((anchors[lg.argmax(1)] - cam).norm(dim=1).median().item())
 
 
 def main(argv: list[str], prog: str = "gabl diagnose") -> int:
@@ -127,7 +135,11 @@ def main(argv: list[str], prog: str = "gabl diagnose") -> int:
             ("anchor_error_mm", "median distance predicted anchor - camera (mm)"),
             ("track_mse", "tracker offset MSE, own frames"),
             ("track_mse_other_frames", "tracker offset MSE, another case's frames"),
-            ("track_image_gain", "what the frames are worth to the tracker (~0: ignored)")]
+            ("track_image_gain", "what the frames are worth to the tracker (~0: ignored)"),
+            ("frame_coarse_ce", "single frame (z_rgb, before the Transformer): coarse cross-entropy"),
+            ("frame_coarse_ce_other_frames", "... with another case's frames"),
+            ("frame_image_gain_nats", "... what the frames are worth (--frame-coarse-weight trains it)"),
+            ("frame_anchor_error_mm", "... median distance predicted anchor - camera (mm)")]
     for k, text in rows:
         if k in res:
             print(f"  {k:<24} {res[k]:9.4f}   {text}")
