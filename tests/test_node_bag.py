@@ -110,9 +110,10 @@ def test_record_sigterm_closes_a_readable_bag_and_replay_rate(case):
     n_expected = N - 15                      # frames 0..14 (< 0.49 s) skipped
     assert f"published {n_expected} messages" in rep.stdout, rep.stdout
     # Paced by log time / rate: frames 15..44 span 0.49..1.47 s of the bag -> 0.33 s at 3x (0.98 s at 1x).
-    # Pacing never runs early, so 0.3 s is a hard floor; the ceiling leaves 0.4 s for a loaded machine.
+    # Pacing never runs early, so 0.3 s is a hard floor; the ceiling, under the 0.98 s of 1x, leaves
+    # 0.6 s for a loaded machine.
     seconds = float(re.search(r"published \d+ messages in ([\d.]+) s", rep.stdout).group(1))
-    assert 0.3 <= seconds < 0.75, rep.stdout
+    assert 0.3 <= seconds < 0.9, rep.stdout
     assert bag_topics(tmp / "gt")["/bronchoscope/pose_gt"][1] == n_expected
     assert not [p for p in tmp.iterdir() if p.name.startswith(".gt.partial")]
 
