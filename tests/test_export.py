@@ -17,10 +17,10 @@ META_KEYS = {"gabl_version", "preset", "input_size", "depth_size", "intrinsics",
              "window", "num_layers", "kv_heads", "head_dim", "model_hash", "pose_scale"}
 
 
-@pytest.fixture(scope="module")
-def exported(tmp_path_factory):
+@pytest.fixture(scope="module", params=[False, True], ids=["paper_heads", "skip_rgb"])
+def exported(tmp_path_factory, request):
     torch.manual_seed(0)
-    model = GABL(get_preset("tiny")).eval()
+    model = GABL(get_preset("tiny", skip_rgb=request.param)).eval()
     out = export_model(model, tmp_path_factory.mktemp("m") / "tiny_model")
     return model, out
 

@@ -51,8 +51,12 @@ def test_gcn_matches_dense_normalised_adjacency():
     assert torch.allclose(g2(x, A), g2(x, torch.zeros(6, 6)))
 
 
-def test_step_equals_batched_causal_run(tiny):
-    """Frame by frame with the sliding KV cache == one batched causal run, within and past the window."""
+@pytest.mark.parametrize("skip_rgb", [False, True])
+def test_step_equals_batched_causal_run(skip_rgb):
+    """Frame by frame with the sliding KV cache == one batched causal run, within and past the window
+    (also with the heads reading z_video + z_rgb)."""
+    torch.manual_seed(0)
+    tiny = GABL(get_preset("tiny", skip_rgb=skip_rgb)).eval()
     c = tiny.conf
     W = c.transformer.window
     S = 2 * W + 5

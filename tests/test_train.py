@@ -96,6 +96,15 @@ def test_frame_coarse_weight_option(data, tmp_path, capsys):
     assert "--frame-coarse-weight must be >= 0" in capsys.readouterr().err
 
 
+def test_skip_rgb_option(data, tmp_path):
+    args = ["train", "--preset", "tiny", "--data", str(data), "--clip-len", "8", "--log-every", "1",
+            "--no-progress", "--steps", "1"]
+    assert main(args + ["--out", str(tmp_path / "a"), "--skip-rgb"]) == 0
+    assert torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)["model_conf"]["skip_rgb"] is True
+    # another architecture: a checkpoint without it cannot start this run
+    assert main(args + ["--out", str(tmp_path / "b"), "--init", str(tmp_path / "a" / "checkpoint.pt")]) == 2
+
+
 def test_frame_coarse_loss_is_the_coarse_loss_of_z_rgb():
     from gabl_core.model.heads import coarse_logits
     from gabl_core.model.losses import gabl_losses

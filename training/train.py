@@ -279,6 +279,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                    help="Bernoulli keep probability of the pose tokens (preset: 0.25, the paper's; its dropout ablation)")
     p.add_argument("--fine-frame", choices=FINE_FRAMES, default=None,
                    help="fine offsets relative to the anchor's roll-free 'reference' frame (the presets') or its 'anchor' pose")
+    p.add_argument("--skip-rgb", action="store_true",
+                   help="the heads read z_video + z_rgb (the frame's embedding around the Transformer; not in the paper)")
     p.add_argument("--frame-coarse-weight", type=float, default=TrainConf.frame_coarse_weight,
                    help="weight of an extra coarse loss on each frame's RGB embedding before the Transformer "
                         "(0: the paper's losses only)")
@@ -307,6 +309,8 @@ def main(argv: list[str], prog: str = "gabl train") -> int:
         if not 0.0 <= args.pose_keep_prob <= 1.0:
             raise GablError(f"--pose-keep-prob must be in [0, 1] (got {args.pose_keep_prob})", "pass a probability")
         overrides["pose_keep_prob"] = args.pose_keep_prob
+    if args.skip_rgb:
+        overrides["skip_rgb"] = True
     model_conf = get_preset(args.preset, use_gcn=not args.no_gcn, use_regressor=not args.no_regressor,
                             use_tracker=not args.no_tracker, use_matcher=not args.no_matcher, **overrides)
     if args.clip_len > model_conf.transformer.window:

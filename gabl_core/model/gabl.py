@@ -75,10 +75,13 @@ class GABL(nn.Module):
                 ) -> dict[str, torch.Tensor]:
         """rgb: [B, S, 3, H, W]; anchor_embedding: [B, K, D] (each clip's case); pose: [B, S, 9];
         keep: [B, S] bool; fine_anchor: [B, S] -> dict of [B, S, ...] (anchor_logits [B, S, K],
-        fine_pose [B, S, 9], fine_logvar [B, S], track_*, z_rgb [B, S, D], z_video [B, S, D])."""
+        fine_pose [B, S, 9], fine_logvar [B, S], track_*, z_rgb [B, S, D], z_video [B, S, D]: what the heads
+        read, the Transformer's output (+ z_rgb with conf.skip_rgb))."""
         B, S = rgb.shape[:2]
         z_rgb = self.encode_rgb(rgb.flatten(0, 1)).view(B, S, -1)
         z_video = self.transformer(z_rgb + self.pose_tokens(pose, keep, (B, S)))
+        if self.conf.skip_rgb:
+            z_video = z_video + z_rgb
         out = self.heads(z_video, anchor_embedding[:, None], fine_anchor)
         out.update(z_rgb=z_rgb, z_video=z_video)
         return out
@@ -88,8 +91,11 @@ class GABL(nn.Module):
              past_value: torch.Tensor, position: torch.Tensor):
         """rgb: [1, 3, H, W]; anchor_embedding: [K, D]; past_*: [L, Hkv, W, dh]; position: [1] int64
         -> the frame_step outputs of docs/architecture.md (in that order)."""
-        z = self.encode_rgb(rgb) + self.null_pose[None]
-        z_video, present_key, present_value = self.transformer.step(z, past_key, past_value, position)
+        z_rgb = self.encode_rgb(rgb)
+        z_video, present_key, present_value = self.transformer.step(z_rgb + self.null_pose[None], past_key,
+                                                                    past_value, position)
+        if self.conf.skip_rgb:
+            z_video = z_video + z_rgb
         out = self.heads(z_video[0], anchor_embedding)
         ident, zero1 = self.regressor_identity(), torch.zeros(1)
         fine, track = out.get("fine_pose", ident), out.get("track_pose", ident)

@@ -53,6 +53,8 @@ class ModelConf:
     use_tracker: bool = True        # ablation: no Pose Tracker
     use_matcher: bool = True        # ablation: no RGB-depth Matcher
     pose_keep_prob: float = 0.25    # Bernoulli keep probability of the pose embedding (paper)
+    skip_rgb: bool = False          # heads read z_video + z_rgb: the frame's own embedding around the
+                                    # Transformer (not in the paper; docs/model.md)
     depth_scale_mm: float = 10.0    # depth normalised inside the model as log(1 + d / scale)
     translation_scale_mm: float = 100.0   # pose-encoder input: canonical translation / this
     fine_scale_mm: float = 10.0     # fine offsets: translation / this (docs/architecture.md)
