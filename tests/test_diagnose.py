@@ -49,9 +49,14 @@ def test_cli_table_json_and_errors(tmp_path, capsys):
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "(step 2) on 2 cases" in out and "image_gain_nats" in out and "z_video_variation" in out
+    assert "layer0_attn_constant_norm" not in out
+    assert main(args + ["--layers"]) == 0
+    out = capsys.readouterr().out
+    assert "layer0_attn_constant_norm" in out and "layer1_mlp_frame_norm" in out
     assert main(args + ["--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["step"] == 2 and res["cases"] == 2 and "track_image_gain" in res
+    assert res["layer0_mlp_constant_norm"] > 0 and res["layer0_mlp_frame_norm"] >= 0
     assert main(["diagnose", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data / "case_0000")]) == 2
     assert "at least 2 cases" in capsys.readouterr().err
     assert main(["diagnose", "--checkpoint", str(tmp_path / "none.pt"), "--data", str(data)]) == 2

@@ -1,6 +1,6 @@
 """`gabl diagnose`: does a trained model use the images at all?
 
-    gabl diagnose --checkpoint RUN_DIR/checkpoint.pt --data DIR [--batches 8] [--json]
+    gabl diagnose --checkpoint RUN_DIR/checkpoint.pt --data DIR [--batches 8] [--layers] [--json]
 
 A model that only learned where scopes usually are scores like a constant guess (`gabl evaluate`'s
 `carina` row), and the losses alone do not tell that apart from slow learning. This command measures
@@ -14,6 +14,8 @@ it directly, on clips drawn as in training, in eval mode (as exported):
 - `residual_constant_norm`, `residual_frame_norm`: the Transformer's residual stream before its final
   RMSNorm, split into the part common to the batch's frames and the rest (a large common part is how
   the output collapses: the norm divides both by the total).
+- `layer{i}_{attn,mlp}_{constant,frame}_norm` (printed with --layers): the same split of what each
+  Transformer block's attention and MLP add to the residual stream: where the common part comes from.
 - `anchor_error_mm`: median distance from the predicted anchor to the camera.
 - `track_mse` and `track_mse_other_frames`, `track_image_gain`: the same for the tracker's offsets.
 - `frame_coarse_ce`, `frame_coarse_ce_other_frames`, `frame_image_gain_nats`, `frame_anchor_error_mm`:
@@ -45,11 +47,16 @@ def diagnose(model, cases: list, model_conf, clip_conf, batches: int = 8, seed: 
     rng = np.random.default_rng(seed)
     acc: dict[str, list[float]] = {}
     seen: dict = {}   # the final norm's input, by a forward hook
-    hook = model.transformer.norm.register_forward_hook(lambda mod, inp, out: seen.__setitem__("residual", inp[0]))
+    hooks = [model.transformer.norm.register_forward_hook(lambda mod, inp, out: seen.__setitem__("residual", inp[0]))]
+    for i, block in enumerate(model.transformer.layers):
+        for part in ("attn", "mlp"):
+            hooks.append(getattr(block, part).register_forward_hook(
+                lambda mod, inp, out, key=f"layer{i}_{part}": seen.__setitem__(key, out)))
     try:
         _run(model, cases, model_conf, clip_conf, batches, rng, acc, seen)
     finally:
-        hook.remove()
+        for h in hooks:
+            h.remove()
     res = {k: float(np.mean(v)) for k, v in acc.items()}
     res["image_gain_nats"] = res["coarse_ce_other_frames"] - res["coarse_ce"]
     res["frame_image_gain_nats"] = res["frame_coarse_ce_other_frames"] - res["frame_coarse_ce"]
@@ -91,10 +98,11 @@ def _run(model, cases, model_conf, clip_conf, batches, rng, acc: dict, seen: dic
                     z = out["z_video"].flatten(0, 1)
                     mean = z.mean(0)
                     acc.setdefault("z_video_variation", []).append(((z - mean).norm(dim=1).mean() / mean.norm()).item())
-                    r = seen["residual"].flatten(0, 1)
-                    r_mean = r.mean(0)
-                    acc.setdefault("residual_constant_norm", []).append(r_mean.norm().item())
-                    acc.setdefault("residual_frame_norm", []).append((r - r_mean).norm(dim=1).mean().item())
+                    for key, value in seen.items():
+                        r = value.flatten(0, 1)      # [B*S, D]: the batch's frames
+                        r_mean = r.mean(0)
+                        acc.setdefault(f"{key}_constant_norm", []).append(r_mean.norm().item())
+                        acc.setdefault(f"{key}_frame_norm", []).append((r - r_mean).norm(dim=1).mean().item())
                     for name, lg in (("anchor_error_mm", logits), ("frame_anchor_error_mm", frame_logits)):
                         acc.setdefault(name, []).append((anchors[lg.argmax(1)] - cam).norm(dim=1).median().item())
 
@@ -107,6 +115,7 @@ def main(argv: list[str], prog: str = "gabl diagnose") -> int:
     p.add_argument("--max-cases", type=int, default=20, help="load at most this many cases")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--layers", action="store_true", help="also print what each Transformer block adds")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     if args.batches < 1 or args.max_cases < 2 or args.threads < 1:
@@ -140,6 +149,9 @@ def main(argv: list[str], prog: str = "gabl diagnose") -> int:
             ("frame_coarse_ce_other_frames", "... with another case's frames"),
             ("frame_image_gain_nats", "... what the frames are worth (--frame-coarse-weight trains it)"),
             ("frame_anchor_error_mm", "... median distance predicted anchor - camera (mm)")]
+    if args.layers:
+        rows += [(f"layer{i}_{part}_{kind}_norm", f"block {i}'s {part} output: part {'common to all frames' if kind == 'constant' else 'that varies'}")
+                 for i in range(model_conf.transformer.num_layers) for part in ("attn", "mlp") for kind in ("constant", "frame")]
     for k, text in rows:
         if k in res:
             print(f"  {k:<24} {res[k]:9.4f}   {text}")
