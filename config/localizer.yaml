@@ -38,7 +38,7 @@
     qos_reliability: "best_effort"
     # image subscription queue depth [1, 1000]
     qos_depth: 5
-    # frames waiting for the model: 1 = always the newest (live video; an older one is dropped), more = every frame in order while the node catches up (bag replay, offline runs) [1, 10000]
+    # frames waiting for the model: 1 = always the newest (live video; an older one is dropped), more = every frame in order while the node catches up (bag replay, offline runs; each waiting frame holds its image in memory) [1, 1000]
     frame_queue: 1
     # poses kept in the published path [1, 100000]
     path_length: 1000

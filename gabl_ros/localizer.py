@@ -44,7 +44,8 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
     "qos_reliability": ("best_effort", "image subscription reliability: best_effort (sensor data) or reliable", None),
     "qos_depth": (5, "image subscription queue depth", (1, 1000)),
     "frame_queue": (1, "frames waiting for the model: 1 = always the newest (live video; an older one is dropped), "
-                       "more = every frame in order while the node catches up (bag replay, offline runs)", (1, 10000)),
+                       "more = every frame in order while the node catches up (bag replay, offline runs; "
+                       "each waiting frame holds its image in memory)", (1, 1000)),
     "path_length": (1000, "poses kept in the published path", (1, 100000)),
     "publish_tf": (False, "also broadcast frame_id -> camera_frame_id on /tf (needs tf2_ros)", None),
     "diagnostics_period_s": (1.0, "how often /diagnostics is published (s)", (0.05, 60.0)),
@@ -82,7 +83,7 @@ def _load_node_class():
         def __init__(self, **kwargs):
             super().__init__(NODE_NAME, **kwargs)
             for name, (default, desc, rng) in PARAMS.items():
-                self.declare_parameter(name, default, _descriptor(name, default, desc, rng))
+                self._declare(name, default, desc, rng)
             p = {name: self.get_parameter(name).value for name in PARAMS}
             self.p = p
             self.loc = self._load_localizer(p)
@@ -111,6 +112,18 @@ def _load_node_class():
                 f"poses on {p['pose_topic']} in frame '{p['frame_id']}'")
 
         # --- setup ---------------------------------------------------------------------
+        def _declare(self, name: str, default, desc: str, rng) -> None:
+            """declare_parameter; a value out of range or of the wrong type -> GablError naming the fix."""
+            from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+            try:
+                self.declare_parameter(name, default, _descriptor(name, default, desc, rng))
+            except InvalidParameterValueException:
+                raise GablError(f"parameter '{name}' is out of its range [{rng[0]}, {rng[1]}]",
+                                f"pass a value in that range ({desc}; default {default})") from None
+            except InvalidParameterTypeException:
+                raise GablError(f"parameter '{name}' must be a {type(default).__name__}",
+                                f"pass e.g. -p {name}:={str(default).lower() if isinstance(default, bool) else default!r}") from None
+
         def _load_localizer(self, p):
             from gabl_core.prior.bundle import PriorBundle
             from gabl_core.runtime import FusionConfig, Localizer

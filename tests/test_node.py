@@ -290,3 +290,9 @@ def test_missing_model_and_mismatched_prior_are_clear_errors(assets, tmp_path):
     other = b.save(tmp_path / "other.npz")
     rc, out = _start_error(f"prior:={other}", f"model:={model}")
     assert rc == 2 and "rebuild the prior" in out and "Traceback" not in out, out
+
+
+def test_out_of_range_parameter_is_a_clear_error(assets):
+    model, prior = assets
+    rc, out = _start_error(f"prior:={prior}", f"model:={model}", "frame_queue:=0")
+    assert rc == 2 and "parameter 'frame_queue' is out of its range [1, 1000]" in out and "Traceback" not in out, out
