@@ -121,7 +121,7 @@ def _load_node_class():
                 raise GablError(f"parameter '{name}' is out of its range [{rng[0]}, {rng[1]}]",
                                 f"pass a value in that range ({desc}; default {default})") from None
             except InvalidParameterTypeException:
-                raise GablError(f"parameter '{name}' must be a {type(default).__name__}",
+                raise GablError(f"parameter '{name}' must be of type {type(default).__name__}",
                                 f"pass e.g. -p {name}:={str(default).lower() if isinstance(default, bool) else default!r}") from None
 
         def _load_localizer(self, p):

@@ -28,6 +28,7 @@ def test_a_collapsed_model_reads_zero_and_a_live_one_does_not(tmp_path):
     assert res["z_video_variation"] > 0.05 and res["residual_frame_norm"] > 0.05 * res["residual_constant_norm"]
     assert abs(res["image_gain_nats"]) > 1e-3 and abs(res["track_image_gain"]) > 1e-4
     assert abs(res["frame_image_gain_nats"]) > 1e-3
+    assert res["layer0_mlp_frame_norm"] > 1e-3 and res["layer0_attn_frame_norm"] > 1e-3
     # The RGB encoder's output zeroed: every frame gives the same z_video, so the frames are worth nothing.
     with torch.no_grad():
         live.rgb_encoder.fc.weight.zero_()
@@ -36,6 +37,9 @@ def test_a_collapsed_model_reads_zero_and_a_live_one_does_not(tmp_path):
     assert res["z_video_variation"] < 1e-5 and res["residual_frame_norm"] < 1e-4 * res["residual_constant_norm"]
     assert abs(res["image_gain_nats"]) < 1e-5 and abs(res["track_image_gain"]) < 1e-6
     assert abs(res["frame_image_gain_nats"]) < 1e-6 and res["frame_anchor_error_mm"] >= 0
+    # ... and no block adds anything that varies with the frame
+    assert all(res[f"layer{i}_{part}_frame_norm"] < 1e-4 * max(1.0, res[f"layer{i}_{part}_constant_norm"])
+               for i in range(conf.transformer.num_layers) for part in ("attn", "mlp"))
     assert res["anchor_error_mm"] >= 0
 
 

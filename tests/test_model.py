@@ -58,6 +58,13 @@ def test_step_equals_batched_causal_run(skip_rgb):
     torch.manual_seed(0)
     tiny = GABL(get_preset("tiny", skip_rgb=skip_rgb)).eval()
     c = tiny.conf
+    if skip_rgb:   # the same weights without the skip: the heads' input differs by exactly z_rgb
+        plain = GABL(get_preset("tiny")).eval()
+        plain.load_state_dict(tiny.state_dict())
+        x = torch.rand(1, 5, 3, c.input_size, c.input_size)
+        with torch.no_grad():
+            a, b = tiny(x, torch.randn(1, 9, c.embed_dim)), plain(x, torch.randn(1, 9, c.embed_dim))
+        assert torch.allclose(a["z_video"], b["z_video"] + a["z_rgb"], atol=1e-5)
     W = c.transformer.window
     S = 2 * W + 5
     torch.manual_seed(2)

@@ -296,3 +296,19 @@ def test_out_of_range_parameter_is_a_clear_error(assets):
     model, prior = assets
     rc, out = _start_error(f"prior:={prior}", f"model:={model}", "frame_queue:=0")
     assert rc == 2 and "parameter 'frame_queue' is out of its range [1, 1000]" in out and "Traceback" not in out, out
+
+
+def test_parameter_of_the_wrong_type_is_a_clear_error(assets):
+    """Overrides given to the node directly (a node embedded in another program); on the command line
+    rcl keeps config/localizer.yaml's value for a mistyped -p (documented in the README)."""
+    import subprocess
+    import sys
+    model, prior = assets
+    code = ("import rclpy; from rclpy.parameter import Parameter; from gabl_ros.localizer import _load_node_class\n"
+            "from gabl_core.errors import GablError\nrclpy.init()\n"
+            f"try:\n    _load_node_class()(parameter_overrides=[Parameter('prior', value={str(prior)!r}), "
+            "Parameter('threads', value='abc')])\nexcept GablError as e:\n    print('error:', e)\n"
+            "finally:\n    rclpy.try_shutdown()\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=rf.REPO, env=rf.ros_env(), capture_output=True,
+                       text=True, timeout=60)
+    assert "error: parameter 'threads' must be of type int" in r.stdout and "Traceback" not in r.stderr, r.stdout + r.stderr
