@@ -96,3 +96,26 @@ def test_evaluate_bag_matches_by_stamp(tmp_path, capsys):
     assert row["ATE_trans"] == pytest.approx((4 * 2 + 5 * 6) / 9, rel=1e-4) and row["SR-5"] == pytest.approx(400 / 9)
     assert gabl(["evaluate", "--bag", str(tmp_path / "rec"), "--gt-topic", "/nope"]) == 2
     assert "no topic /nope" in capsys.readouterr().err
+
+
+def test_evaluate_oracle_row_retrieves_the_anchor_whose_depth_the_frame_shows(model_dir, tmp_path, capsys):
+    """--oracle: frames whose depth maps are anchors' own are localized at those anchors (ATE 0); random
+    depth maps are not."""
+    bundle = fx.make_bundle()
+    case = fx.write_case(tmp_path, bundle, n=6)
+    picks = np.array([0, 5, 2, 11, 7, 3])
+    depth = bundle.anchor_depths[picks].copy()
+    depth[3:] = np.random.default_rng(1).uniform(5, 50, depth[3:].shape)   # the last three match no anchor
+    np.save(case / "depth.npy", depth.astype(np.float16))
+    np.save(case / "poses.npy", bundle.anchor_poses[picks])
+    assert gabl(["evaluate", "--model", str(model_dir), "--data", str(case), "--oracle", "--frames", "3", "--json"]) == 0
+    rows = {(r["case"], r["estimate"]): r for r in last_json(capsys.readouterr().out)["rows"]}
+    assert rows["case_0000", "depth-oracle"]["ATE_trans"] == pytest.approx(0.0, abs=1e-6)
+    assert rows["case_0000", "depth-oracle"]["ATE_rot"] < 360 / 64
+    assert gabl(["evaluate", "--model", str(model_dir), "--data", str(case), "--oracle", "--json"]) == 0
+    last = last_json(capsys.readouterr().out)["rows"][-1]
+    assert last["estimate"] == "depth-oracle" and last["case"] == "mean" and last["ATE_trans"] > 1.0
+    (case / "depth.npy").unlink()
+    assert gabl(["evaluate", "--model", str(model_dir), "--data", str(case), "--oracle"]) == 2
+    err = capsys.readouterr().err
+    assert "--oracle needs" in err and "depth.npy" in err and "gabl simulate" in err

@@ -8,7 +8,9 @@ through the onnxruntime Localizer frame by frame, exactly as the ROS node does (
 step -> fusion). Rows per case: the fused output, and from the same run the detector alone and the
 tracker alone (the tracker's offsets chained from the first detection), and a model-free reference,
 "carina": a constant pose at the carina looking down the trachea (what a model must beat to know anything
-about where the scope is). The mean row pools all frames.
+about where the scope is). With --oracle, one more reference, "depth-oracle": each frame's anchor retrieved
+from the frame's exact depth map (training/depth_oracle.py: what single-frame geometry tells, without
+learning). The mean row pools all frames.
 --bag compares /bronchoscope/pose with /bronchoscope/pose_gt by header stamp (metres -> mm).
 """
 from __future__ import annotations
@@ -41,10 +43,13 @@ class CaseRun:
     branch_gt: np.ndarray     # [N] true branch ids
     seconds: float            # prepare_image + step, all frames
     bundle: object            # the case's PriorBundle
+    T_oracle: np.ndarray | None = None   # the depth-oracle reference (--oracle)
 
 
-def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_frames: int | None = None) -> CaseRun:
-    """Run the Localizer over one case's rgb.npy, frame by frame."""
+def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_frames: int | None = None,
+             oracle: bool = False) -> CaseRun:
+    """Run the Localizer over one case's rgb.npy, frame by frame (and, with oracle, the depth-oracle
+    reference over its depth.npy)."""
     from gabl_core.prior.bundle import PriorBundle
     from gabl_core.runtime import FusionConfig, Localizer, prepare_image
 
@@ -76,14 +81,30 @@ def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_
     if branch_gt is None:
         branch_gt = bundle.tree.nearest_branch(T_gt[:, :3, 3])
     return CaseRun(case.name, T_gt[:n], np.stack(fused), np.stack(det), np.stack(trk), np.asarray(tracked),
-                   np.asarray(branch_gt[:n]), seconds, bundle)
+                   np.asarray(branch_gt[:n]), seconds, bundle, _oracle(case, bundle, n) if oracle else None)
+
+
+def _oracle(case: Path, bundle, n: int) -> np.ndarray:
+    """[n, 4, 4] depth-oracle poses from the case's depth.npy (the simulator's exact depth, one map per frame)."""
+    from .depth_oracle import oracle_poses
+    path = case / "depth.npy"
+    if not path.is_file():
+        raise GablError(f"--oracle needs {path} (the frames' exact depth maps)", "regenerate the case with `gabl simulate`")
+    depth = np.load(path, mmap_mode="r")
+    if depth.shape[1:] != bundle.anchor_depths.shape[1:] or len(depth) < n:
+        raise GablError(f"{path} is {list(depth.shape)}; --oracle needs one map per frame at the prior's depth size "
+                        f"{list(bundle.anchor_depths.shape[1:])}", "regenerate the case with `gabl simulate`")
+    return oracle_poses(np.asarray(depth[:n], np.float32), bundle)
 
 
 def estimates(run: CaseRun) -> dict[str, np.ndarray]:
     """name -> [N, 4, 4] poses: the three of the run and the constant carina reference."""
     carina = np.linalg.inv(run.bundle.canonical_from_ct)     # the canonical frame: at the carina, z distal
-    return {"fused": run.T_fused, "detect": run.T_detect, "track": run.T_track_only,
-            "carina": np.broadcast_to(carina, run.T_gt.shape)}
+    out = {"fused": run.T_fused, "detect": run.T_detect, "track": run.T_track_only,
+           "carina": np.broadcast_to(carina, run.T_gt.shape)}
+    if run.T_oracle is not None:
+        out["depth-oracle"] = run.T_oracle
+    return out
 
 
 def case_rows(run: CaseRun) -> list[dict]:
@@ -198,6 +219,8 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default 2)")
     p.add_argument("--frames", type=int, default=None, help="at most this many frames per case")
     p.add_argument("--plots", type=Path, default=None, help="write per-case PNG plots into this folder")
+    p.add_argument("--oracle", action="store_true",
+                   help="add the depth-oracle reference: each frame's anchor retrieved from its exact depth map")
     p.add_argument("--base-mm", type=float, default=d.base_mm, help=f"fusion threshold base (default {d.base_mm})")
     p.add_argument("--slope-mm", type=float, default=d.slope_mm, help=f"fusion threshold slope per tracking step (default {d.slope_mm})")
     p.add_argument("--rot-weight", type=float, default=d.rot_weight_mm_per_deg,
@@ -221,7 +244,7 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
         raise GablError(str(e), "pass finite, non-negative fusion numbers") from None
     runs, rows = [], []
     for case in find_cases(a.data):
-        run = run_case(case, a.model, a.threads, fusion, a.frames)
+        run = run_case(case, a.model, a.threads, fusion, a.frames, a.oracle)
         runs.append(run)
         rows += case_rows(run)
         if a.plots is not None:
