@@ -200,3 +200,32 @@ def test_coarse_loss_uses_the_soft_target():
     expect = -(q * F.log_softmax(logits, -1)).sum(-1).mean()
     assert torch.allclose(soft, expect) and not torch.allclose(soft, hard)
     assert torch.allclose(hard, F.cross_entropy(logits[0], label[0]))
+
+
+def test_freeze_bn_keeps_the_running_statistics(data, tmp_path):
+    """--freeze-bn: BatchNorm normalises with (and keeps) its running statistics, as the exported model
+    does; without it training updates them. The other weights train either way."""
+    args = ["train", "--preset", "tiny", "--data", str(data), "--clip-len", "8", "--log-every", "1",
+            "--no-progress", "--steps", "2"]
+    assert main(args + ["--out", str(tmp_path / "a")]) == 0
+    init = str(tmp_path / "a" / "checkpoint.pt")
+    assert main(args + ["--out", str(tmp_path / "frozen"), "--init", init, "--freeze-bn"]) == 0
+    assert main(args + ["--out", str(tmp_path / "free"), "--init", init]) == 0
+    a, frozen, free = (torch.load(tmp_path / r / "checkpoint.pt", weights_only=False) for r in ("a", "frozen", "free"))
+    stats = [k for k in a["model"] if k.endswith("running_mean") or k.endswith("running_var")]
+    assert stats, "the tiny preset has BatchNorm layers"
+    assert all(torch.equal(a["model"][k], frozen["model"][k]) for k in stats)
+    assert not all(torch.equal(a["model"][k], free["model"][k]) for k in stats)
+    assert not torch.equal(a["model"]["null_pose"], frozen["model"]["null_pose"])
+    assert frozen["train_conf"]["freeze_bn"] is True
+
+
+def test_init_may_change_the_pose_keep_prob_but_resume_may_not(data, tmp_path):
+    """The pose-dropout probability shapes training, not the weights: --init may change it."""
+    args = ["train", "--preset", "tiny", "--data", str(data), "--clip-len", "8", "--log-every", "1",
+            "--no-progress", "--steps", "1"]
+    assert main(args + ["--out", str(tmp_path / "a")]) == 0
+    init = str(tmp_path / "a" / "checkpoint.pt")
+    assert main(args + ["--out", str(tmp_path / "b"), "--init", init, "--pose-keep-prob", "0"]) == 0
+    assert torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)["model_conf"]["pose_keep_prob"] == 0.0
+    assert main(args[:-1] + ["2", "--out", str(tmp_path / "a"), "--resume", "--pose-keep-prob", "0"]) == 2

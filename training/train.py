@@ -35,6 +35,8 @@ class TrainConf:
     fine_anchor: str = "gt"   # regressor conditioned on the GT anchor in training (docs/model.md)
     frame_coarse_weight: float = 0.0   # extra coarse loss on each frame's RGB embedding, before the
                                        # Transformer (0: the paper's four losses; docs/model.md)
+    freeze_bn: bool = False   # BatchNorm layers normalise with their running statistics in training too,
+                              # as the exported model does at inference (docs/model.md, "train = inference")
 
 
 def lr_at(step: int, conf: TrainConf) -> float:
@@ -109,10 +111,24 @@ def load_trained(path: Path):
     return model, state
 
 
-def _same_conf(saved: dict, model_conf) -> bool:
+# ModelConf fields that change how a model is trained, not its weights: --init may change them.
+TRAINING_ONLY = ("pose_keep_prob",)
+
+
+def _same_conf(saved: dict, model_conf, ignore: tuple[str, ...] = ()) -> bool:
     """Compare as ModelConf, so a checkpoint saved before a setting existed reads with its default."""
     from gabl_core.model.presets import ModelConf
-    return ModelConf.from_dict(saved).to_dict() == model_conf.to_dict()
+    a, b = ModelConf.from_dict(saved).to_dict(), model_conf.to_dict()
+    return {k: v for k, v in a.items() if k not in ignore} == {k: v for k, v in b.items() if k not in ignore}
+
+
+def freeze_batchnorm(model) -> int:
+    """Put every BatchNorm layer in eval mode (running statistics, not updated); -> how many."""
+    import torch
+    layers = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    for m in layers:
+        m.eval()
+    return len(layers)
 
 
 def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, resume: bool = False,
@@ -150,7 +166,7 @@ def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, r
     start = 0
     if init is not None and not (resume and ckpt_path.is_file()):
         state = load_checkpoint(init)
-        if not _same_conf(state["model_conf"], model_conf):
+        if not _same_conf(state["model_conf"], model_conf, ignore=TRAINING_ONLY):
             raise GablError(f"{init} was trained with another model configuration",
                             "pass --init a checkpoint of the same --preset and switches")
         model.load_state_dict(state["model"])
@@ -200,6 +216,8 @@ def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, r
     t0 = time.perf_counter()
     win_t, win_frames, acc, last = time.perf_counter(), 0, {}, {}
     model.train()
+    if train_conf.freeze_bn:
+        freeze_batchnorm(model)
     step = start
     for step in range(start, train_conf.steps):
         rng = np.random.default_rng([train_conf.seed, rank, step])
@@ -284,6 +302,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--frame-coarse-weight", type=float, default=TrainConf.frame_coarse_weight,
                    help="weight of an extra coarse loss on each frame's RGB embedding before the Transformer "
                         "(0: the paper's losses only)")
+    p.add_argument("--freeze-bn", action="store_true",
+                   help="BatchNorm uses its running statistics in training too, as the exported model does")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     p.add_argument("--no-progress", action="store_true")
     for s in ("gcn", "regressor", "tracker", "matcher"):
@@ -317,7 +337,7 @@ def main(argv: list[str], prog: str = "gabl train") -> int:
         print(f"note: clips of {args.clip_len} frames exceed the window {model_conf.transformer.window}", file=sys.stderr)
     train_conf = replace(TrainConf(), steps=args.steps, seed=args.seed, lr=args.lr, warmup=args.warmup,
                          checkpoint_every=args.checkpoint_every, log_every=args.log_every, fine_anchor=args.fine_anchor,
-                         frame_coarse_weight=args.frame_coarse_weight)
+                         frame_coarse_weight=args.frame_coarse_weight, freeze_bn=args.freeze_bn)
     if not args.frame_coarse_weight >= 0:
         raise GablError(f"--frame-coarse-weight must be >= 0 (got {args.frame_coarse_weight})", "pass 0 to switch it off")
     if not args.label_sigma >= 0:
