@@ -61,6 +61,11 @@ def test_cli_table_json_and_errors(tmp_path, capsys):
     res = json.loads(capsys.readouterr().out)
     assert res["step"] == 2 and res["cases"] == 2 and "track_image_gain" in res
     assert res["layer0_mlp_constant_norm"] > 0 and res["layer0_mlp_frame_norm"] >= 0
+    assert res["pose_keep_prob"] == 0.0 and res["batch_stats"] is False
+    assert main(args + ["--batch-stats", "--pose-keep-prob", "0.25"]) == 0
+    assert "BatchNorm on batch statistics, pose tokens kept with p = 0.25" in capsys.readouterr().out
+    assert main(args + ["--pose-keep-prob", "2"]) == 2
+    assert "--pose-keep-prob must be in [0, 1]" in capsys.readouterr().err
     assert main(["diagnose", "--checkpoint", str(run / "checkpoint.pt"), "--data", str(data / "case_0000")]) == 2
     assert "at least 2 cases" in capsys.readouterr().err
     assert main(["diagnose", "--checkpoint", str(tmp_path / "none.pt"), "--data", str(data)]) == 2
@@ -74,3 +79,22 @@ def test_cli_table_json_and_errors(tmp_path, capsys):
         assert "do not fit its configuration" in capsys.readouterr().err
     assert not (tmp_path / "model").exists()
     assert main(args + ["--threads", "0"]) == 2
+
+
+def test_training_conditions_pose_tokens_and_batch_statistics(tmp_path):
+    """--pose-keep-prob feeds the ground-truth pose tokens (a model blind to its frames then varies with the
+    poses); --batch-stats normalises by the batch (another function than the running statistics)."""
+    cases, conf, clip = _cases(tmp_path)
+    torch.manual_seed(0)
+    model = GABL(conf)
+    with torch.no_grad():    # blind to the frames
+        model.rgb_encoder.fc.weight.zero_()
+        model.rgb_encoder.fc.bias.zero_()
+    blind = diagnose(model, cases, conf, clip, batches=2)
+    posed = diagnose(model, cases, conf, clip, batches=2, pose_keep_prob=1.0)
+    assert blind["z_video_variation"] < 1e-5 < 0.01 < posed["z_video_variation"]
+    assert diagnose(model, cases, conf, clip, batches=2) == blind   # the default draws the same batches
+    live = GABL(conf)
+    eval_mode = diagnose(live, cases, conf, clip, batches=2)
+    train_stats = diagnose(live, cases, conf, clip, batches=2, batch_stats=True)
+    assert abs(eval_mode["frame_coarse_ce"] - train_stats["frame_coarse_ce"]) > 1e-4

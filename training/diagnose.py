@@ -21,6 +21,11 @@ it directly, on clips drawn as in training, in eval mode (as exported):
 - `frame_coarse_ce`, `frame_coarse_ce_other_frames`, `frame_image_gain_nats`, `frame_anchor_error_mm`:
   the same coarse figures for each frame's RGB embedding alone (z_rgb against the anchors, before the
   Transformer): what `gabl train --frame-coarse-weight` trains. Meaningful only for such checkpoints.
+
+By default the model runs as exported: no pose tokens, BatchNorm on its running statistics. Two options
+reproduce training's conditions instead, to measure what each contributes to the training loss
+(docs/model.md, "Train as it runs"): `--pose-keep-prob P` feeds each frame's ground-truth pose token with
+probability P (the paper trains with 0.25), `--batch-stats` normalises with each batch's statistics.
 """
 from __future__ import annotations
 
@@ -36,13 +41,21 @@ from gabl_core.errors import GablError
 from gabl_core.model.heads import coarse_logits
 
 
-def diagnose(model, cases: list, model_conf, clip_conf, batches: int = 8, seed: int = 0) -> dict[str, float]:
-    """model: GABL (eval mode is set here); cases: training.data.Case list (at least 2)
+def diagnose(model, cases: list, model_conf, clip_conf, batches: int = 8, seed: int = 0,
+             pose_keep_prob: float = 0.0, batch_stats: bool = False) -> dict[str, float]:
+    """model: GABL (eval mode is set here; with batch_stats its BatchNorm layers normalise by each batch's
+    statistics, as in training, and their running statistics move); cases: training.data.Case list (at least 2);
+    pose_keep_prob: probability of each frame's ground-truth pose token (0: as at inference)
     -> {figure name: value}, means over `batches` batches."""
     if len(cases) < 2:
         raise GablError(f"{len(cases)} case given; the diagnosis swaps in frames of another case",
                         "pass a dataset folder with at least 2 cases")
+    import torch
     model.eval()
+    if batch_stats:
+        for m in model.modules():
+            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+                m.train()
     clip_conf = replace(clip_conf, cases_per_batch=1)   # one case's anchors per batch
     rng = np.random.default_rng(seed)
     acc: dict[str, list[float]] = {}
@@ -53,7 +66,7 @@ def diagnose(model, cases: list, model_conf, clip_conf, batches: int = 8, seed: 
             hooks.append(getattr(block, part).register_forward_hook(
                 lambda mod, inp, out, key=f"layer{i}_{part}": seen.__setitem__(key, out)))
     try:
-        _run(model, cases, model_conf, clip_conf, batches, rng, acc, seen)
+        _run(model, cases, model_conf, clip_conf, batches, rng, acc, seen, pose_keep_prob)
     finally:
         for h in hooks:
             h.remove()
@@ -65,7 +78,7 @@ def diagnose(model, cases: list, model_conf, clip_conf, batches: int = 8, seed: 
     return res
 
 
-def _run(model, cases, model_conf, clip_conf, batches, rng, acc: dict, seen: dict) -> None:
+def _run(model, cases, model_conf, clip_conf, batches, rng, acc: dict, seen: dict, pose_keep_prob: float = 0.0) -> None:
     """Accumulate each batch's figures into `acc`."""
     import torch
     import torch.nn.functional as F
@@ -78,6 +91,9 @@ def _run(model, cases, model_conf, clip_conf, batches, rng, acc: dict, seen: dic
             while other["anchors"][0][0] is b["anchors"][0][0]:    # frames of another case
                 other = make_batch(cases, rng, model_conf, clip_conf)
             t = {k: torch.as_tensor(v) for k, v in b.items() if k != "anchors"}
+            # The own clip's pose tokens in both runs; drawn only when asked, so the default's batches stay those of before.
+            keep = (torch.as_tensor(rng.random(t["rgb"].shape[:2]) < pose_keep_prob) if pose_keep_prob > 0
+                    else torch.zeros(t["rgb"].shape[:2], dtype=torch.bool))
             emb = model.encode_anchors(*(torch.as_tensor(x) for x in b["anchors"][0]))
             emb = emb[None].expand(t["rgb"].shape[0], -1, -1)
             target = t["anchor_target"].flatten(0, 1)
@@ -86,7 +102,7 @@ def _run(model, cases, model_conf, clip_conf, batches, rng, acc: dict, seen: dic
             anchors = torch.as_tensor(b["anchors"][0][1])[:, :3] * scale
             cam = t["pose"].flatten(0, 1)[:, :3] * scale
             for suffix, rgb in (("", t["rgb"]), ("_other_frames", torch.as_tensor(other["rgb"]))):
-                out = model(rgb, emb, None, None, t["anchor_label"])
+                out = model(rgb, emb, t["pose"], keep, t["anchor_label"])
                 logits = out["anchor_logits"].flatten(0, 1)
                 acc.setdefault("coarse_ce" + suffix, []).append(F.cross_entropy(logits, target).item())
                 frame_logits = coarse_logits(out["z_rgb"], emb[:, None]).flatten(0, 1)
@@ -116,6 +132,10 @@ def main(argv: list[str], prog: str = "gabl diagnose") -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--layers", action="store_true", help="also print what each Transformer block adds")
+    p.add_argument("--pose-keep-prob", type=float, default=0.0,
+                   help="feed each frame's ground-truth pose token with this probability, as training does (default 0: as at inference)")
+    p.add_argument("--batch-stats", action="store_true",
+                   help="BatchNorm normalises by each batch's statistics, as training does without --freeze-bn")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     if args.batches < 1 or args.max_cases < 2 or args.threads < 1:
@@ -129,12 +149,18 @@ def main(argv: list[str], prog: str = "gabl diagnose") -> int:
     model_conf = model.conf
     clip_conf = ClipConf(**{k: v for k, v in state.get("clip_conf", {}).items() if k in ClipConf.__dataclass_fields__})
     cases = [Case(c, model_conf, clip_conf) for c in find_cases(args.data)[:args.max_cases]]
-    res = diagnose(model, cases, model_conf, clip_conf, args.batches, args.seed)
-    res.update(checkpoint=str(args.checkpoint), step=int(state["step"]), cases=len(cases))
+    if not 0.0 <= args.pose_keep_prob <= 1.0:
+        raise GablError(f"--pose-keep-prob must be in [0, 1] (got {args.pose_keep_prob})", "pass a probability")
+    res = diagnose(model, cases, model_conf, clip_conf, args.batches, args.seed, args.pose_keep_prob, args.batch_stats)
+    res.update(checkpoint=str(args.checkpoint), step=int(state["step"]), cases=len(cases),
+               pose_keep_prob=args.pose_keep_prob, batch_stats=args.batch_stats)
     if args.json:
         print(json.dumps(res, indent=1))
         return 0
-    print(f"{args.checkpoint} (step {state['step']}) on {len(cases)} cases, {args.batches} batches, eval mode")
+    mode = "eval mode" if not args.batch_stats else "eval mode but BatchNorm on batch statistics"
+    if args.pose_keep_prob > 0:
+        mode += f", pose tokens kept with p = {args.pose_keep_prob:g}"
+    print(f"{args.checkpoint} (step {state['step']}) on {len(cases)} cases, {args.batches} batches, {mode}")
     rows = [("z_video_variation", "Transformer output: |z - mean| / |mean| over frames (~0: collapsed)"),
             ("residual_constant_norm", "before the final RMSNorm: norm of the part common to all frames"),
             ("residual_frame_norm", "... and of the part that varies with the frame"),
