@@ -15,8 +15,8 @@ model=()
 [[ -n "${MODEL_DIR:-}" ]] && model=(--model "$MODEL_DIR")
 for set in ${SETS:-eval_procedural_60s eval_real_60s eval_procedural eval_real}; do
   out=docs/results/${PREFIX:-}$set.txt
-  { echo "# gabl evaluate ${model[*]} --data data/$set --json   ($(date -u '+%Y-%m-%d %H:%M UTC'), $(hostname), $(nproc) cores)"
-    gabl evaluate "${model[@]}" --data "data/$set" --plots "data/plots_${PREFIX:-}$set" --json; } > "$out.partial"
+  { echo "# gabl evaluate ${model[*]} --data data/$set --oracle --json   ($(date -u '+%Y-%m-%d %H:%M UTC'), $(hostname), $(nproc) cores)"
+    gabl evaluate "${model[@]}" --data "data/$set" --plots "data/plots_${PREFIX:-}$set" --oracle --json; } > "$out.partial"
   mv "$out.partial" "$out"
   grep -E "^(mean|case) " "$out"
 done
