@@ -202,7 +202,7 @@ def test_coarse_loss_uses_the_soft_target():
     assert torch.allclose(hard, F.cross_entropy(logits[0], label[0]))
 
 
-def test_freeze_bn_keeps_the_running_statistics(data, tmp_path):
+def test_freeze_bn_keeps_the_running_statistics(data, tmp_path, capsys):
     """--freeze-bn: BatchNorm normalises with (and keeps) its running statistics, as the exported model
     does; without it training updates them. The other weights train either way."""
     args = ["train", "--preset", "tiny", "--data", str(data), "--clip-len", "8", "--log-every", "1",
@@ -218,6 +218,10 @@ def test_freeze_bn_keeps_the_running_statistics(data, tmp_path):
     assert not all(torch.equal(a["model"][k], free["model"][k]) for k in stats)
     assert not torch.equal(a["model"]["null_pose"], frozen["model"]["null_pose"])
     assert frozen["train_conf"]["freeze_bn"] is True
+    # from scratch the running statistics are 0 and 1: refused, with the fix
+    assert main(args + ["--out", str(tmp_path / "scratch"), "--freeze-bn"]) == 2
+    assert "pass --init a trained checkpoint" in capsys.readouterr().err
+    assert not (tmp_path / "scratch").exists()
 
 
 def test_init_may_change_the_pose_keep_prob_but_resume_may_not(data, tmp_path):

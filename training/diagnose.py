@@ -50,12 +50,10 @@ def diagnose(model, cases: list, model_conf, clip_conf, batches: int = 8, seed: 
     if len(cases) < 2:
         raise GablError(f"{len(cases)} case given; the diagnosis swaps in frames of another case",
                         "pass a dataset folder with at least 2 cases")
-    import torch
+    from .train import set_batchnorm_training
     model.eval()
     if batch_stats:
-        for m in model.modules():
-            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
-                m.train()
+        set_batchnorm_training(model, True)
     clip_conf = replace(clip_conf, cases_per_batch=1)   # one case's anchors per batch
     rng = np.random.default_rng(seed)
     acc: dict[str, list[float]] = {}

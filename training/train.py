@@ -36,7 +36,7 @@ class TrainConf:
     frame_coarse_weight: float = 0.0   # extra coarse loss on each frame's RGB embedding, before the
                                        # Transformer (0: the paper's four losses; docs/model.md)
     freeze_bn: bool = False   # BatchNorm layers normalise with their running statistics in training too,
-                              # as the exported model does at inference (docs/model.md, "train = inference")
+                              # as the exported model does at inference (docs/model.md, "Train as it runs")
 
 
 def lr_at(step: int, conf: TrainConf) -> float:
@@ -122,13 +122,13 @@ def _same_conf(saved: dict, model_conf, ignore: tuple[str, ...] = ()) -> bool:
     return {k: v for k, v in a.items() if k not in ignore} == {k: v for k, v in b.items() if k not in ignore}
 
 
-def freeze_batchnorm(model) -> int:
-    """Put every BatchNorm layer in eval mode (running statistics, not updated); -> how many."""
+def set_batchnorm_training(model, training: bool) -> None:
+    """Switch only the BatchNorm layers: False = running statistics, not updated (as exported);
+    True = each batch's statistics, running ones updated (as in training)."""
     import torch
-    layers = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
-    for m in layers:
-        m.eval()
-    return len(layers)
+    for m in model.modules():
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.train(training)
 
 
 def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, resume: bool = False,
@@ -217,7 +217,7 @@ def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, r
     win_t, win_frames, acc, last = time.perf_counter(), 0, {}, {}
     model.train()
     if train_conf.freeze_bn:
-        freeze_batchnorm(model)
+        set_batchnorm_training(model, False)
     step = start
     for step in range(start, train_conf.steps):
         rng = np.random.default_rng([train_conf.seed, rank, step])
@@ -338,6 +338,10 @@ def main(argv: list[str], prog: str = "gabl train") -> int:
     train_conf = replace(TrainConf(), steps=args.steps, seed=args.seed, lr=args.lr, warmup=args.warmup,
                          checkpoint_every=args.checkpoint_every, log_every=args.log_every, fine_anchor=args.fine_anchor,
                          frame_coarse_weight=args.frame_coarse_weight, freeze_bn=args.freeze_bn)
+    if args.freeze_bn and args.init is None and not args.resume:
+        raise GablError("--freeze-bn keeps the running statistics of the weights it starts from; from scratch "
+                        "they are 0 and 1, so BatchNorm would not normalise at all",
+                        "pass --init a trained checkpoint (or --resume a run) with --freeze-bn")
     if not args.frame_coarse_weight >= 0:
         raise GablError(f"--frame-coarse-weight must be >= 0 (got {args.frame_coarse_weight})", "pass 0 to switch it off")
     if not args.label_sigma >= 0:
