@@ -52,8 +52,33 @@ def test_init_starts_from_a_checkpoints_weights(data, tmp_path):
     for k, v in first["model"].items():
         if v.dtype.is_floating_point and "running" not in k:
             assert torch.equal(v, second["model"][k]), k
-    assert main(args + ["--out", str(tmp_path / "c"), "--steps", "1", "--no-gcn",
+    assert main(args + ["--out", str(tmp_path / "c"), "--steps", "1", "--fine-frame", "anchor",
                         "--init", str(tmp_path / "a" / "checkpoint.pt")]) == 2
+
+
+def test_init_may_switch_a_component_off_but_not_on(data, tmp_path, capsys):
+    """The fine-tuning ablations: --init with --no-X starts from the full model's weights, less X's head
+    (--no-gcn keeps every weight, only the adjacency goes); a checkpoint without X cannot add it."""
+    args = ["train", "--preset", "tiny", "--data", str(data), "--clip-len", "8", "--log-every", "1",
+            "--no-progress", "--lr", "0", "--steps", "1"]
+    assert main(args + ["--out", str(tmp_path / "a")]) == 0
+    full = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)
+    init = str(tmp_path / "a" / "checkpoint.pt")
+    capsys.readouterr()
+    assert main(args + ["--out", str(tmp_path / "b"), "--init", init, "--no-tracker", "--no-gcn"]) == 0
+    assert "switched off: gcn, tracker" in capsys.readouterr().out
+    part = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)
+    assert part["model_conf"]["use_tracker"] is False and part["model_conf"]["use_gcn"] is False
+    assert not any(k.startswith("tracker.") for k in part["model"])
+    assert any(k.startswith("tracker.") for k in full["model"])
+    for k, v in part["model"].items():  # lr 0: the rest is the full model's
+        if v.dtype.is_floating_point and "running" not in k:
+            assert torch.equal(v, full["model"][k]), k
+    assert main(args + ["--out", str(tmp_path / "c"), "--no-tracker", "--no-gcn", "--no-matcher",
+                        "--init", str(tmp_path / "b" / "checkpoint.pt")]) == 0
+    assert main(args + ["--out", str(tmp_path / "d"), "--init", str(tmp_path / "b" / "checkpoint.pt")]) == 2
+    err = capsys.readouterr().err
+    assert "trained without gcn, tracker" in err and "cannot add" in err
 
 
 def test_fine_frame_option_and_checkpoints_that_predate_it(data, tmp_path):

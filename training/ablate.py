@@ -1,10 +1,15 @@
 """The paper's ablation study (Table 2) at one training budget: the full model and each switch off.
 
     python -m training.ablate --data data/train --eval data/eval_procedural --steps 300 --out data/ablations
+    python -m training.ablate --data data/train_all --eval data/eval_procedural_60s --eval data/eval_real_60s \
+        --steps 400 --out data/ablations_ft -- --init data/runs/rt_skip2/checkpoint.pt --skip-rgb --lr 2e-4
 
 Each variant is trained with the same data, seed and steps (`gabl train`), exported (`gabl export`)
-and evaluated on the same held-out cases (`gabl evaluate --json`); the table of fused mean rows is
-printed and written to OUT/ablations.md. Variants run one after another (each uses both cores).
+and evaluated on the same held-out cases (`gabl evaluate --json`, every --eval set); the table of fused
+mean rows is printed and written to OUT/ablations.md. Arguments after `--` go to every `gabl train`:
+with `--init CKPT` every variant starts from the same trained weights, with its component switched off
+(a fine-tuning ablation; its switched-off head's weights are dropped). Variants run one after another
+(each uses both cores).
 """
 from __future__ import annotations
 
@@ -35,25 +40,31 @@ def _gabl(*args: str) -> str:
     return r.stdout
 
 
-def run_variant(name: str, flags: list[str], a: argparse.Namespace) -> dict:
+def run_variant(name: str, flags: list[str], a: argparse.Namespace) -> list[dict]:
+    """-> one row per --eval set: the fused mean metrics, and the minutes to train and export."""
     slug = "".join(c if c.isalnum() else "_" for c in name).strip("_")
     run, model = a.out / slug, a.out / f"{slug}_onnx"
     t0 = time.time()
-    if not (model / "frame_step.onnx").is_file():
+    if not (model / "frame_step.onnx").is_file() or a.retrain:
         if not (run / "checkpoint.pt").is_file() or a.retrain:
             _gabl("train", "--preset", a.preset, "--data", str(a.data), "--out", str(run), "--steps", str(a.steps),
-                  "--seed", str(a.seed), "--no-progress", "--checkpoint-every", str(a.steps), *flags)
+                  "--seed", str(a.seed), "--no-progress", "--checkpoint-every", str(a.steps), *a.train_args, *flags)
         _gabl("export", str(run / "checkpoint.pt"), "--out", str(model))
-    out = _gabl("evaluate", "--model", str(model), "--data", str(a.eval), "--json")
-    rows = json.loads(out.strip().splitlines()[-1])["rows"]
-    fused = next(r for r in rows if r["case"] == "mean" and r["estimate"] == "fused")
-    return {"variant": name, **{k: fused[k] for k in METRICS}, "minutes": (time.time() - t0) / 60}
+    minutes = (time.time() - t0) / 60
+    rows = []
+    for ev in a.eval:
+        out = _gabl("evaluate", "--model", str(model), "--data", str(ev), "--json")
+        fused = next(r for r in json.loads(out.strip().splitlines()[-1])["rows"]
+                     if r["case"] == "mean" and r["estimate"] == "fused")
+        rows.append({"variant": name, "eval": ev.name, "eval_path": str(ev), **{k: fused[k] for k in METRICS}, "train_min": minutes})
+    return rows
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m training.ablate", description=__doc__.split("\n\n")[0])
     p.add_argument("--data", type=Path, required=True, help="training dataset (gabl simulate)")
-    p.add_argument("--eval", type=Path, required=True, help="held-out cases (gabl simulate)")
+    p.add_argument("--eval", type=Path, required=True, action="append",
+                   help="held-out cases (gabl simulate); repeat for several sets")
     p.add_argument("--out", type=Path, required=True, help="folder for runs, exports and ablations.md")
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--preset", default="realtime")
@@ -61,14 +72,33 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only", default=None, help="comma-separated variant names (default: all)")
     p.add_argument("--retrain", action="store_true", help="train again even where a checkpoint exists")
     p.add_argument("--json", action="store_true")
-    a = p.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    split = argv.index("--") if "--" in argv else len(argv)
+    a = p.parse_args(argv[:split])
+    a.train_args = argv[split + 1:]
     names = list(VARIANTS) if a.only is None else [n.strip() for n in a.only.split(",")]
-    rows = [run_variant(n, VARIANTS[n], a) for n in names]
-    text = table(rows, title=f"ablations: {a.preset}, {a.steps} steps each, seed {a.seed}, "
-                             f"trained on {a.data}, evaluated on {a.eval} (fused; mm, deg, %)")
+    unknown = [n for n in names if n not in VARIANTS]
+    if unknown:
+        raise GablError(f"unknown variant(s) {unknown}", f"--only takes names from {list(VARIANTS)}")
+    clash = sorted({f for f in a.train_args if f.startswith("--no-")} & {f for v in VARIANTS.values() for f in v})
+    if clash:
+        raise GablError(f"{clash} after `--` would switch a component off in every variant",
+                        "leave the ablation switches to this command")
+    for ev in a.eval:
+        if not ev.is_dir():
+            raise GablError(f"--eval {ev} is not a folder", "pass cases written by `gabl simulate`")
+    rows = [r for n in names for r in run_variant(n, VARIANTS[n], a)]
+    rows.sort(key=lambda r: a.eval.index(Path(r["eval_path"])))
+    for r in rows:
+        del r["eval_path"]
+    extra = f", train args: {' '.join(a.train_args)}" if a.train_args else ""
+    text = table(rows, title=f"ablations: {a.preset}, {a.steps} steps each, seed {a.seed}, trained on {a.data}"
+                             f"{extra} (fused mean; mm, deg, %; train_min: train + export)")
     a.out.mkdir(parents=True, exist_ok=True)
-    (a.out / "ablations.md").write_text("```\n" + text + "\n```\n")
-    emit({"rows": rows, "steps": a.steps, "preset": a.preset}, text, a.json)
+    tmp = a.out / "ablations.md.tmp"
+    tmp.write_text("```\n" + text + "\n```\n")
+    tmp.replace(a.out / "ablations.md")
+    emit({"rows": rows, "steps": a.steps, "preset": a.preset, "train_args": a.train_args}, text, a.json)
     return 0
 
 

@@ -113,6 +113,9 @@ def load_trained(path: Path):
 
 # ModelConf fields that change how a model is trained, not its weights: --init may change them.
 TRAINING_ONLY = ("pose_keep_prob",)
+# Ablation switches --init may turn off (True -> False): a switched-off head's weights are dropped, and
+# use_gcn only drops the adjacency. Turning one on is refused (its weights would be missing).
+SWITCHES = {"use_gcn": None, "use_regressor": "regressor.", "use_tracker": "tracker.", "use_matcher": "matcher."}
 
 
 def _same_conf(saved: dict, model_conf, ignore: tuple[str, ...] = ()) -> bool:
@@ -120,6 +123,28 @@ def _same_conf(saved: dict, model_conf, ignore: tuple[str, ...] = ()) -> bool:
     from gabl_core.model.presets import ModelConf
     a, b = ModelConf.from_dict(saved).to_dict(), model_conf.to_dict()
     return {k: v for k, v in a.items() if k not in ignore} == {k: v for k, v in b.items() if k not in ignore}
+
+
+def load_init_weights(model, state: dict, model_conf, path: Path) -> list[str]:
+    """--init: load `state`'s weights into `model` (of `model_conf`); -> the switches turned off.
+
+    The configurations must match but for TRAINING_ONLY fields and components switched off here
+    (the fine-tuning ablations of `python -m training.ablate --init`)."""
+    from gabl_core.model.presets import ModelConf
+    saved = ModelConf.from_dict(state["model_conf"]).to_dict()
+    new = model_conf.to_dict()
+    if not _same_conf(state["model_conf"], model_conf, ignore=TRAINING_ONLY + tuple(SWITCHES)):
+        raise GablError(f"{path} was trained with another model configuration",
+                        "pass --init a checkpoint of the same --preset and switches")
+    turned_on = [k for k in SWITCHES if new[k] and not saved[k]]
+    if turned_on:
+        raise GablError(f"{path} was trained without {', '.join(k[4:] for k in turned_on)}: --init cannot add "
+                        "a component its weights lack", "drop that --no-... switch, or train from scratch")
+    off = [k for k in SWITCHES if saved[k] and not new[k]]
+    dropped = tuple(SWITCHES[k] for k in off if SWITCHES[k])
+    weights = {k: v for k, v in state["model"].items() if not k.startswith(dropped)} if dropped else state["model"]
+    model.load_state_dict(weights)
+    return off
 
 
 def set_batchnorm_training(model, training: bool) -> None:
@@ -166,12 +191,10 @@ def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, r
     start = 0
     if init is not None and not (resume and ckpt_path.is_file()):
         state = load_checkpoint(init)
-        if not _same_conf(state["model_conf"], model_conf, ignore=TRAINING_ONLY):
-            raise GablError(f"{init} was trained with another model configuration",
-                            "pass --init a checkpoint of the same --preset and switches")
-        model.load_state_dict(state["model"])
+        off = load_init_weights(model, state, model_conf, init)
         if rank == 0:
-            print(f"weights from {init} (step {state['step']}); new optimiser and schedule")
+            print(f"weights from {init} (step {state['step']}); new optimiser and schedule"
+                  + (f"; switched off: {', '.join(k[4:] for k in off)}" if off else ""))
     if resume and ckpt_path.is_file():
         state = load_checkpoint(ckpt_path)
         if not _same_conf(state["model_conf"], model_conf):
@@ -281,7 +304,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=TrainConf.steps)
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
     p.add_argument("--init", type=Path, default=None,
-                   help="start from this checkpoint's weights (same preset), with a new optimiser and lr schedule")
+                   help="start from this checkpoint's weights (same preset; --no-... may switch a component off), "
+                        "with a new optimiser and lr schedule")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--lr", type=float, default=TrainConf.lr)
     p.add_argument("--warmup", type=int, default=TrainConf.warmup)

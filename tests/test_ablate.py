@@ -1,0 +1,50 @@
+"""`python -m training.ablate`: train, export and evaluate each variant (tiny preset, one step), with
+arguments after `--` passed to every `gabl train` (here --init: the fine-tuning ablation)."""
+import json
+
+import pytest
+
+from gabl_core.cli import main as gabl
+from gabl_core.errors import GablError
+from model_data import make_dataset
+from training.ablate import main
+
+
+@pytest.fixture(scope="module")
+def sets(tmp_path_factory):
+    root = tmp_path_factory.mktemp("abl")
+    return make_dataset(root / "train", cases=2), make_dataset(root / "eval", cases=1, num_frames=16)
+
+
+def test_ablate_table_over_two_sets_from_one_init(sets, tmp_path, capsys):
+    train, ev = sets
+    init = tmp_path / "init"
+    assert gabl(["train", "--preset", "tiny", "--data", str(train), "--out", str(init), "--clip-len", "8",
+                 "--steps", "1", "--no-progress"]) == 0
+    capsys.readouterr()
+    out = tmp_path / "abl"
+    assert main(["--data", str(train), "--eval", str(ev), "--eval", str(train), "--out", str(out), "--steps", "1",
+                 "--preset", "tiny", "--only", "full,w/o tracker", "--json",
+                 "--", "--init", str(init / "checkpoint.pt"), "--clip-len", "8"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert [(r["variant"], r["eval"]) for r in result["rows"]] == [
+        ("full", "eval"), ("w/o tracker", "eval"), ("full", "train"), ("w/o tracker", "train")]
+    assert all(r["ATE_trans"] >= 0 and 0 <= r["SR-10"] <= 100 for r in result["rows"])
+    assert result["train_args"][:2] == ["--init", str(init / "checkpoint.pt")]
+    table = (out / "ablations.md").read_text()
+    assert "w/o tracker" in table and "--init" in table
+    conf = {v: json.loads((out / v / "config.json").read_text())["model"] for v in ("full", "w_o_tracker")}
+    assert conf["full"]["use_tracker"] is True and conf["w_o_tracker"]["use_tracker"] is False
+    assert (out / "w_o_tracker_onnx" / "frame_step.onnx").is_file()
+
+
+def test_ablate_refuses_bad_arguments_with_the_fix(sets, tmp_path):
+    train, ev = sets
+    base = ["--data", str(train), "--eval", str(ev), "--out", str(tmp_path / "abl"), "--preset", "tiny"]
+    with pytest.raises(GablError, match="unknown variant"):
+        main(base + ["--only", "w/o everything"])
+    with pytest.raises(GablError, match="switch a component off in every variant"):
+        main(base + ["--", "--no-tracker"])
+    with pytest.raises(GablError, match="is not a folder"):
+        main(base + ["--eval", str(tmp_path / "missing")])
+    assert not (tmp_path / "abl").exists()
