@@ -78,6 +78,27 @@ def matrix_from_rot6d(r6: np.ndarray) -> np.ndarray:
     return np.stack([x, y, z], axis=-1)
 
 
+def rotation_from_offset6d(r6: np.ndarray) -> np.ndarray:
+    """[..., 6] regressed 6D offset (a, b) -> R: [..., 3, 3], the rotation nearest (Frobenius) to [a, b, c].
+
+    A regressor trained by MSE on the 6D form outputs the expected first two columns of R. Where it
+    cannot tell the roll about the optical axis, both shrink towards 0, and Gram-Schmidt turns what is
+    left into an arbitrary rotation, optical axis included. The rotation nearest to the expected matrix
+    is the estimate under the chordal loss. Its third column, which the network does not output, is
+    c = a x b, topped up towards e_z by what the cross product has lost (1 - |a x b|): the offsets are
+    relative to a frame that already looks along the view (the anchor's reference frame, or the previous
+    camera). So an exact (orthonormal) prediction decodes exactly, as with Gram-Schmidt, and a shrunken
+    one keeps the frame's optical axis (docs/model.md, "Decoding the offsets")."""
+    r6 = np.asarray(r6, dtype=np.float64)
+    a, b = r6[..., :3], r6[..., 3:]
+    c = np.cross(a, b)
+    c = c + (1.0 - np.minimum(np.linalg.norm(c, axis=-1, keepdims=True), 1.0)) * np.array([0.0, 0.0, 1.0])
+    U, _, Vt = np.linalg.svd(np.stack([a, b, c], -1))
+    D = np.ones(a.shape)
+    D[..., -1] = np.sign(np.linalg.det(U @ Vt))   # a rotation, not a reflection
+    return (U * D[..., None, :]) @ Vt
+
+
 def pose_to_quat_xyzw(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """T: [..., 4, 4] -> (t [..., 3], q [..., 4] xyzw with w >= 0)."""
     q = Rotation.from_matrix(T[..., :3, :3].reshape(-1, 3, 3)).as_quat().reshape(T.shape[:-2] + (4,))

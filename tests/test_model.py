@@ -99,6 +99,29 @@ def test_window_limits_context(tiny):
     assert torch.allclose(a[0, R + 1:], b[0, R + 1:], atol=1e-5)
 
 
+def test_offset_decode_is_exact_for_rotations_and_keeps_the_axis_where_the_6d_shrinks():
+    """rotation_from_offset6d: a rotation's own 6D decodes to it (any roll, any tilt); an output that has
+    shrunk towards 0 (the regressor cannot tell the roll) keeps the frame's optical axis, where
+    Gram-Schmidt of the same numbers points anywhere."""
+    from scipy.spatial.transform import Rotation
+
+    from gabl_core.geometry import matrix_from_rot6d, rot6d_from_matrix, rotation_angle_deg, rotation_from_offset6d
+    from gabl_core.model.posevec import pose_from_offset_vector
+    R = Rotation.random(200, random_state=0).as_matrix()
+    assert rotation_angle_deg(rotation_from_offset6d(rot6d_from_matrix(R)), R).max() < 1e-4
+    T = look_at(np.array([[1.0, 2, 3]]), np.array([[1.0, 2, 9]]), np.array([0.3]))
+    assert np.allclose(pose_from_offset_vector(pose_vector(T, 10.0), 10.0), T, atol=1e-5)
+    shrunk = 0.1 * np.random.default_rng(0).normal(size=(500, 6))
+    axis_deg = {f.__name__: np.degrees(np.arccos(np.clip(f(shrunk)[:, 2, 2], -1, 1)))
+                for f in (rotation_from_offset6d, matrix_from_rot6d)}
+    assert axis_deg["rotation_from_offset6d"].max() < 30 and axis_deg["rotation_from_offset6d"].mean() < 10
+    assert axis_deg["matrix_from_rot6d"].mean() > 60
+    D = rotation_from_offset6d(shrunk)
+    assert np.allclose(D @ np.swapaxes(D, 1, 2), np.eye(3), atol=1e-9) and np.allclose(np.linalg.det(D), 1)
+    # the expected 6D of a camera turned by a uniform roll about its axis is 0: the frame itself
+    assert np.allclose(rotation_from_offset6d(np.zeros(6)), np.eye(3))
+
+
 def test_pose_vectors_roundtrip():
     T = look_at(np.array([[1.0, 2, 3], [4, 5, 6]]), np.array([[1.0, 2, 9], [0, 0, 0]]), np.array([0.3, 2.0]))
     v = pose_vector(T, 10.0)

@@ -10,7 +10,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 import runtime_fixtures as fx  # noqa: E402
 
 from gabl_core.errors import BundleError, ModelError  # noqa: E402
-from gabl_core.geometry import make_pose, matrix_from_rot6d  # noqa: E402
+from gabl_core.geometry import make_pose, rotation_from_offset6d  # noqa: E402
 from gabl_core.runtime import FusionConfig, Localizer, prepare_image  # noqa: E402
 from gabl_core.runtime.preprocess import ImageError  # noqa: E402
 
@@ -31,7 +31,7 @@ def test_fine_offsets_are_relative_to_the_reference_frames(tmp_path):
     from gabl_core.prior.anchors import reference_poses
     bundle = fx.make_bundle()
     loc = Localizer(fx.export_tiny_model(tmp_path / "ref", fine_frame="reference"), bundle)
-    fine = make_pose(matrix_from_rot6d(fx.FINE_VEC[3:].astype(float)), fx.FINE_VEC[:3] * 10.0)
+    fine = make_pose(rotation_from_offset6d(fx.FINE_VEC[3:]), fx.FINE_VEC[:3] * 10.0)
     ref = reference_poses(bundle.anchor_poses, bundle.canonical_from_ct)
     for rgb in frames(3):
         out = loc.step(rgb)
@@ -44,7 +44,7 @@ def test_decode_follows_the_contract(model_dir):
     bundle = fx.make_bundle()
     loc = Localizer(model_dir, bundle, fusion=FusionConfig(base_mm=100.0))   # always agree -> detect
     assert loc.input_size == (fx.INPUT, fx.INPUT) and loc.intrinsics.width == fx.INPUT
-    fine = make_pose(matrix_from_rot6d(fx.FINE_VEC[3:].astype(float)), fx.FINE_VEC[:3] * 10.0)
+    fine = make_pose(rotation_from_offset6d(fx.FINE_VEC[3:]), fx.FINE_VEC[:3] * 10.0)
     track = make_pose(np.eye(3), fx.TRACK_VEC[:3] * 1.0)
     prev = None
     for i, rgb in enumerate(frames(5)):

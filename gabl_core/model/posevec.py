@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import invert, make_pose, matrix_from_rot6d, rot6d_from_matrix
+from ..geometry import invert, make_pose, matrix_from_rot6d, rot6d_from_matrix, rotation_from_offset6d
 
 
 def pose_vector(T: np.ndarray, scale_mm: float) -> np.ndarray:
@@ -20,6 +20,13 @@ def pose_from_vector(v: np.ndarray, scale_mm: float) -> np.ndarray:
     """[..., 9] -> T: [..., 4, 4] float64 (rotation by Gram-Schmidt)."""
     v = np.asarray(v, dtype=np.float64)
     return make_pose(matrix_from_rot6d(v[..., 3:]), v[..., :3] * scale_mm)
+
+
+def pose_from_offset_vector(v: np.ndarray, scale_mm: float) -> np.ndarray:
+    """A regressed offset [..., 9] -> T: [..., 4, 4] float64: the rotation by rotation_from_offset6d
+    (the chordal estimate that keeps the optical axis where the 6D output is uncertain)."""
+    v = np.asarray(v, dtype=np.float64)
+    return make_pose(rotation_from_offset6d(v[..., 3:]), v[..., :3] * scale_mm)
 
 
 def relative_vector(T_ref: np.ndarray, T: np.ndarray, scale_mm: float) -> np.ndarray:

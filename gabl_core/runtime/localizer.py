@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 
 from ..camera import Intrinsics
 from ..errors import ModelError
-from ..model.posevec import pose_from_vector, pose_vector   # numpy only: the 9-d vectors of the contract
+from ..model.posevec import pose_from_offset_vector, pose_vector   # numpy only: the 9-d vectors of the contract
 from ..prior.anchors import fine_frames
 from ..prior.bundle import PriorBundle
 from .fusion import Fusion, FusionConfig
@@ -122,13 +122,13 @@ class Localizer:
         self.position += 1
 
         k = int(out["anchor_index"].reshape(-1)[0])
-        T_detect = self.fine_frames[k] @ pose_from_vector(out["fine_pose"].reshape(9), info.fine_scale_mm)
+        T_detect = self.fine_frames[k] @ pose_from_offset_vector(out["fine_pose"].reshape(9), info.fine_scale_mm)
         cov_detect = covariance_from_logvar(float(out["fine_logvar"].reshape(-1)[0]), info.fine_scale_mm)
         cov_offset = covariance_from_logvar(float(out["track_logvar"].reshape(-1)[0]), info.track_scale_mm)
         if self.T_prev is None:
             T_track = T_detect
         else:
-            T_track = self.T_prev @ pose_from_vector(out["track_pose"].reshape(9), info.track_scale_mm)
+            T_track = self.T_prev @ pose_from_offset_vector(out["track_pose"].reshape(9), info.track_scale_mm)
         T_out, mode, tau = self.fusion.update(T_detect, None if self.T_prev is None else T_track)
         # Tracking composes the previous output with an offset: their (isotropic) variances add.
         cov = cov_detect if mode == "detect" else self.cov_prev + cov_offset
