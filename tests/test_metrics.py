@@ -10,7 +10,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from runtime_fixtures import y_tree  # noqa: E402
 
 from gabl_core.geometry import make_pose  # noqa: E402
-from gabl_core.runtime.metrics import rotation_errors, summarize, translation_errors  # noqa: E402
+from gabl_core.runtime.metrics import axis_errors, rotation_errors, summarize, translation_errors  # noqa: E402
 
 
 def poses(xyz, deg=None):
@@ -30,6 +30,11 @@ def test_errors_and_summary_known_values():
     assert s["ATE_trans"] == pytest.approx(6.5) and s["ATE_rot"] == pytest.approx(30.0)
     assert s["SR-5"] == pytest.approx(50.0) and s["SR-10"] == pytest.approx(75.0)
     assert "branch_acc" not in s
+    # turns about x tilt the optical axis by the same angle; a roll about z does not move it
+    assert np.allclose(axis_errors(est, gt), [0, 90, 30, 0]) and s["axis_err"] == pytest.approx(30.0)
+    rolled = make_pose(Rotation.from_euler("z", [[0], [45], [170], [90]], degrees=True).as_matrix(), gt[:, :3, 3])
+    assert np.allclose(axis_errors(rolled, gt), 0, atol=1e-6)
+    assert np.allclose(rotation_errors(rolled, gt), [0, 45, 170, 90])
 
 
 def test_branch_accuracy_uses_nearest_branch():

@@ -30,7 +30,7 @@ VARIANTS: dict[str, list[str]] = {
     "w/o tracker": ["--no-tracker"],
     "w/o matcher": ["--no-matcher"],
 }
-METRICS = ("ATE_trans", "ATE_rot", "SR-5", "SR-10", "branch_acc")
+METRICS = ("ATE_trans", "ATE_rot", "axis_err", "SR-5", "SR-10", "branch_acc")
 
 
 def _gabl(*args: str) -> str:

@@ -28,7 +28,7 @@ from gabl_core.errors import GablError
 from .data import find_cases
 
 CASE_FILES = ("meta.json", "rgb.npy", "poses.npy", "prior.npz")
-COLUMNS = ("case", "estimate", "frames", "ATE_trans", "ATE_rot", "SR-5", "SR-10", "branch_acc", "track_%", "fps")
+COLUMNS = ("case", "estimate", "frames", "ATE_trans", "ATE_rot", "axis_err", "SR-5", "SR-10", "branch_acc", "track_%", "fps")
 
 
 @dataclass
