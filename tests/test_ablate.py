@@ -36,6 +36,15 @@ def test_ablate_table_over_two_sets_from_one_init(sets, tmp_path, capsys):
     conf = {v: json.loads((out / v / "config.json").read_text())["model"] for v in ("full", "w_o_tracker")}
     assert conf["full"]["use_tracker"] is True and conf["w_o_tracker"]["use_tracker"] is False
     assert (out / "w_o_tracker_onnx" / "frame_step.onnx").is_file()
+    # the evaluations are kept: a second run makes the table from them without training or evaluating
+    kept = json.loads((out / "full_eval_eval.json").read_text())
+    assert any(r["case"] == "mean" and r["estimate"] == "carina" for r in kept["rows"])
+    mtimes = {f: f.stat().st_mtime_ns for f in out.glob("*.json")}
+    capsys.readouterr()
+    assert main(["--data", str(train), "--eval", str(ev), "--eval", str(train), "--out", str(out), "--steps", "1",
+                 "--preset", "tiny", "--only", "full,w/o tracker", "--json", "--", "--clip-len", "8"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["rows"] == result["rows"]
+    assert {f: f.stat().st_mtime_ns for f in out.glob("*.json")} == mtimes
 
 
 def test_ablate_refuses_bad_arguments_with_the_fix(sets, tmp_path):

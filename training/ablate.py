@@ -14,10 +14,10 @@ with `--init CKPT` every variant starts from the same trained weights, with its 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 from gabl_core.errors import GablError
@@ -41,20 +41,25 @@ def _gabl(*args: str) -> str:
 
 
 def run_variant(name: str, flags: list[str], a: argparse.Namespace) -> list[dict]:
-    """-> one row per --eval set: the fused mean metrics, and the minutes to train and export."""
+    """-> one row per --eval set: the fused mean metrics, and the training's minutes (its log.csv)."""
     slug = "".join(c if c.isalnum() else "_" for c in name).strip("_")
     run, model = a.out / slug, a.out / f"{slug}_onnx"
-    t0 = time.time()
     if not (model / "frame_step.onnx").is_file() or a.retrain:
         if not (run / "checkpoint.pt").is_file() or a.retrain:
             _gabl("train", "--preset", a.preset, "--data", str(a.data), "--out", str(run), "--steps", str(a.steps),
                   "--seed", str(a.seed), "--no-progress", "--checkpoint-every", str(a.steps), *a.train_args, *flags)
         _gabl("export", str(run / "checkpoint.pt"), "--out", str(model))
-    minutes = (time.time() - t0) / 60
+    with open(run / "log.csv") as f:
+        minutes = float(list(csv.DictReader(f))[-1]["elapsed_s"]) / 60
     rows = []
     for ev in a.eval:
-        out = _gabl("evaluate", "--model", str(model), "--data", str(ev), "--json")
-        fused = next(r for r in json.loads(out.strip().splitlines()[-1])["rows"]
+        # The whole `gabl evaluate --json` result is kept beside the export (per case, every estimate).
+        result = a.out / f"{slug}_eval_{ev.name}.json"
+        if a.retrain or a.reevaluate or not result.is_file():
+            out = _gabl("evaluate", "--model", str(model), "--data", str(ev), "--json").strip().splitlines()[-1]
+            result.with_suffix(".partial").write_text(out)
+            result.with_suffix(".partial").replace(result)
+        fused = next(r for r in json.loads(result.read_text())["rows"]
                      if r["case"] == "mean" and r["estimate"] == "fused")
         rows.append({"variant": name, "eval": ev.name, "eval_path": str(ev), **{k: fused[k] for k in METRICS}, "train_min": minutes})
     return rows
@@ -70,7 +75,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--preset", default="realtime")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--only", default=None, help="comma-separated variant names (default: all)")
-    p.add_argument("--retrain", action="store_true", help="train again even where a checkpoint exists")
+    p.add_argument("--retrain", action="store_true", help="train, export and evaluate again even where results exist")
+    p.add_argument("--reevaluate", action="store_true",
+                   help="evaluate the exports again (e.g. after a runtime change) even where results exist")
     p.add_argument("--json", action="store_true")
     argv = sys.argv[1:] if argv is None else list(argv)
     split = argv.index("--") if "--" in argv else len(argv)
@@ -93,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         del r["eval_path"]
     extra = f", train args: {' '.join(a.train_args)}" if a.train_args else ""
     text = table(rows, title=f"ablations: {a.preset}, {a.steps} steps each, seed {a.seed}, trained on {a.data}"
-                             f"{extra} (fused mean; mm, deg, %; train_min: train + export)")
+                             f"{extra} (fused mean; mm, deg, %; train_min: the training's wall time)")
     a.out.mkdir(parents=True, exist_ok=True)
     tmp = a.out / "ablations.md.tmp"
     tmp.write_text("```\n" + text + "\n```\n")
