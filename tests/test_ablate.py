@@ -23,12 +23,13 @@ def test_ablate_table_over_two_sets_from_one_init(sets, tmp_path, capsys):
                  "--steps", "1", "--no-progress"]) == 0
     capsys.readouterr()
     out = tmp_path / "abl"
-    assert main(["--data", str(train), "--eval", str(ev), "--eval", str(train), "--out", str(out), "--steps", "1",
-                 "--preset", "tiny", "--only", "full,w/o tracker", "--json",
-                 "--", "--init", str(init / "checkpoint.pt"), "--clip-len", "8"]) == 0
+    args = ["--data", str(train), "--eval", str(ev), "--eval", str(train), "--out", str(out), "--steps", "1",
+            "--preset", "tiny", "--only", "full,w/o tracker", "--json"]
+    train_args = ["--init", str(init / "checkpoint.pt"), "--clip-len", "8"]
+    assert main(args + ["--", *train_args]) == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert [(r["variant"], r["eval"]) for r in result["rows"]] == [
-        ("full", "eval"), ("w/o tracker", "eval"), ("full", "train"), ("w/o tracker", "train")]
+        ("full", str(ev)), ("w/o tracker", str(ev)), ("full", str(train)), ("w/o tracker", str(train))]
     assert all(r["ATE_trans"] >= 0 and 0 <= r["SR-10"] <= 100 for r in result["rows"])
     assert result["train_args"][:2] == ["--init", str(init / "checkpoint.pt")]
     table = (out / "ablations.md").read_text()
@@ -36,15 +37,23 @@ def test_ablate_table_over_two_sets_from_one_init(sets, tmp_path, capsys):
     conf = {v: json.loads((out / v / "config.json").read_text())["model"] for v in ("full", "w_o_tracker")}
     assert conf["full"]["use_tracker"] is True and conf["w_o_tracker"]["use_tracker"] is False
     assert (out / "w_o_tracker_onnx" / "frame_step.onnx").is_file()
-    # the evaluations are kept: a second run makes the table from them without training or evaluating
-    kept = json.loads((out / "full_eval_eval.json").read_text())
+    # the evaluations are kept: the same call makes the table from them without training or evaluating
+    kept = json.loads(next(out.glob("full_eval_*eval.json")).read_text())
     assert any(r["case"] == "mean" and r["estimate"] == "carina" for r in kept["rows"])
     mtimes = {f: f.stat().st_mtime_ns for f in out.glob("*.json")}
+    assert len(mtimes) == 4
     capsys.readouterr()
-    assert main(["--data", str(train), "--eval", str(ev), "--eval", str(train), "--out", str(out), "--steps", "1",
-                 "--preset", "tiny", "--only", "full,w/o tracker", "--json", "--", "--clip-len", "8"]) == 0
+    assert main(args + ["--", *train_args]) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["rows"] == result["rows"]
     assert {f: f.stat().st_mtime_ns for f in out.glob("*.json")} == mtimes
+    # --reevaluate evaluates again (same export, same figures)
+    assert main(args + ["--reevaluate", "--", *train_args]) == 0
+    assert all(f.stat().st_mtime_ns != t for f, t in mtimes.items())
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["rows"] == result["rows"]
+    # a run made with other settings is not reused as if it were this one
+    with pytest.raises(GablError, match="trained with other settings") as e:
+        main(args + ["--", "--clip-len", "8"])
+    assert "--retrain" in e.value.fix
 
 
 def test_ablate_refuses_bad_arguments_with_the_fix(sets, tmp_path):
@@ -52,8 +61,11 @@ def test_ablate_refuses_bad_arguments_with_the_fix(sets, tmp_path):
     base = ["--data", str(train), "--eval", str(ev), "--out", str(tmp_path / "abl"), "--preset", "tiny"]
     with pytest.raises(GablError, match="unknown variant"):
         main(base + ["--only", "w/o everything"])
-    with pytest.raises(GablError, match="switch a component off in every variant"):
-        main(base + ["--", "--no-tracker"])
+    for own in (["--no-tracker"], ["--no-track"], ["--steps", "5"], ["--out", "x"]):
+        with pytest.raises(GablError, match="would override what this command sets"):
+            main(base + ["--", *own])
+    with pytest.raises(SystemExit):
+        main(base + ["--", "--no-such-option"])
     with pytest.raises(GablError, match="is not a folder"):
         main(base + ["--eval", str(tmp_path / "missing")])
     assert not (tmp_path / "abl").exists()

@@ -39,12 +39,12 @@ def test_train_and_resume(data, tmp_path):
     assert main(args + ["--steps", "8", "--resume", "--no-gcn"]) == 2
 
 
-def test_init_starts_from_a_checkpoints_weights(data, tmp_path):
+def test_init_starts_from_a_checkpoints_weights(data, tmp_path, capsys):
     """--init: weights from another run, step 0, a new schedule; another configuration is refused."""
     args = ["train", "--preset", "tiny", "--data", str(data), "--clip-len", "8", "--log-every", "1", "--no-progress"]
     assert main(args + ["--out", str(tmp_path / "a"), "--steps", "2"]) == 0
     first = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)
-    assert main(args + ["--out", str(tmp_path / "b"), "--steps", "1", "--lr", "0",
+    assert main(args + ["--out", str(tmp_path / "b"), "--steps", "1", "--lr", "0", "--seed", "9",
                         "--init", str(tmp_path / "a" / "checkpoint.pt")]) == 0
     second = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)
     assert second["step"] == 1
@@ -54,6 +54,7 @@ def test_init_starts_from_a_checkpoints_weights(data, tmp_path):
             assert torch.equal(v, second["model"][k]), k
     assert main(args + ["--out", str(tmp_path / "c"), "--steps", "1", "--fine-frame", "anchor",
                         "--init", str(tmp_path / "a" / "checkpoint.pt")]) == 2
+    assert "fine_frame: reference there, anchor here" in capsys.readouterr().err
 
 
 def test_init_may_switch_a_component_off_but_not_on(data, tmp_path, capsys):
@@ -65,7 +66,8 @@ def test_init_may_switch_a_component_off_but_not_on(data, tmp_path, capsys):
     full = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)
     init = str(tmp_path / "a" / "checkpoint.pt")
     capsys.readouterr()
-    assert main(args + ["--out", str(tmp_path / "b"), "--init", init, "--no-tracker", "--no-gcn"]) == 0
+    # another seed: the weights that match come from the checkpoint, not from the same random init
+    assert main(args + ["--out", str(tmp_path / "b"), "--init", init, "--no-tracker", "--no-gcn", "--seed", "9"]) == 0
     assert "switched off: gcn, tracker" in capsys.readouterr().out
     part = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)
     assert part["model_conf"]["use_tracker"] is False and part["model_conf"]["use_gcn"] is False
@@ -78,7 +80,7 @@ def test_init_may_switch_a_component_off_but_not_on(data, tmp_path, capsys):
                         "--init", str(tmp_path / "b" / "checkpoint.pt")]) == 0
     assert main(args + ["--out", str(tmp_path / "d"), "--init", str(tmp_path / "b" / "checkpoint.pt")]) == 2
     err = capsys.readouterr().err
-    assert "trained without gcn, tracker" in err and "cannot add" in err
+    assert "trained without gcn, tracker" in err and "add --no-gcn --no-tracker" in err
 
 
 def test_fine_frame_option_and_checkpoints_that_predate_it(data, tmp_path):

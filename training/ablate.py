@@ -9,7 +9,9 @@ and evaluated on the same held-out cases (`gabl evaluate --json`, every --eval s
 mean rows is printed and written to OUT/ablations.md. Arguments after `--` go to every `gabl train`:
 with `--init CKPT` every variant starts from the same trained weights, with its component switched off
 (a fine-tuning ablation; its switched-off head's weights are dropped). Variants run one after another
-(each uses both cores).
+(each uses both cores). Each run records how it was trained (OUT/<variant>/ablate.json) and each evaluation
+is kept (OUT/<variant>_eval_<set>.json): a second call makes the table from them, and refuses a run made
+with other settings (--retrain trains again; --reevaluate evaluates again, e.g. after a runtime change).
 """
 from __future__ import annotations
 
@@ -21,6 +23,7 @@ import sys
 from pathlib import Path
 
 from gabl_core.errors import GablError
+from gabl_core.fileio import atomic_path
 from gabl_core.report import emit, table
 
 VARIANTS: dict[str, list[str]] = {
@@ -40,28 +43,67 @@ def _gabl(*args: str) -> str:
     return r.stdout
 
 
+def _slug(text: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in text).strip("_")
+
+
+# `gabl train` options this command sets itself: they may not follow `--`.
+OWN_TRAIN_OPTIONS = ("preset", "data", "out", "steps", "seed", "checkpoint_every", "resume", "no_progress")
+
+
+def check_train_args(train_args: list[str]) -> None:
+    """Refuse arguments after `--` that `gabl train` does not take, or that would override this command's
+    own settings or ablation switches (argparse abbreviations included)."""
+    from .train import build_parser
+    p = build_parser("gabl train (after --)")
+    for action in p._actions:
+        action.required, action.default = False, argparse.SUPPRESS
+    given = vars(p.parse_args(train_args))   # unknown options: argparse's own error, exit 2
+    own = sorted(k for k in given if k in OWN_TRAIN_OPTIONS or k.startswith("no_"))
+    if own:
+        raise GablError(f"{', '.join('--' + k.replace('_', '-') for k in own)} after `--` would override what "
+                        "this command sets for every variant", "pass --steps/--seed/--preset/--data/--out to "
+                        "this command itself, and leave the ablation switches to it")
+
+
 def run_variant(name: str, flags: list[str], a: argparse.Namespace) -> list[dict]:
-    """-> one row per --eval set: the fused mean metrics, and the training's minutes (its log.csv)."""
-    slug = "".join(c if c.isalnum() else "_" for c in name).strip("_")
+    """-> one row per --eval set (in order): the fused mean metrics, and the training's minutes (log.csv)."""
+    slug = _slug(name)
     run, model = a.out / slug, a.out / f"{slug}_onnx"
-    if not (model / "frame_step.onnx").is_file() or a.retrain:
-        if not (run / "checkpoint.pt").is_file() or a.retrain:
+    # How this variant is trained: a run or export made otherwise is not reused.
+    how = {"preset": a.preset, "data": str(a.data), "steps": a.steps, "seed": a.seed,
+           "train_args": a.train_args, "flags": flags}
+    manifest = run / "ablate.json"
+    if not a.retrain and manifest.is_file() and json.loads(manifest.read_text()) != how:
+        raise GablError(f"{run} was trained with other settings ({manifest})",
+                        "pass --retrain to train it again, or choose another --out")
+    exported = False
+    if a.retrain or not manifest.is_file() or not (model / "frame_step.onnx").is_file():
+        if a.retrain or not manifest.is_file() or not (run / "checkpoint.pt").is_file():
             _gabl("train", "--preset", a.preset, "--data", str(a.data), "--out", str(run), "--steps", str(a.steps),
                   "--seed", str(a.seed), "--no-progress", "--checkpoint-every", str(a.steps), *a.train_args, *flags)
+            with atomic_path(manifest) as tmp:
+                tmp.write_text(json.dumps(how, indent=1))
         _gabl("export", str(run / "checkpoint.pt"), "--out", str(model))
-    with open(run / "log.csv") as f:
-        minutes = float(list(csv.DictReader(f))[-1]["elapsed_s"]) / 60
+        exported = True
+    try:
+        with open(run / "log.csv") as f:
+            minutes = float(list(csv.DictReader(f))[-1]["elapsed_s"]) / 60
+    except (OSError, IndexError, KeyError, ValueError):
+        raise GablError(f"{run}/log.csv is missing or empty", "pass --retrain to train the variant again") from None
     rows = []
     for ev in a.eval:
         # The whole `gabl evaluate --json` result is kept beside the export (per case, every estimate).
-        result = a.out / f"{slug}_eval_{ev.name}.json"
-        if a.retrain or a.reevaluate or not result.is_file():
+        result = a.out / f"{slug}_eval_{_slug(str(ev))}.json"
+        stale = (exported or a.reevaluate or not result.is_file()
+                 or json.loads(result.read_text()).get("data") != str(ev))
+        if stale:
             out = _gabl("evaluate", "--model", str(model), "--data", str(ev), "--json").strip().splitlines()[-1]
-            result.with_suffix(".partial").write_text(out)
-            result.with_suffix(".partial").replace(result)
+            with atomic_path(result) as tmp:
+                tmp.write_text(out)
         fused = next(r for r in json.loads(result.read_text())["rows"]
                      if r["case"] == "mean" and r["estimate"] == "fused")
-        rows.append({"variant": name, "eval": ev.name, "eval_path": str(ev), **{k: fused[k] for k in METRICS}, "train_min": minutes})
+        rows.append({"variant": name, "eval": str(ev), **{k: fused[k] for k in METRICS}, "train_min": minutes})
     return rows
 
 
@@ -87,24 +129,17 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [n for n in names if n not in VARIANTS]
     if unknown:
         raise GablError(f"unknown variant(s) {unknown}", f"--only takes names from {list(VARIANTS)}")
-    clash = sorted({f for f in a.train_args if f.startswith("--no-")} & {f for v in VARIANTS.values() for f in v})
-    if clash:
-        raise GablError(f"{clash} after `--` would switch a component off in every variant",
-                        "leave the ablation switches to this command")
+    check_train_args(a.train_args)
     for ev in a.eval:
         if not ev.is_dir():
             raise GablError(f"--eval {ev} is not a folder", "pass cases written by `gabl simulate`")
-    rows = [r for n in names for r in run_variant(n, VARIANTS[n], a)]
-    rows.sort(key=lambda r: a.eval.index(Path(r["eval_path"])))
-    for r in rows:
-        del r["eval_path"]
+    per_variant = [run_variant(n, VARIANTS[n], a) for n in names]
+    rows = [v[i] for i in range(len(a.eval)) for v in per_variant]     # grouped by eval set
     extra = f", train args: {' '.join(a.train_args)}" if a.train_args else ""
     text = table(rows, title=f"ablations: {a.preset}, {a.steps} steps each, seed {a.seed}, trained on {a.data}"
                              f"{extra} (fused mean; mm, deg, %; train_min: the training's wall time)")
-    a.out.mkdir(parents=True, exist_ok=True)
-    tmp = a.out / "ablations.md.tmp"
-    tmp.write_text("```\n" + text + "\n```\n")
-    tmp.replace(a.out / "ablations.md")
+    with atomic_path(a.out / "ablations.md") as tmp:
+        tmp.write_text("```\n" + text + "\n```\n")
     emit({"rows": rows, "steps": a.steps, "preset": a.preset, "train_args": a.train_args}, text, a.json)
     return 0
 

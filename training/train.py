@@ -113,16 +113,26 @@ def load_trained(path: Path):
 
 # ModelConf fields that change how a model is trained, not its weights: --init may change them.
 TRAINING_ONLY = ("pose_keep_prob",)
-# Ablation switches --init may turn off (True -> False): a switched-off head's weights are dropped, and
-# use_gcn only drops the adjacency. Turning one on is refused (its weights would be missing).
+# Ablation switches --init may turn off (True -> False), with the weights each drops: a switched-off
+# head's; use_gcn has none (only the adjacency goes). Turning one on is refused: a head's weights would be
+# missing, and layers trained without the adjacency are not a GCN's.
 SWITCHES = {"use_gcn": None, "use_regressor": "regressor.", "use_tracker": "tracker.", "use_matcher": "matcher."}
 
 
-def _same_conf(saved: dict, model_conf, ignore: tuple[str, ...] = ()) -> bool:
-    """Compare as ModelConf, so a checkpoint saved before a setting existed reads with its default."""
+def _switch_flags(keys: list[str]) -> str:
+    return " ".join(f"--no-{k.removeprefix('use_')}" for k in keys)
+
+
+def _conf_diff(saved: dict, model_conf, ignore: tuple[str, ...] = ()) -> dict:
+    """{field: (saved, new)} of the ModelConf fields that differ (a checkpoint saved before a setting
+    existed reads with its default)."""
     from gabl_core.model.presets import ModelConf
     a, b = ModelConf.from_dict(saved).to_dict(), model_conf.to_dict()
-    return {k: v for k, v in a.items() if k not in ignore} == {k: v for k, v in b.items() if k not in ignore}
+    return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if k not in ignore and a.get(k) != b.get(k)}
+
+
+def _same_conf(saved: dict, model_conf, ignore: tuple[str, ...] = ()) -> bool:
+    return not _conf_diff(saved, model_conf, ignore)
 
 
 def load_init_weights(model, state: dict, model_conf, path: Path) -> list[str]:
@@ -130,20 +140,24 @@ def load_init_weights(model, state: dict, model_conf, path: Path) -> list[str]:
 
     The configurations must match but for TRAINING_ONLY fields and components switched off here
     (the fine-tuning ablations of `python -m training.ablate --init`)."""
-    from gabl_core.model.presets import ModelConf
-    saved = ModelConf.from_dict(state["model_conf"]).to_dict()
-    new = model_conf.to_dict()
-    if not _same_conf(state["model_conf"], model_conf, ignore=TRAINING_ONLY + tuple(SWITCHES)):
-        raise GablError(f"{path} was trained with another model configuration",
-                        "pass --init a checkpoint of the same --preset and switches")
-    turned_on = [k for k in SWITCHES if new[k] and not saved[k]]
+    diff = _conf_diff(state["model_conf"], model_conf, ignore=TRAINING_ONLY)
+    other = {k: v for k, v in diff.items() if k not in SWITCHES}
+    if other:
+        raise GablError(f"{path} was trained with another model configuration "
+                        f"({', '.join(f'{k}: {a} there, {b} here' for k, (a, b) in other.items())})",
+                        "pass --init a checkpoint of the same --preset and options")
+    turned_on = [k for k, (was, now) in diff.items() if k in SWITCHES and now and not was]
     if turned_on:
-        raise GablError(f"{path} was trained without {', '.join(k[4:] for k in turned_on)}: --init cannot add "
-                        "a component its weights lack", "drop that --no-... switch, or train from scratch")
-    off = [k for k in SWITCHES if saved[k] and not new[k]]
+        raise GablError(f"{path} was trained without {', '.join(k.removeprefix('use_') for k in turned_on)}: "
+                        "--init cannot add a component its weights lack",
+                        f"add {_switch_flags(turned_on)} (as the checkpoint was trained), or train from scratch")
+    off = [k for k, (was, now) in diff.items() if k in SWITCHES and was and not now]
     dropped = tuple(SWITCHES[k] for k in off if SWITCHES[k])
-    weights = {k: v for k, v in state["model"].items() if not k.startswith(dropped)} if dropped else state["model"]
-    model.load_state_dict(weights)
+    try:
+        model.load_state_dict({k: v for k, v in state["model"].items() if not k.startswith(dropped)})
+    except RuntimeError as e:
+        raise GablError(f"{path}: its weights do not fit its configuration ({str(e).splitlines()[0]})",
+                        "pass a checkpoint written by this version of `gabl train`") from None
     return off
 
 
@@ -194,7 +208,7 @@ def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, r
         off = load_init_weights(model, state, model_conf, init)
         if rank == 0:
             print(f"weights from {init} (step {state['step']}); new optimiser and schedule"
-                  + (f"; switched off: {', '.join(k[4:] for k in off)}" if off else ""))
+                  + (f"; switched off: {', '.join(k.removeprefix('use_') for k in off)}" if off else ""))
     if resume and ckpt_path.is_file():
         state = load_checkpoint(ckpt_path)
         if not _same_conf(state["model_conf"], model_conf):
