@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from gabl_core.airway.tree import Branch, CenterlineTree
 from gabl_core.camera import Intrinsics
@@ -14,7 +15,10 @@ from gabl_core.prior.anchors import AnchorConf, make_anchors
 from gabl_core.prior.bundle import PriorBundle
 
 INPUT, DEPTH, D, L, HKV, WIN, DH = 32, 16, 16, 2, 2, 8, 4
-FINE_VEC = np.array([0.1, 0.0, 0.0, 1, 0, 0, 0, 1, 0], np.float32)    # 1 mm along the anchor camera's x
+# 1 mm along the anchor camera's x; the rotation columns of a 20 deg tilt and 50 deg roll, shrunk to 0.4 (as a
+# regressor unsure of the roll outputs them), so decoding by Gram-Schmidt and by the chordal estimate differ.
+_R_FINE = Rotation.from_euler("xz", [20, 50], degrees=True).as_matrix()
+FINE_VEC = np.concatenate([[0.1, 0.0, 0.0], 0.4 * _R_FINE[:, 0], 0.4 * _R_FINE[:, 1]]).astype(np.float32)
 TRACK_VEC = np.array([0.0, 0.0, 0.5, 1, 0, 0, 0, 1, 0], np.float32)   # 0.5 mm forward
 
 

@@ -118,8 +118,14 @@ def test_offset_decode_is_exact_for_rotations_and_keeps_the_axis_where_the_6d_sh
     assert axis_deg["matrix_from_rot6d"].mean() > 60
     D = rotation_from_offset6d(shrunk)
     assert np.allclose(D @ np.swapaxes(D, 1, 2), np.eye(3), atol=1e-9) and np.allclose(np.linalg.det(D), 1)
-    # the expected 6D of a camera turned by a uniform roll about its axis is 0: the frame itself
-    assert np.allclose(rotation_from_offset6d(np.zeros(6)), np.eye(3))
+    # the expected 6D of a camera turned by a uniform roll about its axis is 0: the frame's own axis, any roll
+    Z = rotation_from_offset6d(np.zeros(6))
+    assert np.allclose(Z[:, 2], [0, 0, 1]) and np.allclose(Z @ Z.T, np.eye(3)) and np.isclose(np.linalg.det(Z), 1)
+    # a partly shrunk, tilted prediction keeps its tilt in proportion to |a x b| (a prior, not the exact axis)
+    T40 = Rotation.from_euler("xz", [40, 30], degrees=True).as_matrix()
+    for s, lo, hi in ((1.0, 39.9, 40.1), (0.5, 10, 30), (0.14, 0, 8)):
+        tilt = np.degrees(np.arccos(rotation_from_offset6d(s * rot6d_from_matrix(T40))[2, 2]))
+        assert lo <= tilt <= hi, (s, tilt)
 
 
 def test_pose_vectors_roundtrip():

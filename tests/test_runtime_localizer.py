@@ -10,7 +10,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 import runtime_fixtures as fx  # noqa: E402
 
 from gabl_core.errors import BundleError, ModelError  # noqa: E402
-from gabl_core.geometry import make_pose, rotation_from_offset6d  # noqa: E402
+from gabl_core.geometry import make_pose, matrix_from_rot6d, rotation_from_offset6d  # noqa: E402
 from gabl_core.runtime import FusionConfig, Localizer, prepare_image  # noqa: E402
 from gabl_core.runtime.preprocess import ImageError  # noqa: E402
 
@@ -45,6 +45,8 @@ def test_decode_follows_the_contract(model_dir):
     loc = Localizer(model_dir, bundle, fusion=FusionConfig(base_mm=100.0))   # always agree -> detect
     assert loc.input_size == (fx.INPUT, fx.INPUT) and loc.intrinsics.width == fx.INPUT
     fine = make_pose(rotation_from_offset6d(fx.FINE_VEC[3:]), fx.FINE_VEC[:3] * 10.0)
+    # the fixture's shrunken columns: Gram-Schmidt would decode another rotation
+    assert not np.allclose(fine[:3, :3], matrix_from_rot6d(fx.FINE_VEC[3:].astype(float)), atol=1e-3)
     track = make_pose(np.eye(3), fx.TRACK_VEC[:3] * 1.0)
     prev = None
     for i, rgb in enumerate(frames(5)):
