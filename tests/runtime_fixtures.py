@@ -58,11 +58,12 @@ def make_bundle(num_anchors: int = 12, depth: int = DEPTH, seed: int = 0) -> Pri
 
 
 def export_tiny_model(out: Path, model_hash: str = "tiny0000", input_size: int = INPUT,
-                      fine_frame: str | None = None) -> Path:
+                      fine_frame: str | None = None, fine_vec: np.ndarray = FINE_VEC) -> Path:
     """Two ONNX graphs with the contract's names, shapes and metadata, from tiny torch modules:
     anchor logits from the image, constant fine/track offsets (FINE_VEC, TRACK_VEC) so decoding can be
     checked exactly, and a sliding-window KV cache that shifts in one new entry per frame.
-    fine_frame: the metadata key's value (None: absent, as in exports that predate it)."""
+    fine_frame: the metadata key's value (None: absent, as in exports that predate it); fine_vec: the
+    constant fine offset (NaN: a broken model)."""
     import onnx
     import torch
 
@@ -92,7 +93,7 @@ def export_tiny_model(out: Path, model_hash: str = "tiny0000", input_size: int =
             pk = torch.cat([past_key[:, :, 1:], new], 2)
             pv = torch.cat([past_value[:, :, 1:], new * 2], 2)
             z = 0 * f.sum()
-            return (logits, logits.argmax().reshape(1), torch.tensor(FINE_VEC) + z, (z - 2.0).reshape(1),
+            return (logits, logits.argmax().reshape(1), torch.tensor(fine_vec, dtype=torch.float32) + z, (z - 2.0).reshape(1),
                     torch.tensor(TRACK_VEC) + z, (z - 4.0).reshape(1), pk, pv)
 
     out.mkdir(parents=True, exist_ok=True)

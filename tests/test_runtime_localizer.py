@@ -102,6 +102,14 @@ def test_anchor_embeddings_are_cached_per_model_hash(model_dir):
     assert np.allclose(Localizer(model_dir, bundle).embedding, loc.embedding + 1.0)
 
 
+def test_non_finite_outputs_are_a_model_error_and_lose_only_that_frame(tmp_path):
+    bad = np.full(9, np.nan, np.float32)
+    loc = Localizer(fx.export_tiny_model(tmp_path / "nan", fine_vec=bad), fx.make_bundle())
+    with pytest.raises(ModelError, match="non-finite fine_pose"):
+        loc.step(frames(1)[0])
+    assert loc.position == 0 and loc.T_prev is None    # the state did not move on
+
+
 def test_wrong_frame_size_is_refused(model_dir):
     loc = Localizer(model_dir, fx.make_bundle())
     with pytest.raises(ImageError, match="prepare_image"):

@@ -117,6 +117,10 @@ class Localizer:
                  "past_key": self.past_key, "past_value": self.past_value,
                  "position": np.array([self.position], np.int64)}
         out = dict(zip([o.name for o in self.frame_sess.get_outputs()], self.frame_sess.run(None, feeds)))
+        bad = [k for k in ("fine_pose", "fine_logvar", "track_pose", "track_logvar") if not np.all(np.isfinite(out[k]))]
+        if bad:   # before the state moves on: this frame is lost, the video is not
+            raise ModelError(f"the frame step returned non-finite {', '.join(bad)}",
+                             "re-export the model from a checkpoint whose training loss stayed finite")
         self.past_key, self.past_value = out["present_key"], out["present_value"]
         position = self.position
         self.position += 1

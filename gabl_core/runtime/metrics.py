@@ -28,8 +28,8 @@ def rotation_errors(T_est: np.ndarray, T_gt: np.ndarray) -> np.ndarray:
 
 def axis_errors(T_est: np.ndarray, T_gt: np.ndarray) -> np.ndarray:
     """T_est, T_gt: [N, 4, 4] -> [N] degrees between the optical axes (camera z, REP-103)."""
-    c = np.sum(T_est[..., :3, 2] * T_gt[..., :3, 2], axis=-1)
-    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+    u, v = T_est[..., :3, 2], T_gt[..., :3, 2]
+    return np.degrees(np.arctan2(np.linalg.norm(np.cross(u, v), axis=-1), np.sum(u * v, axis=-1)))   # exact near 0
 
 
 def branch_hits(T_est: np.ndarray, tree: CenterlineTree, branch_gt: np.ndarray) -> np.ndarray:
