@@ -12,7 +12,7 @@ data=${DATA:-data/val_procedural_60s}
 out=docs/results/diagnose_$(basename "$data").txt
 mkdir -p docs/results
 { echo "# gabl diagnose --checkpoint data/runs/RUN/checkpoint.pt --data $data   ($(date -u '+%Y-%m-%d %H:%M UTC'), $(hostname), $(nproc) cores)"
-  for run in ${RUNS:-rt_main rt_v2 rt_v3 rt_v4 probeA probeE probeF probeG probeH probeH2 probeI probeJ probeL probeM probeN probeO rt_skip2 rt_inf rt_inf2}; do
+  for run in ${RUNS:-rt_main rt_v2 rt_v3 rt_v4 probeA probeE probeF probeG probeH probeH2 probeI probeJ probeL probeM probeN probeO rt_skip2 rt_inf rt_inf2 rt_inf3}; do
     echo "## $run"
     gabl diagnose --checkpoint "data/runs/$run/checkpoint.pt" --data "$data"
   done; } > "$out.partial"
