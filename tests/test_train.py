@@ -123,6 +123,20 @@ def test_frame_coarse_weight_option(data, tmp_path, capsys):
     assert "--frame-coarse-weight must be >= 0" in capsys.readouterr().err
 
 
+def test_loss_weights_option(data, tmp_path, capsys):
+    """--loss-weights weighs the four losses in the total (logged unweighted); the paper's 1:1:1:1 is the default."""
+    args = ["train", "--preset", "tiny", "--data", str(data), "--clip-len", "8", "--log-every", "1",
+            "--no-progress", "--steps", "1"]
+    assert main(args + ["--out", str(tmp_path / "a"), "--loss-weights", "1,2,0.5,0"]) == 0
+    r = rows(tmp_path / "a")[0]
+    expect = float(r["coarse"]) + 2 * float(r["fine"]) + 0.5 * float(r["track"])
+    assert float(r["match"]) > 0 and float(r["total"]) == pytest.approx(expect, rel=1e-4)
+    assert torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)["train_conf"]["loss_weights"] == (1, 2, 0.5, 0)
+    for bad in ("1,1,1", "1,1,1,-1", "a,b,c,d"):
+        assert main(args + ["--out", str(tmp_path / "b"), "--loss-weights", bad]) == 2
+        assert "--loss-weights must be four numbers >= 0" in capsys.readouterr().err
+
+
 def test_skip_rgb_option(data, tmp_path):
     args = ["train", "--preset", "tiny", "--data", str(data), "--clip-len", "8", "--log-every", "1",
             "--no-progress", "--steps", "1"]

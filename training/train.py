@@ -35,6 +35,7 @@ class TrainConf:
     fine_anchor: str = "gt"   # regressor conditioned on the GT anchor in training (docs/model.md)
     frame_coarse_weight: float = 0.0   # extra coarse loss on each frame's RGB embedding, before the
                                        # Transformer (0: the paper's four losses; docs/model.md)
+    loss_weights: tuple = (1.0, 1.0, 1.0, 1.0)   # coarse, fine, track, match: the paper's 1:1:1:1
     freeze_bn: bool = False   # BatchNorm layers normalise with their running statistics in training too,
                               # as the exported model does at inference (docs/model.md, "Train as it runs")
 
@@ -58,12 +59,13 @@ def _train_step_module(model):
             self.model = model
 
         def forward(self, batch: dict, keep: torch.Tensor, generator: torch.Generator, fine_anchor: str,
-                    frame_coarse_weight: float = 0.0):
+                    frame_coarse_weight: float = 0.0, loss_weights: tuple = (1.0, 1.0, 1.0, 1.0)):
             m = self.model
             emb = torch.stack([m.encode_anchors(d, p, a) for d, p, a in batch["anchors"]])   # [C, K, D]
             out = m(batch["rgb"], emb[batch["case_slot"]], batch["pose"], keep,
                     batch["anchor_label"] if fine_anchor == "gt" else None)
-            losses = gabl_losses(m, out, batch, generator, frame_coarse_weight, emb[batch["case_slot"]])
+            losses = gabl_losses(m, out, batch, generator, frame_coarse_weight, emb[batch["case_slot"]],
+                                 dict(zip(("coarse", "fine", "track", "match"), loss_weights)))
             losses["anchor_acc"] = (out["anchor_index"] == batch["anchor_label"]).float().mean().detach()
             return losses
 
@@ -264,7 +266,8 @@ def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, r
         keep = (torch.rand(B, S, generator=gen) < model_conf.pose_keep_prob).to(device)
         for g in optim.param_groups:
             g["lr"] = lr_at(step, train_conf)
-        losses = step_module(batch, keep, gen, train_conf.fine_anchor, train_conf.frame_coarse_weight)
+        losses = step_module(batch, keep, gen, train_conf.fine_anchor, train_conf.frame_coarse_weight,
+                             tuple(train_conf.loss_weights))
         optim.zero_grad(set_to_none=True)
         losses["total"].backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), train_conf.grad_clip)
@@ -307,6 +310,17 @@ def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, r
     return last
 
 
+def _loss_weights(text: str) -> tuple[float, ...]:
+    try:
+        w = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        w = ()
+    if len(w) != 4 or not all(math.isfinite(x) and x >= 0 for x in w):
+        raise GablError(f"--loss-weights must be four numbers >= 0 (got '{text}')",
+                        "pass coarse,fine,track,match weights, e.g. 1,1,1,1")
+    return w
+
+
 def build_parser(prog: str) -> argparse.ArgumentParser:
     from gabl_core.model.presets import FINE_FRAMES
 
@@ -337,6 +351,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                    help="fine offsets relative to the anchor's roll-free 'reference' frame (the presets') or its 'anchor' pose")
     p.add_argument("--skip-rgb", action="store_true",
                    help="the heads read z_video + z_rgb (the frame's embedding around the Transformer; not in the paper)")
+    p.add_argument("--loss-weights", default=",".join(f"{w:g}" for w in TrainConf.loss_weights),
+                   help="weights of the coarse, fine, track and match losses (the paper's: 1,1,1,1)")
     p.add_argument("--frame-coarse-weight", type=float, default=TrainConf.frame_coarse_weight,
                    help="weight of an extra coarse loss on each frame's RGB embedding before the Transformer "
                         "(0: the paper's losses only)")
@@ -375,7 +391,8 @@ def main(argv: list[str], prog: str = "gabl train") -> int:
         print(f"note: clips of {args.clip_len} frames exceed the window {model_conf.transformer.window}", file=sys.stderr)
     train_conf = replace(TrainConf(), steps=args.steps, seed=args.seed, lr=args.lr, warmup=args.warmup,
                          checkpoint_every=args.checkpoint_every, log_every=args.log_every, fine_anchor=args.fine_anchor,
-                         frame_coarse_weight=args.frame_coarse_weight, freeze_bn=args.freeze_bn)
+                         frame_coarse_weight=args.frame_coarse_weight, freeze_bn=args.freeze_bn,
+                         loss_weights=_loss_weights(args.loss_weights))
     if args.freeze_bn and args.init is None and not args.resume:
         raise GablError("--freeze-bn keeps the running statistics of the weights it starts from; from scratch "
                         "they are 0 and 1, so BatchNorm would not normalise at all",

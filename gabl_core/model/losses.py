@@ -33,12 +33,13 @@ def match_labels(pose_i: torch.Tensor, pose_j: torch.Tensor) -> torch.Tensor:
 
 
 def gabl_losses(model, out: dict, batch: dict, generator: torch.Generator | None = None,
-                frame_coarse_weight: float = 0.0, anchor_embedding: torch.Tensor | None = None
-                ) -> dict[str, torch.Tensor]:
+                frame_coarse_weight: float = 0.0, anchor_embedding: torch.Tensor | None = None,
+                weights: dict[str, float] | None = None) -> dict[str, torch.Tensor]:
     """out: GABL.forward outputs; batch: anchor_label [B, S], anchor_target [B, S, K] (optional), fine_target [B, S, 9], track_target
     [B, S, 9], track_valid [B, S], depth [B, S, 1, h, w] mm, match_pose [B, S, 9]; anchor_embedding: [B, K, D]
-    (needed when frame_coarse_weight > 0) -> {"coarse", "fine", "track", "match", "coarse_frame", "total"}
-    scalars (switched-off parts are absent; "coarse_frame" is reported unweighted)."""
+    (needed when frame_coarse_weight > 0); weights: per-loss weights of the total (default 1 each, the
+    paper's) -> {"coarse", "fine", "track", "match", "coarse_frame", "total"} scalars (switched-off parts
+    are absent; each part is reported unweighted)."""
     target = batch.get("anchor_target")
     target = (batch["anchor_label"] if target is None else target).flatten(0, 1)
     losses = {"coarse": F.cross_entropy(out["anchor_logits"].flatten(0, 1), target)}
@@ -59,7 +60,8 @@ def gabl_losses(model, out: dict, batch: dict, generator: torch.Generator | None
         pose = batch["match_pose"].flatten(0, 1)
         labels = match_labels(pose, pose[j])
         losses["match"] = F.binary_cross_entropy_with_logits(model.matcher(z_rgb, z_depth), labels)
-    total = sum(losses.values())
+    weights = weights or {}
+    total = sum(weights.get(k, 1.0) * v for k, v in losses.items())
     if frame_coarse_weight > 0:
         frame_logits = coarse_logits(out["z_rgb"], anchor_embedding[:, None])   # [B, S, K]
         losses["coarse_frame"] = F.cross_entropy(frame_logits.flatten(0, 1), target)
