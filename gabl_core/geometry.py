@@ -83,12 +83,12 @@ def rotation_from_offset6d(r6: np.ndarray) -> np.ndarray:
 
     A regressor trained by MSE on the 6D form outputs the expected first two columns of R. Where it
     cannot tell the roll about the optical axis, both shrink towards 0, and Gram-Schmidt turns what is
-    left into an arbitrary rotation, optical axis included. The rotation nearest to the expected matrix
-    is the estimate under the chordal loss. Its third column, which the network does not output, is
-    c = a x b, topped up towards e_z by what the cross product has lost (1 - |a x b|): the offsets are
-    relative to a frame that already looks along the view (the anchor's reference frame, or the previous
-    camera). So an exact (orthonormal) prediction decodes exactly, as with Gram-Schmidt, and a shrunken
-    one keeps the frame's optical axis (docs/model.md, "Decoding the offsets")."""
+    left into an arbitrary rotation, optical axis included. The third column, which the network does not
+    output, is c = a x b, trusted in proportion to its length and topped up towards e_z by what it has lost
+    (1 - |a x b|): a prior, since the offsets are relative to a frame that already looks along the view
+    (the anchor's reference frame, or the previous camera). So an exact (orthonormal) prediction decodes
+    exactly, as with Gram-Schmidt; a shrunken one keeps the frame's optical axis, and the tilt a partly
+    shrunk one carries is pulled towards it (docs/model.md, "Decoding the offsets")."""
     r6 = np.asarray(r6, dtype=np.float64)
     a, b = r6[..., :3], r6[..., 3:]
     c = np.cross(a, b)

@@ -267,7 +267,7 @@ def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, r
         for g in optim.param_groups:
             g["lr"] = lr_at(step, train_conf)
         losses = step_module(batch, keep, gen, train_conf.fine_anchor, train_conf.frame_coarse_weight,
-                             tuple(train_conf.loss_weights))
+                             train_conf.loss_weights)
         optim.zero_grad(set_to_none=True)
         losses["total"].backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), train_conf.grad_clip)

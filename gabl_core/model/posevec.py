@@ -24,7 +24,7 @@ def pose_from_vector(v: np.ndarray, scale_mm: float) -> np.ndarray:
 
 def pose_from_offset_vector(v: np.ndarray, scale_mm: float) -> np.ndarray:
     """A regressed offset [..., 9] -> T: [..., 4, 4] float64: the rotation by rotation_from_offset6d
-    (the chordal estimate that keeps the optical axis where the 6D output is uncertain)."""
+    (nearest to the predicted columns with a prior on the optical axis, kept where the 6D output has shrunk)."""
     v = np.asarray(v, dtype=np.float64)
     return make_pose(rotation_from_offset6d(v[..., 3:]), v[..., :3] * scale_mm)
 
