@@ -32,6 +32,12 @@
     fusion_base_mm: 8.0
     # tau grows by this per consecutive tracking step (mm) [0.0, 100.0]
     fusion_slope_mm: 2.0
+    # Bayes filter over the anchor tree (false: the model's argmax anchor per frame, the paper's detector)
+    anchor_filter: true
+    # anchor filter: geodesic motion per processed frame (mm) [0.01, 1000.0]
+    anchor_filter_sigma_mm: 2.0
+    # anchor filter: per-frame chance the scope is anywhere (recovery) [1e-06, 1.0]
+    anchor_filter_jump_prob: 0.01
     # onnxruntime intra-op threads [1, 64]
     threads: 2
     # image subscription reliability: best_effort (sensor data) or reliable

@@ -40,6 +40,10 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
     "camera_frame_id": ("bronchoscope", "child frame of the published TF", None),
     "fusion_base_mm": (8.0, "fusion threshold tau after a detection (mm)", (0.0, 1000.0)),
     "fusion_slope_mm": (2.0, "tau grows by this per consecutive tracking step (mm)", (0.0, 100.0)),
+    "anchor_filter": (True, "Bayes filter over the anchor tree (false: the model's argmax anchor per frame, "
+                            "the paper's detector)", None),
+    "anchor_filter_sigma_mm": (2.0, "anchor filter: geodesic motion per processed frame (mm)", (0.01, 1000.0)),
+    "anchor_filter_jump_prob": (0.01, "anchor filter: per-frame chance the scope is anywhere (recovery)", (1e-6, 1.0)),
     "threads": (2, "onnxruntime intra-op threads", (1, 64)),
     "qos_reliability": ("best_effort", "image subscription reliability: best_effort (sensor data) or reliable", None),
     "qos_depth": (5, "image subscription queue depth", (1, 1000)),
@@ -126,7 +130,7 @@ def _load_node_class():
 
         def _load_localizer(self, p):
             from gabl_core.prior.bundle import PriorBundle
-            from gabl_core.runtime import FusionConfig, Localizer
+            from gabl_core.runtime import AnchorFilterConfig, FusionConfig, Localizer
             if not p["prior"]:
                 raise GablError("the parameter 'prior' is required (the patient's prior bundle)",
                                 "run `ros2 run gabl_ros localizer --ros-args -p prior:=PRIOR.npz` "
@@ -136,7 +140,10 @@ def _load_node_class():
             bundle = PriorBundle.load(p["prior"])
             return Localizer(p["model"] or None, bundle, threads=int(p["threads"]),
                              fusion=FusionConfig(base_mm=float(p["fusion_base_mm"]),
-                                                 slope_mm=float(p["fusion_slope_mm"])))
+                                                 slope_mm=float(p["fusion_slope_mm"])),
+                             anchor_filter=AnchorFilterConfig(enabled=bool(p["anchor_filter"]),
+                                                              sigma_mm=float(p["anchor_filter_sigma_mm"]),
+                                                              jump_prob=float(p["anchor_filter_jump_prob"])))
 
         def _create_io(self, p):
             from diagnostic_msgs.msg import DiagnosticArray

@@ -98,3 +98,19 @@ def test_training_conditions_pose_tokens_and_batch_statistics(tmp_path):
     eval_mode = diagnose(live, cases, conf, clip, batches=2)
     train_stats = diagnose(live, cases, conf, clip, batches=2, batch_stats=True)
     assert abs(eval_mode["frame_coarse_ce"] - train_stats["frame_coarse_ce"]) > 1e-4
+
+
+def test_offset_errors_against_no_offset(tmp_path):
+    """An untrained head outputs no offset (heads.PoseHead starts at zero): its errors equal the
+    no-offset reference exactly; a head pushed off zero errs more than that reference."""
+    cases, conf, clip = _cases(tmp_path)
+    torch.manual_seed(0)
+    m = GABL(conf)
+    res = diagnose(m, cases, conf, clip, batches=2)
+    for head in ("fine", "track"):
+        assert res[f"{head}_trans_rmse_mm"] == res[f"{head}_trans_rmse_mm_zero"] > 0
+    assert res["fine_rot_rmse"] == res["fine_rot_rmse_zero"]
+    with torch.no_grad():
+        m.regressor.mlp[-1].bias[:3] = 5.0                # 50 mm off, whatever the frame
+    res = diagnose(m, cases, conf, clip, batches=2)
+    assert res["fine_trans_rmse_mm"] > 40 > res["fine_trans_rmse_mm_zero"]

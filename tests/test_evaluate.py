@@ -45,7 +45,8 @@ def test_evaluate_table_json_and_plots(model_dir, dataset, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "ATE_trans" in out and "SR-10" in out and "branch_acc" in out and "case_0001" in out
     rows = {(r["case"], r["estimate"]): r for r in last_json(out)["rows"]}
-    assert set(rows) == {(c, e) for c in ("case_0000", "case_0001", "mean") for e in ("fused", "detect", "track", "carina")}
+    assert set(rows) == {(c, e) for c in ("case_0000", "case_0001", "mean") for e in ("fused", "detect", "detect-argmax", "track",
+                                                                                 "carina")}
     a, b, m = rows["case_0000", "detect"], rows["case_0001", "detect"], rows["mean", "detect"]
     assert a["ATE_trans"] == pytest.approx(3.0) and a["SR-5"] == 100.0 and a["SR-10"] == 100.0
     assert b["ATE_trans"] == pytest.approx(7.0) and b["SR-5"] == 0.0 and b["SR-10"] == 100.0
@@ -59,6 +60,17 @@ def test_evaluate_table_json_and_plots(model_dir, dataset, tmp_path, capsys):
     assert rows["case_0000", "carina"]["ATE_trans"] == pytest.approx(np.linalg.norm(T[:, :3, 3] - carina, axis=1).mean())
     assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == [
         "case_0000_error.png", "case_0000_trajectory.png", "case_0001_error.png", "case_0001_trajectory.png"]
+
+
+def test_evaluate_without_the_anchor_filter_detects_on_the_argmax(model_dir, dataset, capsys):
+    assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset), "--no-anchor-filter", "--json"]) == 0
+    result = last_json(capsys.readouterr().out)
+    assert result["anchor_filter"]["enabled"] is False
+    rows = {(r["case"], r["estimate"]): r for r in result["rows"]}
+    for case in ("case_0000", "case_0001", "mean"):
+        assert rows[case, "detect"]["ATE_trans"] == rows[case, "detect-argmax"]["ATE_trans"]
+    assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset), "--filter-sigma-mm", "0"]) == 2
+    assert "sigma_mm must be a finite number > 0" in capsys.readouterr().err
 
 
 def test_evaluate_one_case_and_frame_limit(model_dir, dataset, capsys):

@@ -152,3 +152,31 @@ def test_paper_preset_parameter_counts():
     counts = parameter_counts(GABL(get_preset("paper")))
     print(f"paper preset: Transformer {counts['transformer'] / 1e6:.2f}M (paper: 81.82M), total {counts['total'] / 1e6:.2f}M")
     assert 70e6 < counts["transformer"] < 100e6
+
+
+def test_two_log_variances_split_translation_and_rotation():
+    """logvar_parts 2: each head reports [.., 2] (translation, rotation); the loss gives each part its own
+    Kendall term, so a large rotation error no longer sets the translation's weight."""
+    from gabl_core.model.losses import uncertainty_mse
+    torch.manual_seed(0)
+    m = GABL(get_preset("tiny", logvar_parts=2)).eval()
+    c, K, B, S = m.conf, 5, 2, 3
+    emb = m.encode_anchors(torch.rand(K, 1, c.depth_size, c.depth_size) * 30, torch.randn(K, 9), chain(K))
+    out = m(torch.rand(B, S, 3, c.input_size, c.input_size), emb.expand(B, K, -1))
+    assert out["fine_logvar"].shape == (B, S, 2) and out["track_logvar"].shape == (B, S, 2)
+    step = m.step(torch.rand(1, 3, c.input_size, c.input_size), emb, *[torch.zeros(m.transformer.cache_shape())] * 2,
+                  torch.zeros(1, dtype=torch.int64))
+    assert step[3].shape == (2,) and step[5].shape == (2,)
+    pred, target = torch.zeros(4, 9), torch.zeros(4, 9)
+    target[:, 0], target[:, 3:] = 0.1, 1.0                  # translation error 0.01, rotation error 6 per sample
+    lv = torch.tensor([[np.log(0.01), np.log(6.0)]] * 4)
+    assert uncertainty_mse(pred, lv, target).item() == pytest.approx(1 + np.log(0.01) + 1 + np.log(6.0), rel=1e-5)
+    lv1 = torch.full((4,), float(np.log(6.01)))              # one log variance: the one the rotation sets
+    assert uncertainty_mse(pred, lv1, target).item() == pytest.approx(1 + np.log(6.01), rel=1e-5)
+    # the weight on the translation error: exp(-s_t) = 100 with two parts, 1 / 6.01 with one
+    p2, p1 = pred.clone().requires_grad_(), pred.clone().requires_grad_()
+    uncertainty_mse(p2, lv, target).backward()
+    uncertainty_mse(p1, lv1, target).backward()
+    assert (p2.grad[:, 0] / p1.grad[:, 0]).mean().item() == pytest.approx(100 * 6.01, rel=1e-4)
+    with pytest.raises(GablError, match="logvar_parts"):
+        get_preset("tiny", logvar_parts=3)

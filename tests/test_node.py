@@ -312,3 +312,31 @@ def test_parameter_of_the_wrong_type_is_a_clear_error(assets):
     r = subprocess.run([sys.executable, "-c", code], cwd=rf.REPO, env=rf.ros_env(), capture_output=True,
                        text=True, timeout=60)
     assert "error: parameter 'threads' must be of type int" in r.stdout and "Traceback" not in r.stderr, r.stdout + r.stderr
+
+
+def test_yaml_config_lists_every_parameter_with_its_default():
+    import yaml
+
+    from gabl_ros.localizer import PARAMS
+    conf = yaml.safe_load((rf.REPO / "config" / "localizer.yaml").read_text())["/**"]["ros__parameters"]
+    assert conf == {name: default for name, (default, _, _) in PARAMS.items()}
+
+
+def test_anchor_filter_parameters_reach_the_localizer(assets):
+    """anchor_filter:=false gives the paper's argmax detector; the filter's numbers are passed through."""
+    import subprocess
+    import sys
+    model, prior = assets
+    code = ("import rclpy; from rclpy.parameter import Parameter; from gabl_ros.localizer import _load_node_class\n"
+            "rclpy.init()\n"
+            "try:\n"
+            "    for extra in ([Parameter('anchor_filter', value=False)], [Parameter('anchor_filter_sigma_mm', value=3.5), "
+            "Parameter('anchor_filter_jump_prob', value=0.2)]):\n"
+            f"        n = _load_node_class()(parameter_overrides=[Parameter('prior', value={str(prior)!r}), "
+            f"Parameter('model', value={str(model)!r})] + extra)\n"
+            "        f = n.loc.anchor_filter\n"
+            "        print('filter:', None if f is None else (f.conf.sigma_mm, f.conf.jump_prob))\n"
+            "finally:\n    rclpy.try_shutdown()\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=rf.REPO, env=rf.ros_env(), capture_output=True,
+                       text=True, timeout=60)
+    assert "filter: None\nfilter: (3.5, 0.2)\n" in r.stdout and "Traceback" not in r.stderr, r.stdout + r.stderr

@@ -187,3 +187,48 @@ def test_bench_dir_times_an_export(model_dir):
     from training.bench_model import BenchConf, bench_dir
     row = bench_dir(model_dir, "fixture", 5, BenchConf(warmup=1, anchors=12, anchor_runs=1))
     assert row["frames"] == 5 and 0 < row["step_p50_ms"] <= row["step_p99_ms"] and row["anchor_encoder_ms"] > 0
+
+
+def test_anchor_filter_smooths_the_models_argmax_and_can_be_switched_off(model_dir):
+    """The filter picks the anchor (StepResult.anchor), the model's own argmax is kept beside it
+    (anchor_model, T_detect_model); both decode with the same fine offset. Off: the paper's argmax."""
+    from gabl_core.runtime import AnchorFilterConfig
+    bundle = fx.make_bundle()
+    fine = make_pose(rotation_from_offset6d(fx.FINE_VEC[3:]), fx.FINE_VEC[:3] * 10.0)
+    # the tiny model's argmax: anchor 6 for a grey frame, 3 (14 mm away along the tree) for a black one
+    grey = np.full((fx.INPUT, fx.INPUT, 3), 128, np.uint8)
+    seq = [grey] * 10 + [np.zeros_like(grey)] + [grey] * 3
+    on = Localizer(model_dir, bundle, fusion=FusionConfig(base_mm=1e3))
+    off = Localizer(model_dir, bundle, fusion=FusionConfig(base_mm=1e3),
+                    anchor_filter=AnchorFilterConfig(enabled=False))
+    a_on, a_off = [on.step(f) for f in seq], [off.step(f) for f in seq]
+    assert all(a.anchor == a.anchor_model and np.allclose(a.T_detect, a.T_detect_model) for a in a_off)
+    assert [a.anchor_model for a in a_on] == [a.anchor for a in a_off]      # the model is the same
+    for a in a_on:
+        assert np.allclose(a.T_detect, bundle.anchor_poses[a.anchor] @ fine)
+        assert np.allclose(a.T_detect_model, bundle.anchor_poses[a.anchor_model] @ fine)
+    assert a_on[0].anchor == a_on[0].anchor_model                           # no belief yet: the argmax
+    assert [a.anchor for a in a_off] == [6] * 10 + [3] + [6] * 3             # a one-frame hop...
+    assert [a.anchor for a in a_on] == [6] * 14                              # ...the filter does not take
+    on.reset()
+    assert on.anchor_filter.belief is None
+
+
+def test_two_log_variance_export_gives_translation_and_rotation_variances(tmp_path):
+    """An export with logvar_parts 2 outputs fine_logvar [2]; the covariance takes translation and rotation
+    variances apart (fine scale 10 mm: exp(s_t) * 100 mm^2, exp(s_r) rad^2)."""
+    torch = pytest.importorskip("torch")
+    from gabl_core.model.gabl import GABL
+    from gabl_core.model.presets import get_preset
+    from training.export import export_model
+    torch.manual_seed(0)
+    model = GABL(get_preset("tiny", logvar_parts=2))
+    with torch.no_grad():
+        model.regressor.mlp[-1].bias[9:] = torch.tensor([-1.0, 0.5])
+    out = export_model(model, tmp_path / "lv2")
+    from gabl_core.runtime.onnx_model import load_model
+    info = load_model(out)[2]
+    loc = Localizer(out, fx.make_bundle(num_anchors=20, depth=info.depth_size[0]))
+    first = loc.step(prepare_image(np.zeros((*loc.input_size, 3), np.uint8), loc.input_size))
+    assert first.mode == "detect"
+    assert np.allclose(np.diag(first.covariance), [np.exp(-1.0) * 100] * 3 + [np.exp(0.5)] * 3, rtol=1e-5)

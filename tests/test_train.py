@@ -274,3 +274,27 @@ def test_init_may_change_the_pose_keep_prob_but_resume_may_not(data, tmp_path):
     assert main(args + ["--out", str(tmp_path / "b"), "--init", init, "--pose-keep-prob", "0"]) == 0
     assert torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)["model_conf"]["pose_keep_prob"] == 0.0
     assert main(args[:-1] + ["2", "--out", str(tmp_path / "a"), "--resume", "--pose-keep-prob", "0"]) == 2
+
+
+def test_init_may_split_the_log_variance(data, tmp_path, capsys):
+    """--logvar-parts 2 --init a 1-log-variance checkpoint: the heads widen, both new log variances
+    start at the old one and the poses are unchanged; the other way round is refused."""
+    from gabl_core.model.gabl import GABL
+    from gabl_core.model.presets import ModelConf
+    args = ["train", "--preset", "tiny", "--data", str(data), "--clip-len", "8", "--log-every", "1",
+            "--no-progress", "--steps", "1"]
+    assert main(args + ["--out", str(tmp_path / "a")]) == 0
+    init = str(tmp_path / "a" / "checkpoint.pt")
+    assert main(args + ["--out", str(tmp_path / "b"), "--init", init, "--logvar-parts", "2", "--lr", "0"]) == 0
+    old, new = (torch.load(tmp_path / r / "checkpoint.pt", weights_only=False) for r in "ab")
+    assert new["model_conf"]["logvar_parts"] == 2
+    models = []
+    for state in (old, new):
+        m = GABL(ModelConf.from_dict(state["model_conf"])).eval()
+        m.load_state_dict(state["model"])
+        models.append(m)
+    x = torch.randn(3, 2 * models[0].conf.embed_dim)
+    (p1, s1), (p2, s2) = models[0].regressor(x), models[1].regressor(x)
+    assert torch.allclose(p1, p2) and s2.shape == (3, 2) and torch.allclose(s2, s1[:, None].expand(3, 2))
+    assert main(args + ["--out", str(tmp_path / "c"), "--init", str(tmp_path / "b" / "checkpoint.pt")]) == 2
+    assert "logvar_parts: 2 there, 1 here" in capsys.readouterr().err

@@ -18,6 +18,9 @@ it directly, on clips drawn as in training, in eval mode (as exported):
   Transformer block's attention and MLP add to the residual stream: where the common part comes from.
 - `anchor_error_mm`: median distance from the predicted anchor to the camera.
 - `track_mse` and `track_mse_other_frames`, `track_image_gain`: the same for the tracker's offsets.
+- `fine_trans_rmse_mm`, `fine_rot_rmse` (6D units) against `..._zero`: the regressor's offset error (on the
+  true anchor, as trained) and that of no offset at all (the anchor's frame itself): has it learned
+  anything? `track_trans_rmse_mm` / `track_trans_rmse_mm_zero`: the same for the tracker's translation.
 - `frame_coarse_ce`, `frame_coarse_ce_other_frames`, `frame_image_gain_nats`, `frame_anchor_error_mm`:
   the same coarse figures for each frame's RGB embedding alone (z_rgb against the anchors, before the
   Transformer): what `gabl train --frame-coarse-weight` trains. Meaningful only for such checkpoints.
@@ -109,6 +112,7 @@ def _run(model, cases, model_conf, clip_conf, batches, rng, acc: dict, seen: dic
                     err = (out["track_pose"] - t["track_target"]).pow(2).sum(-1).flatten()[valid]
                     acc.setdefault("track_mse" + suffix, []).append(err.mean().item())
                 if not suffix:
+                    _offset_errors(acc, out, t, model_conf)
                     z = out["z_video"].flatten(0, 1)
                     mean = z.mean(0)
                     acc.setdefault("z_video_variation", []).append(((z - mean).norm(dim=1).mean() / mean.norm()).item())
@@ -119,6 +123,23 @@ def _run(model, cases, model_conf, clip_conf, batches, rng, acc: dict, seen: dic
                         acc.setdefault(f"{key}_frame_norm", []).append((r - r_mean).norm(dim=1).mean().item())
                     for name, lg in (("anchor_error_mm", logits), ("frame_anchor_error_mm", frame_logits)):
                         acc.setdefault(name, []).append((anchors[lg.argmax(1)] - cam).norm(dim=1).median().item())
+
+
+def _offset_errors(acc: dict, out: dict, t: dict, model_conf) -> None:
+    """RMS errors of the fine and tracker offsets, and of predicting none (translation 0, rotation identity)."""
+    import torch
+    identity = torch.tensor([0, 0, 0, 1, 0, 0, 0, 1, 0], dtype=torch.float32)
+    for head, scale, valid in (("fine", model_conf.fine_scale_mm, None),
+                               ("track", model_conf.track_scale_mm, t["track_valid"].flatten())):
+        if f"{head}_pose" not in out:
+            continue
+        pred, target = out[f"{head}_pose"].flatten(0, 1), t[f"{head}_target"].flatten(0, 1)
+        if valid is not None:
+            pred, target = pred[valid], target[valid]
+        for name, p in (("", pred), ("_zero", identity.expand_as(target))):
+            sq = (p - target).pow(2)
+            acc.setdefault(f"{head}_trans_rmse_mm{name}", []).append(scale * sq[:, :3].sum(1).mean().sqrt().item())
+            acc.setdefault(f"{head}_rot_rmse{name}", []).append(sq[:, 3:].sum(1).mean().sqrt().item())
 
 
 def main(argv: list[str], prog: str = "gabl diagnose") -> int:
@@ -169,6 +190,12 @@ def main(argv: list[str], prog: str = "gabl diagnose") -> int:
             ("track_mse", "tracker offset MSE, own frames"),
             ("track_mse_other_frames", "tracker offset MSE, another case's frames"),
             ("track_image_gain", "what the frames are worth to the tracker (~0: ignored)"),
+            ("fine_trans_rmse_mm", "fine offset translation RMS error on the true anchor (mm)"),
+            ("fine_trans_rmse_mm_zero", "... of no offset (the anchor's frame itself)"),
+            ("fine_rot_rmse", "fine offset rotation RMS error (6D units; 2 = a 90-degree-scale miss)"),
+            ("fine_rot_rmse_zero", "... of no rotation offset"),
+            ("track_trans_rmse_mm", "tracker translation RMS error (mm)"),
+            ("track_trans_rmse_mm_zero", "... of no motion"),
             ("frame_coarse_ce", "single frame (z_rgb, before the Transformer): coarse cross-entropy"),
             ("frame_coarse_ce_other_frames", "... with another case's frames"),
             ("frame_image_gain_nats", "... what the frames are worth (--frame-coarse-weight trains it)"),

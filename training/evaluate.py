@@ -5,8 +5,10 @@
 
 --data is one case or a folder of cases (docs/architecture.md, "Dataset on disk"). Each case runs
 through the onnxruntime Localizer frame by frame, exactly as the ROS node does (prepare_image ->
-step -> fusion). Rows per case: the fused output, and from the same run the detector alone and the
-tracker alone (the tracker's offsets chained from the first detection), and a model-free reference,
+step -> fusion). Rows per case: the fused output, and from the same run the detector alone, the
+detector on the model's own argmax anchor ("detect-argmax", the paper's detector: what the anchor filter
+changes; equal to detect with --no-anchor-filter), the tracker alone (the tracker's offsets chained from
+the first detection), and a model-free reference,
 "carina": a constant pose at the carina looking down the trachea (what a model must beat to know anything
 about where the scope is). With --oracle, one more reference, "depth-oracle": each frame's anchor retrieved
 from the frame's exact depth map (training/depth_oracle.py: what single-frame geometry tells, without
@@ -38,6 +40,7 @@ class CaseRun:
     T_gt: np.ndarray
     T_fused: np.ndarray
     T_detect: np.ndarray
+    T_detect_model: np.ndarray   # on the model's argmax anchor (the anchor filter's input)
     T_track_only: np.ndarray
     tracked: np.ndarray       # [N] bool, the fusion rule chose the tracker
     branch_gt: np.ndarray     # [N] true branch ids
@@ -47,11 +50,11 @@ class CaseRun:
 
 
 def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_frames: int | None = None,
-             oracle: bool = False) -> CaseRun:
+             oracle: bool = False, anchor_filter=None) -> CaseRun:
     """Run the Localizer over one case's rgb.npy, frame by frame (and, with oracle, the depth-oracle
     reference over its depth.npy)."""
     from gabl_core.prior.bundle import PriorBundle
-    from gabl_core.runtime import FusionConfig, Localizer, prepare_image
+    from gabl_core.runtime import AnchorFilterConfig, FusionConfig, Localizer, prepare_image
 
     missing = [f for f in CASE_FILES if not (case / f).is_file()]
     if missing:
@@ -67,9 +70,10 @@ def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_
         raise GablError(f"case {case}: rgb.npy is {rgb.dtype} {list(rgb.shape)} and poses.npy {list(T_gt.shape)}, "
                         "expected [N, H, W, 3] uint8 and [N, 4, 4] with N > 0", "regenerate it with `gabl simulate`")
     bundle = PriorBundle.load(case / "prior.npz")
-    loc = Localizer(model, bundle, threads=threads, fusion=fusion or FusionConfig())
+    loc = Localizer(model, bundle, threads=threads, fusion=fusion or FusionConfig(),
+                    anchor_filter=anchor_filter or AnchorFilterConfig())
     n = len(rgb) if max_frames is None else min(len(rgb), max_frames)
-    fused, det, trk, tracked = [], [], [], []
+    fused, det, det_model, trk, tracked = [], [], [], [], []
     seconds = 0.0
     for i in range(n):
         t0 = time.perf_counter()
@@ -77,10 +81,12 @@ def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_
         seconds += time.perf_counter() - t0
         # The tracker alone: its offset (T_prev_output^-1 @ T_track) chained onto its own previous pose.
         trk.append(out.T_detect if i == 0 else trk[-1] @ np.linalg.solve(fused[-1], out.T_track))
-        fused.append(out.T_ct_cam), det.append(out.T_detect), tracked.append(out.mode == "track")
+        fused.append(out.T_ct_cam), det.append(out.T_detect), det_model.append(out.T_detect_model)
+        tracked.append(out.mode == "track")
     if branch_gt is None:
         branch_gt = bundle.tree.nearest_branch(T_gt[:, :3, 3])
-    return CaseRun(case.name, T_gt[:n], np.stack(fused), np.stack(det), np.stack(trk), np.asarray(tracked),
+    return CaseRun(case.name, T_gt[:n], np.stack(fused), np.stack(det), np.stack(det_model), np.stack(trk),
+                   np.asarray(tracked),
                    np.asarray(branch_gt[:n]), seconds, bundle, _oracle(case, bundle, n) if oracle else None)
 
 
@@ -100,7 +106,7 @@ def _oracle(case: Path, bundle, n: int) -> np.ndarray:
 def estimates(run: CaseRun) -> dict[str, np.ndarray]:
     """name -> [N, 4, 4] poses: the three of the run and the constant carina reference."""
     carina = np.linalg.inv(run.bundle.canonical_from_ct)     # the canonical frame: at the carina, z distal
-    out = {"fused": run.T_fused, "detect": run.T_detect, "track": run.T_track_only,
+    out = {"fused": run.T_fused, "detect": run.T_detect, "detect-argmax": run.T_detect_model, "track": run.T_track_only,
            "carina": np.broadcast_to(carina, run.T_gt.shape)}
     if run.T_oracle is not None:
         out["depth-oracle"] = run.T_oracle
@@ -209,8 +215,9 @@ def evaluate_bag(bag: Path, pose_topic: str, gt_topic: str, prior: Path | None =
 
 
 def main(argv: list[str], prog: str = "gabl evaluate") -> int:
+    from gabl_core.runtime.anchor_filter import AnchorFilterConfig
     from gabl_core.runtime.fusion import FusionConfig
-    d = FusionConfig()
+    d, df = FusionConfig(), AnchorFilterConfig()
     p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--data", type=Path, help="a case folder, or a folder of cases (gabl simulate)")
@@ -225,6 +232,12 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     p.add_argument("--slope-mm", type=float, default=d.slope_mm, help=f"fusion threshold slope per tracking step (default {d.slope_mm})")
     p.add_argument("--rot-weight", type=float, default=d.rot_weight_mm_per_deg,
                    help=f"mm per degree of rotation in the discrepancy (default {d.rot_weight_mm_per_deg})")
+    p.add_argument("--no-anchor-filter", action="store_true",
+                   help="take the model's argmax anchor per frame (the paper's detector) instead of the Bayes filter")
+    p.add_argument("--filter-sigma-mm", type=float, default=df.sigma_mm,
+                   help=f"anchor filter: geodesic motion per frame (default {df.sigma_mm})")
+    p.add_argument("--filter-jump", type=float, default=df.jump_prob,
+                   help=f"anchor filter: per-frame jump probability (default {df.jump_prob})")
     p.add_argument("--pose-topic", default="/bronchoscope/pose")
     p.add_argument("--gt-topic", default="/bronchoscope/pose_gt")
     p.add_argument("--prior", type=Path, default=None, help="with --bag: the prior bundle, for branch accuracy")
@@ -242,9 +255,14 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
         fusion = FusionConfig(base_mm=a.base_mm, slope_mm=a.slope_mm, rot_weight_mm_per_deg=a.rot_weight)
     except ValueError as e:
         raise GablError(str(e), "pass finite, non-negative fusion numbers") from None
+    try:
+        anchor_filter = AnchorFilterConfig(enabled=not a.no_anchor_filter, sigma_mm=a.filter_sigma_mm,
+                                           jump_prob=a.filter_jump)
+    except ValueError as e:
+        raise GablError(str(e), "pass --filter-sigma-mm > 0 and --filter-jump in (0, 1]") from None
     runs, rows = [], []
     for case in find_cases(a.data):
-        run = run_case(case, a.model, a.threads, fusion, a.frames, a.oracle)
+        run = run_case(case, a.model, a.threads, fusion, a.frames, a.oracle, anchor_filter)
         runs.append(run)
         rows += case_rows(run)
         if a.plots is not None:
@@ -255,6 +273,6 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     title = f"gabl evaluate: {model} on {a.data} ({len(runs)} cases; mm, deg, %)"
     if a.plots is not None:
         print(f"plots: {a.plots}/<case>_trajectory.png, <case>_error.png")
-    emit({"model": model, "data": str(a.data), "fusion": asdict(fusion),
+    emit({"model": model, "data": str(a.data), "fusion": asdict(fusion), "anchor_filter": asdict(anchor_filter),
           "rows": rows}, table(rows, title=title, columns=COLUMNS), a.json)
     return 0

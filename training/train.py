@@ -143,7 +143,7 @@ def load_init_weights(model, state: dict, model_conf, path: Path) -> list[str]:
     The configurations must match but for TRAINING_ONLY fields and components switched off here
     (the fine-tuning ablations of `python -m training.ablate --init`)."""
     diff = _conf_diff(state["model_conf"], model_conf, ignore=TRAINING_ONLY)
-    other = {k: v for k, v in diff.items() if k not in SWITCHES}
+    other = {k: v for k, v in diff.items() if k not in SWITCHES and (k, v) != ("logvar_parts", (1, 2))}
     if other:
         raise GablError(f"{path} was trained with another model configuration "
                         f"({', '.join(f'{k}: {a} there, {b} here' for k, (a, b) in other.items())})",
@@ -155,12 +155,28 @@ def load_init_weights(model, state: dict, model_conf, path: Path) -> list[str]:
                         f"add {_switch_flags(turned_on)} (as the checkpoint was trained), or train from scratch")
     off = [k for k, (was, now) in diff.items() if k in SWITCHES and was and not now]
     dropped = tuple(SWITCHES[k] for k in off if SWITCHES[k])
+    weights = {k: v for k, v in state["model"].items() if not k.startswith(dropped)}
+    if "logvar_parts" in diff:
+        weights = _split_logvar(weights)
     try:
-        model.load_state_dict({k: v for k, v in state["model"].items() if not k.startswith(dropped)})
+        model.load_state_dict(weights)
     except RuntimeError as e:
         raise GablError(f"{path}: its weights do not fit its configuration ({str(e).splitlines()[0]})",
                         "pass a checkpoint written by this version of `gabl train`") from None
     return off
+
+
+def _split_logvar(weights: dict) -> dict:
+    """A 1-log-variance checkpoint's pose heads -> 2 (translation, rotation): the last layer's log-variance
+    row is copied into both, so the widened head starts where the old one was."""
+    import torch
+    out = dict(weights)
+    for head in ("regressor", "tracker"):
+        for part in ("weight", "bias"):
+            k = f"{head}.mlp.4.{part}"
+            if k in out and out[k].shape[0] == 10:
+                out[k] = torch.cat([out[k], out[k][9:10]], 0)
+    return out
 
 
 def set_batchnorm_training(model, training: bool) -> None:
@@ -351,6 +367,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                    help="fine offsets relative to the anchor's roll-free 'reference' frame (the presets') or its 'anchor' pose")
     p.add_argument("--skip-rgb", action="store_true",
                    help="the heads read z_video + z_rgb (the frame's embedding around the Transformer; not in the paper)")
+    p.add_argument("--logvar-parts", type=int, choices=(1, 2), default=None,
+                   help="log variances per pose head: 1 (the paper's, the presets') or 2 (translation and rotation "
+                        "apart); --init from a 1 widens the heads (docs/model.md)")
     p.add_argument("--loss-weights", default=",".join(f"{w:g}" for w in TrainConf.loss_weights),
                    help="weights of the coarse, fine, track and match losses (the paper's: 1,1,1,1)")
     p.add_argument("--frame-coarse-weight", type=float, default=TrainConf.frame_coarse_weight,
@@ -385,6 +404,8 @@ def main(argv: list[str], prog: str = "gabl train") -> int:
         overrides["pose_keep_prob"] = args.pose_keep_prob
     if args.skip_rgb:
         overrides["skip_rgb"] = True
+    if args.logvar_parts is not None:
+        overrides["logvar_parts"] = args.logvar_parts
     model_conf = get_preset(args.preset, use_gcn=not args.no_gcn, use_regressor=not args.no_regressor,
                             use_tracker=not args.no_tracker, use_matcher=not args.no_matcher, **overrides)
     if args.clip_len > model_conf.transformer.window:

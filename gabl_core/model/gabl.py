@@ -25,8 +25,9 @@ class GABL(nn.Module):
         self.null_pose = nn.Parameter(torch.zeros(D))
         nn.init.normal_(self.null_pose, std=0.02)
         self.transformer = CausalTransformer(D, conf.transformer)
-        self.regressor = PoseHead(2 * D, D, conf.logvar_clamp) if conf.use_regressor else None
-        self.tracker = PoseHead(D, D, conf.logvar_clamp) if conf.use_tracker else None
+        P = conf.logvar_parts
+        self.regressor = PoseHead(2 * D, D, conf.logvar_clamp, P) if conf.use_regressor else None
+        self.tracker = PoseHead(D, D, conf.logvar_clamp, P) if conf.use_tracker else None
         self.matcher = Matcher(D) if conf.use_matcher else None
 
     # --- encoders -------------------------------------------------------------------
@@ -75,7 +76,7 @@ class GABL(nn.Module):
                 ) -> dict[str, torch.Tensor]:
         """rgb: [B, S, 3, H, W]; anchor_embedding: [B, K, D] (each clip's case); pose: [B, S, 9];
         keep: [B, S] bool; fine_anchor: [B, S] -> dict of [B, S, ...] (anchor_logits [B, S, K],
-        fine_pose [B, S, 9], fine_logvar [B, S], track_*, z_rgb [B, S, D], z_video [B, S, D]: what the heads
+        fine_pose [B, S, 9], fine_logvar [B, S] (or [B, S, 2], conf.logvar_parts), track_*, z_rgb [B, S, D], z_video [B, S, D]: what the heads
         read, the Transformer's output (+ z_rgb with conf.skip_rgb))."""
         B, S = rgb.shape[:2]
         z_rgb = self.encode_rgb(rgb.flatten(0, 1)).view(B, S, -1)
@@ -97,11 +98,12 @@ class GABL(nn.Module):
         if self.conf.skip_rgb:
             z_video = z_video + z_rgb
         out = self.heads(z_video[0], anchor_embedding)
-        ident, zero1 = self.regressor_identity(), torch.zeros(1)
+        P = self.conf.logvar_parts
+        ident, zero = self.regressor_identity(), torch.zeros(P)
         fine, track = out.get("fine_pose", ident), out.get("track_pose", ident)
         return (out["anchor_logits"], out["anchor_index"].reshape(1), fine,
-                out["fine_logvar"].reshape(1) if "fine_logvar" in out else zero1, track,
-                out["track_logvar"].reshape(1) if "track_logvar" in out else zero1,
+                out["fine_logvar"].reshape(P) if "fine_logvar" in out else zero, track,
+                out["track_logvar"].reshape(P) if "track_logvar" in out else zero,
                 present_key, present_value)
 
     @staticmethod

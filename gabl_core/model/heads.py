@@ -20,12 +20,14 @@ def coarse_logits(z_video: torch.Tensor, z_anchor: torch.Tensor) -> torch.Tensor
 
 
 class PoseHead(nn.Module):
-    """x: [..., in_dim] -> (pose [..., 9] = offset vector, logvar [...])."""
+    """x: [..., in_dim] -> (pose [..., 9] = offset vector, logvar [...] (parts 1) or [..., 2] (parts 2:
+    translation, rotation))."""
 
-    def __init__(self, in_dim: int, hidden: int, clamp: float):
+    def __init__(self, in_dim: int, hidden: int, clamp: float, parts: int = 1):
         super().__init__()
+        self.parts = parts
         self.mlp = nn.Sequential(nn.Linear(in_dim, hidden), nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(),
-                                 nn.Linear(hidden, 10))
+                                 nn.Linear(hidden, 9 + parts))
         nn.init.zeros_(self.mlp[-1].weight)
         nn.init.zeros_(self.mlp[-1].bias)
         self.register_buffer("identity", _IDENTITY9.clone(), persistent=False)
@@ -33,7 +35,8 @@ class PoseHead(nn.Module):
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         y = self.mlp(x)
-        return y[..., :9] + self.identity, y[..., 9].clamp(-self.clamp, self.clamp)
+        logvar = y[..., 9:] if self.parts > 1 else y[..., 9]
+        return y[..., :9] + self.identity, logvar.clamp(-self.clamp, self.clamp)
 
 
 class Matcher(nn.Module):

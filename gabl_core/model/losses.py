@@ -3,7 +3,8 @@
 - coarse: cross-entropy over the K anchors of the clip's case, against the soft target `anchor_target`
   (anchors a few mm from the camera share the credit; training/data.py) or, without it, the one-hot label.
 - fine / track: uncertainty-weighted MSE (Kendall & Gal) on 9-d offset vectors,
-  mean_i( ||v_hat_i - v_i||^2 * exp(-s_i) + s_i ), s = log variance.
+  mean_i( ||v_hat_i - v_i||^2 * exp(-s_i) + s_i ), s = log variance; with two log variances
+  (ModelConf.logvar_parts = 2) the translation (3) and rotation (6) parts each get their own term.
 - match: BCE between sigmoid(matcher logit) and the soft label exp(-||P_i - P_j||^2), where P is the
   canonical pose vector with translation in units of `match_scale_mm` (5 mm) and the 6D rotation
   as is: two views 5 mm apart with the same rotation get 1/e.
@@ -20,8 +21,14 @@ from .heads import coarse_logits
 
 def uncertainty_mse(pred: torch.Tensor, logvar: torch.Tensor, target: torch.Tensor,
                     valid: torch.Tensor | None = None) -> torch.Tensor:
-    """pred, target: [..., 9]; logvar: [...]; valid: [...] bool -> scalar."""
-    per = (pred - target).pow(2).sum(-1) * torch.exp(-logvar) + logvar
+    """pred, target: [..., 9]; logvar: [...] (one over the 9 numbers) or [..., 2] (translation, rotation);
+    valid: [...] bool -> scalar."""
+    err = (pred - target).pow(2)
+    if logvar.dim() == pred.dim():
+        sq = torch.stack([err[..., :3].sum(-1), err[..., 3:].sum(-1)], -1)
+        per = (sq * torch.exp(-logvar) + logvar).sum(-1)
+    else:
+        per = err.sum(-1) * torch.exp(-logvar) + logvar
     if valid is None:
         return per.mean()
     return (per * valid).sum() / valid.sum().clamp(min=1)

@@ -63,8 +63,14 @@ class ModelConf:
     track_scale_mm: float = 1.0     # tracker offsets: translation / this
     match_scale_mm: float = 5.0     # matcher soft label exp(-d^2), d^2 = |dt/scale|^2 + |d rot6d|^2
     logvar_clamp: float = 10.0      # |log variance| bound (numerical safety)
+    logvar_parts: int = 1           # log variances per pose head: 1 (the paper: one over the 9-d offset) or
+                                    # 2 (translation, rotation apart: an unlearnable roll error then no longer
+                                    # sets the translation's weight; docs/model.md, "Two log-variances")
 
     def __post_init__(self):
+        if self.logvar_parts not in (1, 2):
+            raise GablError(f"logvar_parts is {self.logvar_parts}", "use 1 (one log variance per head) or 2 "
+                            "(translation and rotation apart)")
         if self.fine_frame not in FINE_FRAMES:
             raise GablError(f"unknown fine_frame '{self.fine_frame}'", f"use one of {', '.join(FINE_FRAMES)}")
 

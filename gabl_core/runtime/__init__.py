@@ -1,7 +1,8 @@
 """The onnxruntime runtime shared by the ROS node and the offline evaluator (numpy, opencv, onnxruntime)."""
+from .anchor_filter import AnchorFilter, AnchorFilterConfig
 from .fusion import Fusion, FusionConfig
 from .localizer import Localizer, StepResult
 from .preprocess import ImageError, decode_compressed, decode_raw, fov_mask, prepare_image
 
-__all__ = ["Fusion", "FusionConfig", "Localizer", "StepResult", "ImageError", "decode_compressed", "decode_raw",
+__all__ = ["AnchorFilter", "AnchorFilterConfig", "Fusion", "FusionConfig", "Localizer", "StepResult", "ImageError", "decode_compressed", "decode_raw",
            "fov_mask", "prepare_image"]

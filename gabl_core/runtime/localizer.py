@@ -20,6 +20,7 @@ from ..errors import ModelError
 from ..model.posevec import pose_from_offset_vector, pose_vector   # numpy only: the 9-d vectors of the contract
 from ..prior.anchors import fine_frames
 from ..prior.bundle import PriorBundle
+from .anchor_filter import AnchorFilter, AnchorFilterConfig
 from .fusion import Fusion, FusionConfig
 from .onnx_model import ModelInfo, load_model, zeros_state
 from .preprocess import ImageError, to_model_input
@@ -33,36 +34,43 @@ class StepResult:
     mode: str                 # "detect" | "track": which pose the fusion rule output
     threshold_mm: float       # the fusion threshold tau this frame was decided with
     covariance: np.ndarray
-    anchor: int               # selected anchor index k
+    anchor: int               # selected anchor index k (after the anchor filter, if on)
+    anchor_model: int         # the model's own argmax anchor (what the paper's detector takes)
     branch: int               # branch id of the output camera centre (nearest centerline node)
     branch_name: str
     T_detect: np.ndarray      # T_frame[k] @ fine (the anchor's reference frame, or its pose: ModelInfo.fine_frame)
+    T_detect_model: np.ndarray   # T_frame[anchor_model] @ fine: the paper's detection (= T_detect, filter off)
     T_track: np.ndarray       # T_prev_output @ track (the detected pose on the first frame after a reset)
     position: int             # frames seen since reset, as fed to the model
     latency_ms: float         # model + decode + fusion time of this step
 
 
-def covariance_from_logvar(logvar: float, scale_mm: float) -> np.ndarray:
-    """[6, 6] diagonal covariance from a head's scalar log-variance over its 9-d pose vector.
+def covariance_from_logvar(logvar, scale_mm: float) -> np.ndarray:
+    """[6, 6] diagonal covariance from a head's log-variance: [1] over its 9-d pose vector, or [2] for
+    its translation and rotation apart (ModelConf.logvar_parts).
 
     The variance sigma^2 = exp(logvar) is per normalised unit: translation components are in units of
     scale_mm (-> sigma^2 scale^2 mm^2); a small rotation by theta moves the 6D columns by about theta,
     so the rotation variance is sigma^2 rad^2.
     """
-    var = float(np.exp(np.clip(logvar, -30.0, 30.0)))
-    return np.diag([var * scale_mm ** 2] * 3 + [var] * 3)
+    lv = np.asarray(logvar, np.float64).reshape(-1)
+    var_t, var_r = np.exp(np.clip(lv[[0, -1]], -30.0, 30.0))
+    return np.diag([var_t * scale_mm ** 2] * 3 + [var_r] * 3)
 
 
 class Localizer:
     def __init__(self, model_dir: str | Path | None, bundle: PriorBundle, threads: int = 2,
-                 fusion: FusionConfig = FusionConfig()):
-        """model_dir: folder with anchor_encoder.onnx + frame_step.onnx (None: the shipped model).
+                 fusion: FusionConfig = FusionConfig(), anchor_filter: AnchorFilterConfig = AnchorFilterConfig()):
+        """model_dir: folder with anchor_encoder.onnx + frame_step.onnx (None: the shipped model);
+        anchor_filter: the Bayes filter over the anchor tree (anchor_filter.py; enabled=False: the paper's argmax).
         Raises ModelError (missing / corrupt model) or BundleError (bundle made for another model)."""
         self.anchor_sess, self.frame_sess, self.info = load_model(model_dir, threads)
         info: ModelInfo = self.info
         bundle.check_compatible(info.depth_size, info.depth_intrinsics)
         self.bundle = bundle
         self.fusion = Fusion(fusion)
+        self.anchor_filter = (AnchorFilter(bundle.anchor_positions, bundle.anchor_edges, anchor_filter)
+                              if anchor_filter.enabled else None)
         self._branches = {b.id: b for b in bundle.tree.branches}
         # CenterlineTree.nearest_branch, with its KD-tree built once instead of per frame (~1 ms each).
         self._nodes = cKDTree(bundle.tree.points)
@@ -99,10 +107,13 @@ class Localizer:
         return emb
 
     def reset(self) -> None:
-        """Forget the video: empty KV cache, position 0, fusion threshold at base, no previous pose."""
+        """Forget the video: empty KV cache, position 0, fusion threshold at base, no previous pose,
+        no anchor belief."""
         self.past_key, self.past_value = zeros_state(self.info)
         self.position = 0
         self.fusion.reset()
+        if self.anchor_filter is not None:
+            self.anchor_filter.reset()
         self.T_prev: np.ndarray | None = None
         self.cov_prev: np.ndarray | None = None
 
@@ -117,7 +128,8 @@ class Localizer:
                  "past_key": self.past_key, "past_value": self.past_value,
                  "position": np.array([self.position], np.int64)}
         out = dict(zip([o.name for o in self.frame_sess.get_outputs()], self.frame_sess.run(None, feeds)))
-        bad = [k for k in ("fine_pose", "fine_logvar", "track_pose", "track_logvar") if not np.all(np.isfinite(out[k]))]
+        bad = [k for k in ("anchor_logits", "fine_pose", "fine_logvar", "track_pose", "track_logvar")
+               if not np.all(np.isfinite(out[k]))]
         if bad:   # before the state moves on: this frame is lost, the video is not
             raise ModelError(f"the frame step returned non-finite {', '.join(bad)}",
                              "re-export the model from a checkpoint whose training loss stayed finite")
@@ -125,10 +137,15 @@ class Localizer:
         position = self.position
         self.position += 1
 
-        k = int(out["anchor_index"].reshape(-1)[0])
-        T_detect = self.fine_frames[k] @ pose_from_offset_vector(out["fine_pose"].reshape(9), info.fine_scale_mm)
-        cov_detect = covariance_from_logvar(float(out["fine_logvar"].reshape(-1)[0]), info.fine_scale_mm)
-        cov_offset = covariance_from_logvar(float(out["track_logvar"].reshape(-1)[0]), info.track_scale_mm)
+        k_model = int(out["anchor_index"].reshape(-1)[0])
+        fine = pose_from_offset_vector(out["fine_pose"].reshape(9), info.fine_scale_mm)
+        k = k_model if self.anchor_filter is None else self.anchor_filter.update(out["anchor_logits"])
+        # The regressor's offset is conditioned on the model's anchor (inside the graph), but the filtered
+        # anchor is mostly its tree neighbour, and there the same offset measured better than none
+        # (validation airways: docs/model.md, "The anchor filter").
+        T_detect_model, T_detect = self.fine_frames[k_model] @ fine, self.fine_frames[k] @ fine
+        cov_detect = covariance_from_logvar(out["fine_logvar"], info.fine_scale_mm)
+        cov_offset = covariance_from_logvar(out["track_logvar"], info.track_scale_mm)
         if self.T_prev is None:
             T_track = T_detect
         else:
@@ -141,5 +158,6 @@ class Localizer:
         b = self._branches.get(branch)
         name = (b.name if b and b.name else f"branch {branch}" + (f" (generation {b.generation})" if b else ""))
         return StepResult(T_ct_cam=T_out, mode=mode, threshold_mm=float(tau), covariance=cov, anchor=k,
-                          branch=branch, branch_name=name, T_detect=T_detect, T_track=T_track, position=position,
+                          anchor_model=k_model, branch=branch, branch_name=name, T_detect=T_detect,
+                          T_detect_model=T_detect_model, T_track=T_track, position=position,
                           latency_ms=1e3 * (time.perf_counter() - t0))

@@ -1,0 +1,60 @@
+"""The Bayes filter over the anchor tree (gabl_core/runtime/anchor_filter.py)."""
+import numpy as np
+import pytest
+
+from gabl_core.runtime.anchor_filter import AnchorFilter, AnchorFilterConfig, geodesic_distances, transition_matrix
+
+# A Y: a trunk 0-1-2 (2 mm apart along z), then two branches 3-4 (x > 0) and 5-6 (x < 0) from anchor 2.
+POS = np.array([[0, 0, 0], [0, 0, 2], [0, 0, 4], [3, 0, 8], [6, 0, 12], [-3, 0, 8], [-6, 0, 12]], float)
+EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 4], [2, 5], [5, 6]])
+
+
+def logits_for(k, strength=3.0, K=len(POS)):
+    x = np.zeros(K)
+    x[k] = strength
+    return x
+
+
+def test_geodesic_distances_follow_the_tree_not_the_straight_line():
+    D = geodesic_distances(POS, EDGES)
+    assert D[0, 2] == pytest.approx(4.0) and D[2, 4] == pytest.approx(10.0)
+    assert D[4, 6] == pytest.approx(20.0)                   # through the bifurcation, not the 12 mm chord
+    assert np.allclose(D, D.T) and np.allclose(np.diag(D), 0)
+    # two coincident anchors stay connected (csr_matrix would drop a zero-length edge)
+    D2 = geodesic_distances(np.array([[0, 0, 0], [0, 0, 0], [0, 0, 5.0]]), np.array([[0, 1], [1, 2]]))
+    assert np.isfinite(D2).all() and D2[0, 2] == pytest.approx(5.0)
+
+
+def test_transition_columns_are_distributions_with_a_jump_floor():
+    conf = AnchorFilterConfig(sigma_mm=2.0, jump_prob=0.05)
+    A = transition_matrix(geodesic_distances(POS, EDGES), conf)
+    assert np.allclose(A.sum(0), 1.0) and A.min() >= 0.05 / len(POS) - 1e-12
+    assert A[1, 0] > A[2, 0] > A[6, 0]                     # nearer along the tree = likelier
+
+
+def test_a_one_frame_hop_is_rejected_and_a_persistent_one_followed():
+    f = AnchorFilter(POS, EDGES, AnchorFilterConfig(sigma_mm=3.0, jump_prob=0.01))
+    assert [f.update(logits_for(k)) for k in (0, 1, 2, 3)] == [0, 1, 2, 3]   # walking along the tree
+    assert f.update(logits_for(6)) == 3                      # one frame in the other branch: a glitch
+    assert [f.update(logits_for(k)) for k in (3, 4)] == [3, 4]
+    ks = [f.update(logits_for(6)) for _ in range(4)]         # the detection insists: believe it
+    assert ks[0] == 4 and ks[-1] == 6
+    assert np.isclose(f.belief.sum(), 1.0)
+    f.reset()
+    assert f.belief is None and f.update(logits_for(6)) == 6   # a new video: no memory
+
+
+def test_without_a_previous_belief_it_is_the_argmax():
+    f = AnchorFilter(POS, EDGES)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        x = rng.normal(size=len(POS))
+        f.reset()
+        assert f.update(x) == int(x.argmax())
+
+
+@pytest.mark.parametrize("bad", [dict(sigma_mm=0.0), dict(sigma_mm=float("nan")), dict(jump_prob=0.0),
+                                 dict(jump_prob=1.5), dict(likelihood_power=-1.0)])
+def test_bad_numbers_are_refused_by_name(bad):
+    with pytest.raises(ValueError, match=next(iter(bad))):
+        AnchorFilterConfig(**bad)
