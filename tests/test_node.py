@@ -336,7 +336,11 @@ def test_anchor_filter_parameters_reach_the_localizer(assets):
             f"Parameter('model', value={str(model)!r})] + extra)\n"
             "        f = n.loc.anchor_filter\n"
             "        print('filter:', None if f is None else (f.conf.sigma_mm, f.conf.jump_prob))\n"
+            "        n.destroy_node()\n"
             "finally:\n    rclpy.try_shutdown()\n")
-    r = subprocess.run([sys.executable, "-c", code], cwd=rf.REPO, env=rf.ros_env(), capture_output=True,
+    # Another domain: these nodes share the name of the module's running node, and must not join its graph.
+    env = rf.ros_env()
+    env["ROS_DOMAIN_ID"] = str((int(env["ROS_DOMAIN_ID"]) + 1 - 20) % 181 + 20)
+    r = subprocess.run([sys.executable, "-c", code], cwd=rf.REPO, env=env, capture_output=True,
                        text=True, timeout=60)
     assert "filter: None\nfilter: (3.5, 0.2)\n" in r.stdout and "Traceback" not in r.stderr, r.stdout + r.stderr
