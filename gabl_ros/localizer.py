@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from gabl_core.errors import GablError
+from gabl_core.runtime.anchor_filter import AnchorFilterConfig
+from gabl_core.runtime.fusion import FusionConfig
 
 from . import conversions as cv
 
@@ -38,12 +40,14 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
     "diagnostics_topic": ("/diagnostics", "diagnostic_msgs/DiagnosticArray output", None),
     "frame_id": ("ct", "frame of the output poses (the CT / airway frame)", None),
     "camera_frame_id": ("bronchoscope", "child frame of the published TF", None),
-    "fusion_base_mm": (8.0, "fusion threshold tau after a detection (mm)", (0.0, 1000.0)),
-    "fusion_slope_mm": (2.0, "tau grows by this per consecutive tracking step (mm)", (0.0, 100.0)),
+    "fusion_base_mm": (FusionConfig.base_mm, "fusion threshold tau after a detection (mm)", (0.0, 1000.0)),
+    "fusion_slope_mm": (FusionConfig.slope_mm, "tau grows by this per consecutive tracking step (mm)", (0.0, 100.0)),
     "anchor_filter": (True, "Bayes filter over the anchor tree (false: the model's argmax anchor per frame, "
                             "the paper's detector)", None),
-    "anchor_filter_sigma_mm": (2.0, "anchor filter: geodesic motion per processed frame (mm)", (0.01, 1000.0)),
-    "anchor_filter_jump_prob": (0.01, "anchor filter: per-frame chance the scope is anywhere (recovery)", (1e-6, 1.0)),
+    "anchor_filter_sigma_mm": (AnchorFilterConfig.sigma_mm, "anchor filter: geodesic motion per processed frame (mm)",
+                               (0.01, 1000.0)),
+    "anchor_filter_jump_prob": (AnchorFilterConfig.jump_prob,
+                                "anchor filter: per-frame chance the scope is anywhere (recovery)", (1e-6, 1.0)),
     "threads": (2, "onnxruntime intra-op threads", (1, 64)),
     "qos_reliability": ("best_effort", "image subscription reliability: best_effort (sensor data) or reliable", None),
     "qos_depth": (5, "image subscription queue depth", (1, 1000)),
@@ -130,7 +134,7 @@ def _load_node_class():
 
         def _load_localizer(self, p):
             from gabl_core.prior.bundle import PriorBundle
-            from gabl_core.runtime import AnchorFilterConfig, FusionConfig, Localizer
+            from gabl_core.runtime import Localizer
             if not p["prior"]:
                 raise GablError("the parameter 'prior' is required (the patient's prior bundle)",
                                 "run `ros2 run gabl_ros localizer --ros-args -p prior:=PRIOR.npz` "

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The model card's accuracy tables: the shipped model (or MODEL_DIR=...) on held-out simulated cases.
-# EVAL_ARGS="..." passes more options to every gabl evaluate (e.g. --no-anchor-filter, with PREFIX=nofilter_).
+# EVAL_ARGS="..." passes more options to every gabl evaluate (e.g. --no-anchor-filter, with PREFIX=nofilter_;
+# split on spaces, no quoting).
 # Reproduce the data first (see docs/model_card.md):
 #   gabl simulate --cases 4 --frames 1800 --seed 5000 --size 128 --out data/eval_procedural_60s
 #   gabl simulate --airways data/real_airways.txt --frames 1800 --seed 7000 --size 128 --out data/eval_real_60s

@@ -46,7 +46,7 @@ def y_tree(step_mm: float = 2.0) -> CenterlineTree:
 
 def make_bundle(num_anchors: int = 12, depth: int = DEPTH, seed: int = 0) -> PriorBundle:
     tree = y_tree()
-    nodes, edges, poses, roll = make_anchors(tree, AnchorConf(num_anchors=num_anchors, seed=seed))
+    nodes, edges, poses, roll = make_anchors(tree, AnchorConf(num_anchors=num_anchors, seed=seed, max_spacing_mm=None))
     rng = np.random.default_rng(seed)
     C = np.eye(4)
     C[:3, 3] = -tree.points[30]  # carina at the origin of the canonical frame

@@ -25,11 +25,31 @@ def test_geodesic_distances_follow_the_tree_not_the_straight_line():
     assert np.isfinite(D2).all() and D2[0, 2] == pytest.approx(5.0)
 
 
-def test_transition_columns_are_distributions_with_a_jump_floor():
+def test_motion_kernel_is_sparse_column_stochastic_and_follows_the_tree():
     conf = AnchorFilterConfig(sigma_mm=2.0, jump_prob=0.05)
-    A = transition_matrix(geodesic_distances(POS, EDGES), conf)
-    assert np.allclose(A.sum(0), 1.0) and A.min() >= 0.05 / len(POS) - 1e-12
-    assert A[1, 0] > A[2, 0] > A[6, 0]                     # nearer along the tree = likelier
+    M = transition_matrix(POS, EDGES, conf).toarray()
+    assert np.allclose(M.sum(0), 1.0) and (M >= 0).all()
+    assert M[1, 0] > M[2, 0] > 0 and M[6, 0] == 0           # nearer along the tree = likelier; beyond 4 sigma: 0
+    # built a few sources at a time, it is the same matrix
+    assert np.allclose(transition_matrix(POS, EDGES, conf, chunk=2).toarray(), M)
+    # against the dense formula on the geodesic distances
+    D = geodesic_distances(POS, EDGES)
+    K = np.where(D <= 8.0, np.exp(-0.5 * (D / 2.0) ** 2), 0.0)
+    assert np.allclose(M, K / K.sum(0, keepdims=True))
+
+
+def test_update_is_the_bayes_rule_with_the_jump_floor():
+    conf = AnchorFilterConfig(sigma_mm=3.0, jump_prob=0.05, likelihood_power=0.5)
+    f = AnchorFilter(POS, EDGES, conf)
+    rng = np.random.default_rng(1)
+    x0, x1 = rng.normal(size=len(POS)), rng.normal(size=len(POS))
+    f.update(x0)
+    b0 = np.exp(0.5 * x0) / np.exp(0.5 * x0).sum()
+    assert np.allclose(f.belief, b0)
+    f.update(x1)
+    M = transition_matrix(POS, EDGES, conf).toarray()
+    b1 = np.exp(0.5 * x1) * (0.95 * M @ b0 + 0.05 / len(POS))
+    assert np.allclose(f.belief, b1 / b1.sum())
 
 
 def test_a_one_frame_hop_is_rejected_and_a_persistent_one_followed():

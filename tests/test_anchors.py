@@ -138,3 +138,19 @@ def test_reference_frames_drop_the_sampled_roll(y_airway):
     M = make_pose(Rotation.from_euler("xyz", [20, -35, 80], degrees=True).as_matrix(), [5.0, -7.0, 30.0])
     ref_m = reference_poses(M[None] @ a, C @ np.linalg.inv(M))
     np.testing.assert_allclose(ref_m, M[None] @ ref_a, atol=1e-9)
+
+
+def test_anchor_count_follows_the_tree_length(y_airway):
+    """K = num_anchors, or more on a long tree (max_spacing_mm of centerline per anchor), within max_anchors."""
+    from gabl_core.prior.anchors import anchor_count
+    tree = y_airway[1]
+    L = tree.total_length()
+    assert anchor_count(tree, AnchorConf(num_anchors=16, max_spacing_mm=None)) == 16
+    assert anchor_count(tree, AnchorConf(num_anchors=16, max_spacing_mm=2.0)) == int(np.ceil(L / 2.0))
+    assert anchor_count(tree, AnchorConf(num_anchors=16, max_spacing_mm=2.0, max_anchors=20)) == 20
+    assert anchor_count(tree, AnchorConf(num_anchors=4 * int(L), max_spacing_mm=2.0)) == 4 * int(L)   # never fewer
+    nodes = make_anchors(tree, AnchorConf(num_anchors=16, max_spacing_mm=2.0))[0]
+    assert len(nodes) == int(np.ceil(L / 2.0)) == len(set(nodes.tolist()))
+    # denser than the centerline's nodes: every candidate node, once
+    dense = make_anchors(tree, AnchorConf(num_anchors=16, max_spacing_mm=1e-3, tip_clearance_mm=0.0))[0]
+    assert len(dense) == len(tree.points) == len(set(dense.tolist()))

@@ -111,6 +111,6 @@ def test_offset_errors_against_no_offset(tmp_path):
         assert res[f"{head}_trans_rmse_mm"] == res[f"{head}_trans_rmse_mm_zero"] > 0
     assert res["fine_rot_rmse"] == res["fine_rot_rmse_zero"]
     with torch.no_grad():
-        m.regressor.mlp[-1].bias[:3] = 5.0                # 50 mm off, whatever the frame
+        m.regressor.mlp[-1].bias[:3] = 5.0                # 5 units (50 mm) on each axis: 87 mm off, whatever the frame
     res = diagnose(m, cases, conf, clip, batches=2)
     assert res["fine_trans_rmse_mm"] > 40 > res["fine_trans_rmse_mm_zero"]

@@ -178,5 +178,7 @@ def test_two_log_variances_split_translation_and_rotation():
     uncertainty_mse(p2, lv, target).backward()
     uncertainty_mse(p1, lv1, target).backward()
     assert (p2.grad[:, 0] / p1.grad[:, 0]).mean().item() == pytest.approx(100 * 6.01, rel=1e-4)
+    with pytest.raises(ValueError, match="fits neither"):
+        uncertainty_mse(pred, torch.zeros(4, 1), target)    # [..., 1] is not silently a second part
     with pytest.raises(GablError, match="logvar_parts"):
         get_preset("tiny", logvar_parts=3)

@@ -57,8 +57,9 @@ def test_decode_follows_the_contract(model_dir):
         assert np.allclose(out.T_ct_cam, out.T_detect)
         assert out.branch == int(bundle.tree.nearest_branch(out.T_ct_cam[:3, 3])[0])
         assert out.branch_name in {"trachea", "right main bronchus", "left main bronchus"}
-        # fine_logvar -2 at 10 mm per unit: exp(-2) * 100 mm^2, exp(-2) rad^2
-        assert np.allclose(np.diag(out.covariance), [np.exp(-2) * 100] * 3 + [np.exp(-2)] * 3)
+        # fine_logvar -2 at 10 mm per unit, one log variance over 7 per-axis variances:
+        # exp(-2) / 7 * 100 mm^2, exp(-2) / 7 rad^2
+        assert np.allclose(np.diag(out.covariance), [np.exp(-2) / 7 * 100] * 3 + [np.exp(-2) / 7] * 3)
         prev = out.T_ct_cam
 
 
@@ -71,7 +72,7 @@ def test_tracking_composes_offsets_and_adds_variance(model_dir):
         out = loc.step(rgb)
         assert out.mode == "track"
         assert np.allclose(out.T_ct_cam[:3, 3], first.T_ct_cam[:3, 3] + first.T_ct_cam[:3, 2] * 0.5 * i)
-        cov = cov + np.diag([np.exp(-4)] * 6)
+        cov = cov + np.diag([np.exp(-4) / 7] * 6)
         assert np.allclose(out.covariance, cov)
 
 
@@ -216,7 +217,7 @@ def test_anchor_filter_smooths_the_models_argmax_and_can_be_switched_off(model_d
 
 def test_two_log_variance_export_gives_translation_and_rotation_variances(tmp_path):
     """An export with logvar_parts 2 outputs fine_logvar [2]; the covariance takes translation and rotation
-    variances apart (fine scale 10 mm: exp(s_t) * 100 mm^2, exp(s_r) rad^2)."""
+    variances apart (fine scale 10 mm: exp(s_t) / 3 * 100 mm^2, exp(s_r) / 4 rad^2 per axis)."""
     torch = pytest.importorskip("torch")
     from gabl_core.model.gabl import GABL
     from gabl_core.model.presets import get_preset
@@ -231,4 +232,4 @@ def test_two_log_variance_export_gives_translation_and_rotation_variances(tmp_pa
     loc = Localizer(out, fx.make_bundle(num_anchors=20, depth=info.depth_size[0]))
     first = loc.step(prepare_image(np.zeros((*loc.input_size, 3), np.uint8), loc.input_size))
     assert first.mode == "detect"
-    assert np.allclose(np.diag(first.covariance), [np.exp(-1.0) * 100] * 3 + [np.exp(0.5)] * 3, rtol=1e-5)
+    assert np.allclose(np.diag(first.covariance), [np.exp(-1.0) / 3 * 100] * 3 + [np.exp(0.5) / 4] * 3, rtol=1e-5)

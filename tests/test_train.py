@@ -297,4 +297,4 @@ def test_init_may_split_the_log_variance(data, tmp_path, capsys):
     (p1, s1), (p2, s2) = models[0].regressor(x), models[1].regressor(x)
     assert torch.allclose(p1, p2) and s2.shape == (3, 2) and torch.allclose(s2, s1[:, None].expand(3, 2))
     assert main(args + ["--out", str(tmp_path / "c"), "--init", str(tmp_path / "b" / "checkpoint.pt")]) == 2
-    assert "logvar_parts: 2 there, 1 here" in capsys.readouterr().err
+    assert "trained with 2 log variances per pose head" in (err := capsys.readouterr().err) and "--logvar-parts 2" in err

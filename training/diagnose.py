@@ -20,7 +20,7 @@ it directly, on clips drawn as in training, in eval mode (as exported):
 - `track_mse` and `track_mse_other_frames`, `track_image_gain`: the same for the tracker's offsets.
 - `fine_trans_rmse_mm`, `fine_rot_rmse` (6D units) against `..._zero`: the regressor's offset error (on the
   true anchor, as trained) and that of no offset at all (the anchor's frame itself): has it learned
-  anything? `track_trans_rmse_mm` / `track_trans_rmse_mm_zero`: the same for the tracker's translation.
+  anything? `track_trans_rmse_mm`, `track_rot_rmse` and their `_zero`: the same for the tracker.
 - `frame_coarse_ce`, `frame_coarse_ce_other_frames`, `frame_image_gain_nats`, `frame_anchor_error_mm`:
   the same coarse figures for each frame's RGB embedding alone (z_rgb against the anchors, before the
   Transformer): what `gabl train --frame-coarse-weight` trains. Meaningful only for such checkpoints.
@@ -194,6 +194,8 @@ def main(argv: list[str], prog: str = "gabl diagnose") -> int:
             ("fine_trans_rmse_mm_zero", "... of no offset (the anchor's frame itself)"),
             ("fine_rot_rmse", "fine offset rotation RMS error (6D units; 2 = a 90-degree-scale miss)"),
             ("fine_rot_rmse_zero", "... of no rotation offset"),
+            ("track_rot_rmse", "tracker rotation RMS error (6D units)"),
+            ("track_rot_rmse_zero", "... of no rotation"),
             ("track_trans_rmse_mm", "tracker translation RMS error (mm)"),
             ("track_trans_rmse_mm_zero", "... of no motion"),
             ("frame_coarse_ce", "single frame (z_rgb, before the Transformer): coarse cross-entropy"),

@@ -40,7 +40,7 @@ class CaseRun:
     T_gt: np.ndarray
     T_fused: np.ndarray
     T_detect: np.ndarray
-    T_detect_model: np.ndarray   # on the model's argmax anchor (the anchor filter's input)
+    T_detect_model: np.ndarray   # on the model's own argmax anchor (the paper's detector)
     T_track_only: np.ndarray
     tracked: np.ndarray       # [N] bool, the fusion rule chose the tracker
     branch_gt: np.ndarray     # [N] true branch ids
@@ -104,7 +104,7 @@ def _oracle(case: Path, bundle, n: int) -> np.ndarray:
 
 
 def estimates(run: CaseRun) -> dict[str, np.ndarray]:
-    """name -> [N, 4, 4] poses: the three of the run and the constant carina reference."""
+    """name -> [N, 4, 4] poses: the four of the run, the constant carina reference (and the depth oracle)."""
     carina = np.linalg.inv(run.bundle.canonical_from_ct)     # the canonical frame: at the carina, z distal
     out = {"fused": run.T_fused, "detect": run.T_detect, "detect-argmax": run.T_detect_model, "track": run.T_track_only,
            "carina": np.broadcast_to(carina, run.T_gt.shape)}

@@ -144,6 +144,10 @@ def load_init_weights(model, state: dict, model_conf, path: Path) -> list[str]:
     (the fine-tuning ablations of `python -m training.ablate --init`)."""
     diff = _conf_diff(state["model_conf"], model_conf, ignore=TRAINING_ONLY)
     other = {k: v for k, v in diff.items() if k not in SWITCHES and (k, v) != ("logvar_parts", (1, 2))}
+    if "logvar_parts" in other:
+        raise GablError(f"{path} was trained with {other['logvar_parts'][0]} log variances per pose head, this run "
+                        f"asks for {other['logvar_parts'][1]}", f"add --logvar-parts {other['logvar_parts'][0]} "
+                        "(as the checkpoint was trained); only 1 -> 2 can be widened")
     if other:
         raise GablError(f"{path} was trained with another model configuration "
                         f"({', '.join(f'{k}: {a} there, {b} here' for k, (a, b) in other.items())})",
@@ -170,11 +174,14 @@ def _split_logvar(weights: dict) -> dict:
     """A 1-log-variance checkpoint's pose heads -> 2 (translation, rotation): the last layer's log-variance
     row is copied into both, so the widened head starts where the old one was."""
     import torch
+
+    from gabl_core.model.heads import PoseHead
+    last = len(PoseHead(1, 1, 1.0).mlp) - 1            # the index of the head's output layer
     out = dict(weights)
     for head in ("regressor", "tracker"):
         for part in ("weight", "bias"):
-            k = f"{head}.mlp.4.{part}"
-            if k in out and out[k].shape[0] == 10:
+            k = f"{head}.mlp.{last}.{part}"
+            if k in out and out[k].shape[0] == 9 + 1:  # 9 pose numbers + 1 log variance
                 out[k] = torch.cat([out[k], out[k][9:10]], 0)
     return out
 

@@ -24,11 +24,13 @@ def uncertainty_mse(pred: torch.Tensor, logvar: torch.Tensor, target: torch.Tens
     """pred, target: [..., 9]; logvar: [...] (one over the 9 numbers) or [..., 2] (translation, rotation);
     valid: [...] bool -> scalar."""
     err = (pred - target).pow(2)
-    if logvar.dim() == pred.dim():
+    if logvar.dim() == pred.dim() - 1:
+        per = err.sum(-1) * torch.exp(-logvar) + logvar
+    elif logvar.dim() == pred.dim() and logvar.shape[-1] == 2:
         sq = torch.stack([err[..., :3].sum(-1), err[..., 3:].sum(-1)], -1)
         per = (sq * torch.exp(-logvar) + logvar).sum(-1)
     else:
-        per = err.sum(-1) * torch.exp(-logvar) + logvar
+        raise ValueError(f"logvar {list(logvar.shape)} fits neither [...] nor [..., 2] for pred {list(pred.shape)}")
     if valid is None:
         return per.mean()
     return (per * valid).sum() / valid.sum().clamp(min=1)

@@ -18,7 +18,11 @@ from ..geometry import look_at
 
 @dataclass(frozen=True)
 class AnchorConf:
-    num_anchors: int = 512      # K, anchors per airway (paper: 512)
+    num_anchors: int = 512      # K, anchors per airway (paper: 512): the least; see max_spacing_mm
+    max_spacing_mm: float | None = 2.0  # more anchors where the tree is long: at most this much centerline per
+                                # anchor, the density the shipped model was trained at (procedural airways:
+                                # 2.06 mm on average at 512); real CT trees are 2-4x longer (docs/model.md)
+    max_anchors: int = 4096     # bound on K: the anchor encoder's adjacency input is dense [K, K]
     look_ahead_mm: float = 3.0  # the camera looks at the centerline point this far distally (local tangent)
     min_ahead_mm: float = 1.0   # nearer a tip than this, look along the last tangent instead
     tip_clearance_mm: float = 1.0  # no anchor in a branch's last mm: extracted tips end ~0.1 mm from the wall
@@ -199,6 +203,15 @@ def distance_to_tip(tree: CenterlineTree) -> np.ndarray:
     return dist
 
 
+def anchor_count(tree: CenterlineTree, conf: AnchorConf = AnchorConf()) -> int:
+    """K: conf.num_anchors, or more where the tree is longer than num_anchors * max_spacing_mm
+    (at most conf.max_anchors; never below num_anchors)."""
+    k = conf.num_anchors
+    if conf.max_spacing_mm:
+        k = max(k, min(int(np.ceil(tree.total_length() / conf.max_spacing_mm)), conf.max_anchors))
+    return k
+
+
 def make_anchors(tree: CenterlineTree, conf: AnchorConf = AnchorConf()
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """FPS from the trachea root over the nodes at least `tip_clearance_mm` from a tip, anchor tree,
@@ -206,11 +219,14 @@ def make_anchors(tree: CenterlineTree, conf: AnchorConf = AnchorConf()
 
     -> (anchor_nodes [K], anchor_edges [K-1, 2], poses [K, 4, 4], roll [K]).
     """
+    k = anchor_count(tree, conf)
     cand = np.flatnonzero(distance_to_tip(tree) >= conf.tip_clearance_mm)
-    if tree.root not in cand or len(cand) < conf.num_anchors:
+    if tree.root not in cand or len(cand) < k:
         cand = np.arange(len(tree.points))  # a tiny tree: every node
+    if conf.num_anchors <= len(cand) < k:
+        k = len(cand)                       # denser than the centerline's nodes: every candidate
     start = int(np.flatnonzero(cand == tree.root)[0])
-    nodes = cand[farthest_point_sampling(tree.points[cand], conf.num_anchors, conf.seed, start=start)]
+    nodes = cand[farthest_point_sampling(tree.points[cand], k, conf.seed, start=start)]
     edges = anchor_tree(tree, nodes)
     poses, roll = anchor_poses(tree, nodes, edges, conf.seed, conf)
     return nodes, edges, poses, roll

@@ -110,7 +110,8 @@ def build_prior(airway: Any, conf: PriorConf = PriorConf(), tree: CenterlineTree
     sha = getattr(airway, "sha256", None) or mesh_sha256(mesh.vertices, mesh.faces)
     source = {"name": str(getattr(airway, "name", "") or ""), "sha256": sha,
               "frame": str(getattr(airway, "frame", "unknown") or "unknown"), "units": "mm",
-              "anchors": {"num_anchors": conf.anchors.num_anchors, "look_ahead_mm": conf.anchors.look_ahead_mm,
+              "anchors": {"num_anchors": conf.anchors.num_anchors, "max_spacing_mm": conf.anchors.max_spacing_mm,
+                          "look_ahead_mm": conf.anchors.look_ahead_mm,
                           "seed": conf.anchors.seed}, **(source or {})}
     bundle = PriorBundle(tree=tree, anchor_positions=tree.points[nodes].astype(np.float64), anchor_poses=poses,
                          anchor_roll=roll, anchor_node=nodes, anchor_edges=edges, anchor_depths=depths,

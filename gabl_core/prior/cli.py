@@ -44,10 +44,13 @@ def _build(args: argparse.Namespace) -> int:
         if not 8 <= s <= 1024:
             raise GablError(f"--size {s} is out of range", "use a depth size between 8 and 1024 pixels")
         size, intr = (s, s), None
-    conf = PriorConf(anchors=AnchorConf(num_anchors=args.anchors, seed=args.seed), depth_size=size,
-                     intrinsics=intr, progress=not args.quiet)
     if args.anchors < 2:
         raise GablError(f"--anchors {args.anchors} is too few", "use at least 2 anchors (the paper uses 512)")
+    if not (args.max_spacing_mm >= 0):
+        raise GablError(f"--max-spacing-mm {args.max_spacing_mm} is negative", "pass a spacing in mm, or 0 for exactly --anchors")
+    conf = PriorConf(anchors=AnchorConf(num_anchors=args.anchors, seed=args.seed,
+                                        max_spacing_mm=args.max_spacing_mm or None),
+                     depth_size=size, intrinsics=intr, progress=not args.quiet)
     airway, tree, source = load_source(args.airway, args.units)
     timings: dict[str, float] = {}
     bundle = build_prior(airway, conf, tree=tree, timings=timings, source=source)
@@ -109,12 +112,16 @@ def _show(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str], prog: str = "gabl prior") -> int:
+    from .anchors import AnchorConf
     p = argparse.ArgumentParser(prog=prog, description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
     b = sub.add_parser("build", help="build a prior bundle (centerline, anchors, depth maps) from an airway")
     b.add_argument("airway", help="a mask (NIfTI) or mesh (STL/OBJ/PLY/VTK) file, or a `gabl airway generate` folder")
     b.add_argument("--out", required=True, help="the bundle file to write (.npz)")
-    b.add_argument("--anchors", type=int, default=512, help="number of anchors K (default 512)")
+    b.add_argument("--anchors", type=int, default=512, help="number of anchors K, the least (default 512, the paper's)")
+    b.add_argument("--max-spacing-mm", type=float, default=AnchorConf.max_spacing_mm,
+                   help=f"more anchors on a long tree: at most this much centerline per anchor (default "
+                        f"{AnchorConf.max_spacing_mm}, the shipped model's training density; 0: exactly --anchors)")
     b.add_argument("--size", type=int, default=None, help="depth map size in pixels (default 64, or the model's)")
     b.add_argument("--seed", type=int, default=0, help="seed of the anchor roll angles (default 0)")
     b.add_argument("--model", help="a model folder: take depth size and intrinsics from its anchor_encoder.onnx")

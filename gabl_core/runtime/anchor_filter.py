@@ -4,14 +4,14 @@ Not in the paper (its detector takes each frame's argmax anchor). The causal Tra
 sees the last W frames, but nothing stops its argmax from hopping to a far branch for a frame or
 two; a hop costs tens of mm. This filter keeps a belief b over the K anchors and, per frame,
 
-    prior   = A @ b_prev              A[i, j] ~ (1 - jump) * N(geodesic(i, j); 0, sigma) + jump / K
+    prior   = (1 - jump) M @ b_prev + jump / K       M[i, j] ~ N(geodesic(i, j); 0, sigma), columns sum to 1
     b       ~ softmax(power * logits) * prior
     anchor  = argmax b
 
 where geodesic(i, j) is the distance along the anchor tree (mm, scipy.sparse.csgraph). The jump term
 lets a confident, persistent detection pull the belief anywhere, so a wrong start is not a trap.
-Cost: one [K, K] @ [K] product per frame (~0.1 ms at K = 512). Shared by the node and the evaluator
-through the Localizer; `enabled=False` gives the paper's detector.
+Cost: one sparse product per frame (M keeps the anchors within 4 sigma along the tree). Shared by the
+node and the evaluator through the Localizer; `enabled=False` gives the paper's detector.
 """
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import shortest_path
+from scipy.sparse.csgraph import dijkstra
 from scipy.special import softmax
 
 
@@ -42,21 +42,33 @@ class AnchorFilterConfig:
                              f"got {self.likelihood_power}")
 
 
-def geodesic_distances(positions: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    """positions: [K, 3] mm; edges: [E, 2] anchor indices -> [K, K] mm along the edges (inf: not connected)."""
+def geodesic_distances(positions: np.ndarray, edges: np.ndarray, sources: np.ndarray | None = None,
+                       limit: float = np.inf) -> np.ndarray:
+    """positions: [K, 3] mm; edges: [E, 2] anchor indices; sources: [S] (None: all K)
+    -> [S, K] mm along the edges from each source (inf: farther than `limit`, or not connected)."""
     K = len(positions)
     # csr_matrix drops explicit zeros, which would cut an edge between coincident anchors.
     w = np.maximum(np.linalg.norm(positions[edges[:, 0]] - positions[edges[:, 1]], axis=1), 1e-6)
     G = csr_matrix((w, (edges[:, 0], edges[:, 1])), shape=(K, K))
-    return shortest_path(G, directed=False)
+    return dijkstra(G, directed=False, indices=np.arange(K) if sources is None else sources, limit=limit)
 
 
-def transition_matrix(distances: np.ndarray, conf: AnchorFilterConfig) -> np.ndarray:
-    """distances: [K, K] geodesic mm -> A [K, K], A[i, j] = P(anchor i now | anchor j before); columns sum to 1."""
-    K = len(distances)
-    A = np.exp(-0.5 * (distances / conf.sigma_mm) ** 2)      # inf (another component) -> 0
-    A /= A.sum(0, keepdims=True)
-    return (1.0 - conf.jump_prob) * A + conf.jump_prob / K
+def transition_matrix(positions: np.ndarray, edges: np.ndarray, conf: AnchorFilterConfig,
+                      chunk: int = 256) -> csr_matrix:
+    """The motion kernel M [K, K] sparse, M[i, j] = P(anchor i now | anchor j before, no jump) ~
+    N(geodesic(i, j); 0, sigma), cut at 4 sigma; columns sum to 1. The jump term is added in `update`.
+    Distances come `chunk` sources at a time, so memory stays O(chunk K) for the thousands of anchors of
+    a long tree (prior/anchors.py: anchor_count)."""
+    K = len(positions)
+    rows, cols, vals = [], [], []
+    for start in range(0, K, chunk):
+        src = np.arange(start, min(start + chunk, K))
+        D = geodesic_distances(positions, edges, src, limit=4.0 * conf.sigma_mm)   # [S, K], row j = column j
+        j, i = np.nonzero(np.isfinite(D))
+        k = np.exp(-0.5 * (D[j, i] / conf.sigma_mm) ** 2)
+        k /= np.bincount(j, weights=k, minlength=len(src))[j]                   # each source's column sums to 1
+        rows.append(i), cols.append(src[j]), vals.append(k)
+    return csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(K, K))
 
 
 class AnchorFilter:
@@ -65,7 +77,7 @@ class AnchorFilter:
     def __init__(self, positions: np.ndarray, edges: np.ndarray, conf: AnchorFilterConfig = AnchorFilterConfig()):
         """positions: [K, 3] mm; edges: [E, 2] (the prior bundle's anchor tree)."""
         self.conf = conf
-        self.A = transition_matrix(geodesic_distances(np.asarray(positions, np.float64), np.asarray(edges)), conf)
+        self.motion = transition_matrix(np.asarray(positions, np.float64), np.asarray(edges), conf)
         self.reset()
 
     def reset(self) -> None:
@@ -74,6 +86,10 @@ class AnchorFilter:
     def update(self, logits: np.ndarray) -> int:
         """logits: [K] the model's anchor logits for this frame -> the filtered anchor index."""
         likelihood = softmax(self.conf.likelihood_power * np.asarray(logits, np.float64).reshape(-1))
-        b = likelihood if self.belief is None else likelihood * (self.A @ self.belief)
-        self.belief = b / b.sum()    # > 0: the prior is >= jump_prob / K everywhere, the softmax max >= 1 / K
+        if self.belief is None:
+            b = likelihood
+        else:   # prior = (1 - jump) M b + jump / K (b sums to 1): >= jump / K everywhere
+            jump = self.conf.jump_prob
+            b = likelihood * ((1.0 - jump) * (self.motion @ self.belief) + jump / len(likelihood))
+        self.belief = b / b.sum()    # > 0: the prior is, and the softmax's largest entry is >= 1 / K
         return int(self.belief.argmax())

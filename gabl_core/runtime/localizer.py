@@ -49,12 +49,14 @@ def covariance_from_logvar(logvar, scale_mm: float) -> np.ndarray:
     """[6, 6] diagonal covariance from a head's log-variance: [1] over its 9-d pose vector, or [2] for
     its translation and rotation apart (ModelConf.logvar_parts).
 
-    The variance sigma^2 = exp(logvar) is per normalised unit: translation components are in units of
-    scale_mm (-> sigma^2 scale^2 mm^2); a small rotation by theta moves the 6D columns by about theta,
-    so the rotation variance is sigma^2 rad^2.
+    The loss (losses.uncertainty_mse) makes exp(logvar) the expected squared error summed over the part's
+    numbers. Per axis, with the same variance sigma^2 on each: 3 sigma^2 for the translation (in units of
+    scale_mm -> sigma^2 scale^2 mm^2 per axis) and 4 sigma^2 for a small rotation (rotation w moves the two
+    6D columns by |w|^2 + w_z^2, so sigma^2 rad^2 per axis); with one log variance, 7 sigma^2 for both.
     """
     lv = np.asarray(logvar, np.float64).reshape(-1)
-    var_t, var_r = np.exp(np.clip(lv[[0, -1]], -30.0, 30.0))
+    e = np.exp(np.clip(lv, -30.0, 30.0))
+    var_t, var_r = (e[0] / 7.0, e[0] / 7.0) if len(e) == 1 else (e[0] / 3.0, e[1] / 4.0)
     return np.diag([var_t * scale_mm ** 2] * 3 + [var_r] * 3)
 
 

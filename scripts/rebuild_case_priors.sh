@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# A copy of a `gabl simulate` dataset whose prior bundles are rebuilt by `gabl prior build` with this
+# version's defaults (or the options given): the video, poses and depth are linked, not copied.
+# Each prior comes from the case's own airway (meta.json: the real airway's file, or the procedural
+# seed regenerated with `gabl airway generate`), so only the anchors change.
+#   bash scripts/rebuild_case_priors.sh SRC DST [gabl prior build options...]
+# e.g. bash scripts/rebuild_case_priors.sh data/eval_real_60s data/eval_real_60s_k512 --max-spacing-mm 0
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source scripts/env.sh
+src=$1 dst=$2; shift 2
+tmp=$(mktemp -d); trap 'rm -rf "$tmp"' EXIT
+for case in "$src"/case_*; do
+  name=$(basename "$case"); out=$dst/$name
+  [[ -f $out/prior.npz ]] && continue      # done before: an interrupted run goes on where it stopped
+  read -r kind ref < <(python -c "import json,sys; a=json.load(open(sys.argv[1]))['airway']; \
+print(a['kind'], a['seed'] if a['kind'] == 'procedural' else a['path'])" "$case/meta.json")
+  if [[ $kind == procedural ]]; then
+    gabl airway generate --seed "$ref" --out "$tmp/$name" --overwrite > /dev/null
+    ref=$tmp/$name
+  fi
+  mkdir -p "$out"
+  for f in "$case"/*; do [[ $(basename "$f") == prior.npz ]] || ln -sfn "$(realpath "$f")" "$out/"; done
+  gabl prior build "$ref" --out "$out/prior.npz" --quiet "$@"     # written atomically: never half a bundle
+done
