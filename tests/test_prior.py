@@ -119,7 +119,7 @@ def test_prior_cli_build_info_show(tmp_path, y_airway, capsys):
     intr = Intrinsics.snrlab().scaled(24)
     _write_onnx_with_metadata(tmp_path / "model" / "anchor_encoder.onnx",
                               {"depth_size": "24,24", "depth_intrinsics": json.dumps(intr.to_dict())})
-    args = ["prior", "build", str(folder), "--out", str(out), "--anchors", "16", "--quiet", "--max-spacing-mm", "0"]
+    args = ["prior", "build", str(folder), "--out", str(out), "--anchors", "16", "--quiet"]
     assert gabl(args + ["--model", str(tmp_path / "model")]) == 0
     b = PriorBundle.load(out)
     assert b.anchor_depths.shape == (16, 24, 24) and b.intrinsics == intr and (b.anchor_depths > 0).all()
@@ -135,11 +135,12 @@ def test_prior_cli_build_info_show(tmp_path, y_airway, capsys):
     assert gabl(args + ["--size", "16", "--overwrite"]) == 0
     assert PriorBundle.load(out).anchor_depths.shape == (16, 16, 16)
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "no partial files left behind"
-    # By default a long tree gets more anchors than --anchors: at most 2 mm of centerline each.
+    # With --max-spacing-mm a long tree gets more anchors than --anchors: at most 2 mm of centerline each.
     dense = ["prior", "build", str(folder), "--out", str(tmp_path / "dense.npz"), "--anchors", "16", "--quiet"]
-    assert gabl(dense) == 0
+    assert gabl(dense + ["--max-spacing-mm", "2"]) == 0
     assert PriorBundle.load(tmp_path / "dense.npz").num_anchors == int(np.ceil(tree.total_length() / 2.0)) > 16
     assert gabl(dense + ["--max-spacing-mm", "-1", "--overwrite"]) == 2
+    assert gabl(dense + ["--overwrite"]) == 0 and PriorBundle.load(tmp_path / "dense.npz").num_anchors == 16
     assert "--max-spacing-mm -1.0 is negative" in capsys.readouterr().err
 
     capsys.readouterr()

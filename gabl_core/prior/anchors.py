@@ -19,10 +19,11 @@ from ..geometry import look_at
 @dataclass(frozen=True)
 class AnchorConf:
     num_anchors: int = 512      # K, anchors per airway (paper: 512): the least; see max_spacing_mm
-    max_spacing_mm: float | None = 2.0  # more anchors where the tree is long: at most this much centerline per
-                                # anchor, the density the shipped model was trained at (procedural airways:
-                                # 2.06 mm on average at 512); real CT trees are 2-4x longer (docs/model.md)
-    max_anchors: int = 4096     # bound on K: the anchor encoder's adjacency input is dense [K, K]
+    max_spacing_mm: float | None = None  # None: exactly num_anchors. Else more anchors where the tree is long,
+                                # at most this much centerline per anchor (the shipped model was trained at
+                                # 2.06 mm on average; real CT trees at 512 have 2-8 mm; measured not to help,
+                                # docs/model.md, "Anchor density")
+    max_anchors: int = 4096     # bound on K from max_spacing_mm: the anchor encoder's adjacency is dense [K, K]
     look_ahead_mm: float = 3.0  # the camera looks at the centerline point this far distally (local tangent)
     min_ahead_mm: float = 1.0   # nearer a tip than this, look along the last tangent instead
     tip_clearance_mm: float = 1.0  # no anchor in a branch's last mm: extracted tips end ~0.1 mm from the wall

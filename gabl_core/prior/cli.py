@@ -119,9 +119,9 @@ def main(argv: list[str], prog: str = "gabl prior") -> int:
     b.add_argument("airway", help="a mask (NIfTI) or mesh (STL/OBJ/PLY/VTK) file, or a `gabl airway generate` folder")
     b.add_argument("--out", required=True, help="the bundle file to write (.npz)")
     b.add_argument("--anchors", type=int, default=512, help="number of anchors K, the least (default 512, the paper's)")
-    b.add_argument("--max-spacing-mm", type=float, default=AnchorConf.max_spacing_mm,
-                   help=f"more anchors on a long tree: at most this much centerline per anchor (default "
-                        f"{AnchorConf.max_spacing_mm}, the shipped model's training density; 0: exactly --anchors)")
+    b.add_argument("--max-spacing-mm", type=float, default=0.0,
+                   help="more anchors on a long tree: at most this much centerline per anchor, within "
+                        f"{AnchorConf.max_anchors} (2 is the shipped model's training density; default 0: exactly --anchors)")
     b.add_argument("--size", type=int, default=None, help="depth map size in pixels (default 64, or the model's)")
     b.add_argument("--seed", type=int, default=0, help="seed of the anchor roll angles (default 0)")
     b.add_argument("--model", help="a model folder: take depth size and intrinsics from its anchor_encoder.onnx")
