@@ -6,19 +6,18 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
 data=${1:-data/val_procedural_60s}
-out=docs/results/anchor_density_$(basename "$data").txt
-trap 'rm -f "$out.partial"' EXIT
 declare -A opts=([k128]="--anchors 128" [k1024]="--anchors 1024" [s2]="--max-spacing-mm 2")
 for v in k128 k1024 s2; do
   read -r -a o <<< "${opts[$v]}"
   bash scripts/rebuild_case_priors.sh "$data" "${data}_$v" "${o[@]}" > /dev/null
 done
-{ echo "# bash scripts/anchor_density.sh $data   ($(date -u '+%Y-%m-%d %H:%M UTC'), $(hostname), $(nproc) cores)"
+density() {
+  echo "# bash scripts/anchor_density.sh $data   ($(date -u '+%Y-%m-%d %H:%M UTC'), $(hostname), $(nproc) cores)"
   echo "# $data: 512 anchors, as simulated"
   gabl evaluate --data "$data" | grep -E "^mean +(fused|detect|detect-argmax) "
   for v in k128 k1024 s2; do
     echo "# ${data}_$v: gabl prior build ${opts[$v]}"
     gabl evaluate --data "${data}_$v" | grep -E "^mean +(fused|detect|detect-argmax) "
-  done; } > "$out.partial"
-mv "$out.partial" "$out"
-cat "$out"
+  done
+}
+results "docs/results/anchor_density_$(basename "$data").txt" density

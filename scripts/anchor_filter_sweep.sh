@@ -6,15 +6,14 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
 data=${1:-data/val_procedural_60s}
-out=docs/results/anchor_filter_sweep_$(basename "$data").txt
-trap 'rm -f "$out.partial"' EXIT
-{ echo "# bash scripts/anchor_filter_sweep.sh $data   ($(date -u '+%Y-%m-%d %H:%M UTC'), $(hostname), $(nproc) cores)"
+sweep() {
+  echo "# bash scripts/anchor_filter_sweep.sh $data   ($(date -u '+%Y-%m-%d %H:%M UTC'), $(hostname), $(nproc) cores)"
   echo "# filter off"
   gabl evaluate --data "$data" --no-anchor-filter | grep -E "^mean +(fused|detect) "
   for setting in "1 0.01" "2 0.01" "3 0.01" "2 0.001" "2 0.1"; do
     read -r sigma jump <<< "$setting"
     echo "# --filter-sigma-mm $sigma --filter-jump $jump"
     gabl evaluate --data "$data" --filter-sigma-mm "$sigma" --filter-jump "$jump" | grep -E "^mean +(fused|detect) "
-  done; } > "$out.partial"
-mv "$out.partial" "$out"
-cat "$out"
+  done
+}
+results "docs/results/anchor_filter_sweep_$(basename "$data").txt" sweep

@@ -13,8 +13,11 @@ tmp=$(mktemp -d); trap 'rm -rf "$tmp"' EXIT
 for case in "$src"/case_*; do
   name=$(basename "$case"); out=$dst/$name
   [[ -f $out/prior.npz ]] && continue      # done before: an interrupted run goes on where it stopped
-  read -r kind ref < <(python -c "import json,sys; a=json.load(open(sys.argv[1]))['airway']; \
-print(a['kind'], a['seed'] if a['kind'] == 'procedural' else a['path'])" "$case/meta.json")
+  # (not `read < <(...)`: a failure there would go unnoticed)
+  src_airway=$(python -c "import json,sys; a=json.load(open(sys.argv[1]))['airway']; \
+print(a['kind'], a['seed'] if a['kind'] == 'procedural' else a['path'])" "$case/meta.json") \
+    || { echo "$case/meta.json names no airway to rebuild from; regenerate the case with gabl simulate" >&2; exit 2; }
+  read -r kind ref <<< "$src_airway"
   if [[ $kind == procedural ]]; then
     gabl airway generate --seed "$ref" --out "$tmp/$name" --overwrite > /dev/null
     ref=$tmp/$name

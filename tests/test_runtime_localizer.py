@@ -233,3 +233,9 @@ def test_two_log_variance_export_gives_translation_and_rotation_variances(tmp_pa
     first = loc.step(prepare_image(np.zeros((*loc.input_size, 3), np.uint8), loc.input_size))
     assert first.mode == "detect"
     assert np.allclose(np.diag(first.covariance), [np.exp(-1.0) / 3 * 100] * 3 + [np.exp(0.5) / 4] * 3, rtol=1e-5)
+
+
+def test_a_log_variance_count_off_the_contract_is_a_model_error():
+    from gabl_core.runtime.localizer import covariance_from_logvar
+    with pytest.raises(ModelError, match="1 or 2"):
+        covariance_from_logvar(np.zeros(3, np.float32), 10.0)

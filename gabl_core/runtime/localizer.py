@@ -55,6 +55,9 @@ def covariance_from_logvar(logvar, scale_mm: float) -> np.ndarray:
     6D columns by |w|^2 + w_z^2, so sigma^2 rad^2 per axis); with one log variance, 7 sigma^2 for both.
     """
     lv = np.asarray(logvar, np.float64).reshape(-1)
+    if len(lv) not in (1, 2):
+        raise ModelError(f"a pose head returned {len(lv)} log variances; the contract has 1 or 2",
+                         "re-export the model with this version's `gabl export`")
     e = np.exp(np.clip(lv, -30.0, 30.0))
     var_t, var_r = (e[0] / 7.0, e[0] / 7.0) if len(e) == 1 else (e[0] / 3.0, e[1] / 4.0)
     return np.diag([var_t * scale_mm ** 2] * 3 + [var_r] * 3)
