@@ -14,11 +14,14 @@ for case in "$src"/case_*; do
   name=$(basename "$case"); out=$dst/$name
   [[ -f $out/prior.npz ]] && continue      # done before: an interrupted run goes on where it stopped
   # (not `read < <(...)`: a failure there would go unnoticed)
-  src_airway=$(python -c "import json,sys; a=json.load(open(sys.argv[1]))['airway']; \
-print(a['kind'], a['seed'] if a['kind'] == 'procedural' else a['path'])" "$case/meta.json") \
+  # A procedural airway from a `gabl airway generate --out DIR` folder (e.g. deeper trees) is read back from
+  # it; one simulated from a seed alone is generated again from that seed.
+  src_airway=$(python -c "import json,os,sys; a=json.load(open(sys.argv[1]))['airway']; \
+gen = a['kind'] == 'procedural' and not (a.get('path') and os.path.isdir(a['path'])); \
+print('seed' if gen else 'path', a['seed'] if gen else a['path'])" "$case/meta.json") \
     || { echo "$case/meta.json names no airway to rebuild from; regenerate the case with gabl simulate" >&2; exit 2; }
   read -r kind ref <<< "$src_airway"
-  if [[ $kind == procedural ]]; then
+  if [[ $kind == seed ]]; then
     gabl airway generate --seed "$ref" --out "$tmp/$name" --overwrite > /dev/null
     ref=$tmp/$name
   fi

@@ -31,6 +31,8 @@ class ClipConf:
     cases_per_batch: int = 1    # distinct cases per batch (anchor encoder runs once per case)
     label_view_mm: float = 5.0  # anchor label cost: |dt| mm + this * (1 - cos(view angle))
     label_sigma_mm: float = 4.0  # soft coarse target exp(-cost^2 / 2 sigma^2) over anchors; 0: one-hot (docs/model.md)
+    view_sets_per_batch: int = 2  # priors with view sets (AnchorConf.views): the look-at set and this many - 1
+                                  # others drawn per case and step (anchor-encoder cost; docs/model.md, "View sets")
 
 
 def anchor_costs(poses: np.ndarray, anchor_poses: np.ndarray, view_mm: float) -> np.ndarray:
@@ -99,10 +101,21 @@ class Case:
         self.labels = anchor_labels(self.poses, self.prior.anchor_poses, clip.label_view_mm)
         self.pose_in = pose_vector(C @ self.poses, model.translation_scale_mm)
         self.match_pose = pose_vector(C @ self.poses, model.match_scale_mm)
-        self.fine_target = relative_vector(fine_frames(self.prior.anchor_poses, C, model.fine_frame)[self.labels], self.poses, model.fine_scale_mm)
+        self.fine_frames = fine_frames(self.prior.anchor_poses, C, model.fine_frame)
+        self.fine_target = relative_vector(self.fine_frames[self.labels], self.poses, model.fine_scale_mm)
         self.anchor_pose = pose_vector(C @ self.prior.anchor_poses, model.translation_scale_mm)
-        self.adjacency = self.prior.anchor_adjacency()
+        self.adjacency = self.prior.anchor_adjacency(view_set=0)    # one view set's tree
         self.anchor_depth = self.prior.anchor_depths.astype(np.float32)[:, None]
+
+    def draw_view_sets(self, rng: np.random.Generator, n: int) -> np.ndarray | None:
+        """-> anchor indices of the look-at set and n - 1 other view sets drawn at random, in set order
+        (None: all of them, n >= the prior's view sets)."""
+        V = self.prior.view_sets
+        if n >= V:
+            return None
+        sets = np.sort(np.concatenate([[0], 1 + rng.choice(V - 1, n - 1, replace=False)]))
+        k = self.prior.anchors_per_view
+        return (sets[:, None] * k + np.arange(k)[None]).reshape(-1)
 
     def __len__(self) -> int:
         return len(self.poses)
@@ -151,12 +164,19 @@ def make_batch(cases: list[Case], rng: np.random.Generator, model: ModelConf, cl
     """
     chosen = rng.choice(len(cases), size=min(clip.cases_per_batch, len(cases)), replace=False)
     slots = np.arange(clip.clips_per_batch) % len(chosen)
+    subsets = [cases[i].draw_view_sets(rng, clip.view_sets_per_batch) for i in chosen]
     cols: dict[str, list] = {k: [] for k in ("rgb", "depth", "pose", "match_pose", "anchor_label", "anchor_target",
                                              "fine_target", "track_target", "track_valid")}
     for slot in slots:
-        c = cases[chosen[slot]]
+        c, sub = cases[chosen[slot]], subsets[slot]
         idx = sample_indices(rng, len(c), clip)
         T = c.poses[idx]
+        anchor_poses = c.prior.anchor_poses if sub is None else c.prior.anchor_poses[sub]
+        if sub is None:
+            labels, fine_target = c.labels[idx], c.fine_target[idx]
+        else:   # labels among the drawn view sets' anchors
+            labels = anchor_labels(T, anchor_poses, clip.label_view_mm)
+            fine_target = relative_vector(c.fine_frames[sub][labels], T, model.fine_scale_mm)
         track = np.zeros((len(idx), 9), np.float32)
         track[1:] = relative_vector(T[:-1], T[1:], model.track_scale_mm)
         valid = np.ones(len(idx), bool)
@@ -165,12 +185,22 @@ def make_batch(cases: list[Case], rng: np.random.Generator, model: ModelConf, cl
         cols["depth"].append(np.asarray(c.depth[idx], np.float32)[:, None])
         cols["pose"].append(c.pose_in[idx])
         cols["match_pose"].append(c.match_pose[idx])
-        cols["anchor_label"].append(c.labels[idx])
-        cols["anchor_target"].append(soft_anchor_targets(T, c.prior.anchor_poses, clip.label_view_mm, clip.label_sigma_mm))
-        cols["fine_target"].append(c.fine_target[idx])
+        cols["anchor_label"].append(labels)
+        cols["anchor_target"].append(soft_anchor_targets(T, anchor_poses, clip.label_view_mm, clip.label_sigma_mm))
+        cols["fine_target"].append(fine_target)
         cols["track_target"].append(track)
         cols["track_valid"].append(valid)
     batch = {k: np.stack(v) for k, v in cols.items()}
     batch["case_slot"] = slots
-    batch["anchors"] = [(cases[i].anchor_depth, cases[i].anchor_pose, cases[i].adjacency) for i in chosen]
+    batch["anchors"] = [anchor_inputs(cases[i], sub) for i, sub in zip(chosen, subsets)]
     return batch
+
+
+def anchor_inputs(case: Case, sub: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """-> (anchor_depth [K', 1, h, w], anchor_pose [K', 9], adjacency [K', K']) of the anchors `sub` (None:
+    all): one copy of the anchor tree per view set, block diagonal, so the GCN sees each set apart."""
+    sets = case.prior.view_sets if sub is None else len(sub) // case.prior.anchors_per_view
+    adjacency = np.kron(np.eye(sets, dtype=np.float32), case.adjacency) if sets > 1 else case.adjacency
+    if sub is None:
+        return case.anchor_depth, case.anchor_pose, adjacency
+    return case.anchor_depth[sub], case.anchor_pose[sub], adjacency

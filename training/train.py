@@ -367,6 +367,11 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--log-every", type=int, default=TrainConf.log_every)
     p.add_argument("--label-sigma", type=float, default=ClipConf.label_sigma_mm,
                    help="soft coarse target width (mm); 0: one-hot nearest anchor")
+    p.add_argument("--label-view-mm", type=float, default=ClipConf.label_view_mm,
+                   help="anchor label cost: mm per unit of (1 - cos) between the optical axes (default 5); priors "
+                        "with view sets need more to tell their views apart (docs/model.md, 'View sets')")
+    p.add_argument("--view-sets-per-batch", type=int, default=ClipConf.view_sets_per_batch,
+                   help="priors with view sets: the look-at set and this many - 1 drawn per case and step")
     p.add_argument("--fine-anchor", choices=("gt", "pred"), default="gt")
     p.add_argument("--pose-keep-prob", type=float, default=None,
                    help="Bernoulli keep probability of the pose tokens (preset: 0.25, the paper's; its dropout ablation)")
@@ -429,8 +434,14 @@ def main(argv: list[str], prog: str = "gabl train") -> int:
         raise GablError(f"--frame-coarse-weight must be >= 0 (got {args.frame_coarse_weight})", "pass 0 to switch it off")
     if not args.label_sigma >= 0:
         raise GablError(f"--label-sigma must be >= 0 mm (got {args.label_sigma})", "pass 0 for one-hot labels or a width in mm")
+    if not args.label_view_mm >= 0:
+        raise GablError(f"--label-view-mm must be >= 0 (got {args.label_view_mm})", "pass a cost in mm, e.g. 5")
+    if args.view_sets_per_batch < 1:
+        raise GablError(f"--view-sets-per-batch must be at least 1 (got {args.view_sets_per_batch})",
+                        "pass 1 for the look-at anchors only, or more")
     clip_conf = ClipConf(clip_len=args.clip_len, clips_per_batch=args.batch, cases_per_batch=args.cases_per_batch,
-                         label_sigma_mm=args.label_sigma)
+                         label_sigma_mm=args.label_sigma, label_view_mm=args.label_view_mm,
+                         view_sets_per_batch=args.view_sets_per_batch)
     train(args.data, args.out, model_conf, train_conf, clip_conf, resume=args.resume, progress=not args.no_progress,
           init=args.init)
     return 0

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import networkx as nx
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from ..airway.tree import CenterlineTree
 from ..errors import AirwayError
@@ -28,6 +29,10 @@ class AnchorConf:
     min_ahead_mm: float = 1.0   # nearer a tip than this, look along the last tangent instead
     tip_clearance_mm: float = 1.0  # no anchor in a branch's last mm: extracted tips end ~0.1 mm from the wall
     seed: int = 0               # roll angles (and an FPS start where no root is given)
+    # Not in the paper (off by default): extra view sets, rings of (tilt deg, views per ring). Each view
+    # set repeats the K anchors with the optical axis tilted by `tilt` towards one azimuth, so that
+    # anchors cover the views a steered scope takes, not the tangent alone (docs/model.md, "View sets").
+    views: tuple[tuple[float, int], ...] = ()
 
 
 def farthest_point_sampling(points: np.ndarray, k: int, seed: int = 0, start: int | None = None) -> np.ndarray:
@@ -162,6 +167,33 @@ def anchor_poses(tree: CenterlineTree, anchor_nodes: np.ndarray, anchor_edges: n
         target[i] = eye[i] + (tree.points[ahead] - tree.points[behind])
     roll = np.random.default_rng(seed).uniform(0.0, 2.0 * np.pi, len(anchor_nodes))
     return look_at(eye, target, roll), roll
+
+
+def view_rotations(views: tuple[tuple[float, int], ...]) -> np.ndarray:
+    """views: rings of (tilt deg, count) -> [V, 3, 3] camera-frame rotations, the identity first; ring r's
+    azimuths are (j + (r mod 2) / 2) * 360 / count degrees, so neighbouring rings interleave."""
+    out = [np.eye(3)]
+    for r, (tilt, count) in enumerate(views):
+        if not (0 < float(tilt) < 90) or int(count) < 1:
+            raise AirwayError(f"view ring {(tilt, count)} is invalid",
+                              "pass rings as TILTxCOUNT with 0 < TILT < 90 degrees and COUNT >= 1, e.g. 12x4,24x6")
+        az = (np.arange(int(count)) + 0.5 * (r % 2)) * 2 * np.pi / int(count)
+        axes = np.stack([np.cos(az), np.sin(az), np.zeros_like(az)], 1)
+        out.extend(Rotation.from_rotvec(np.radians(float(tilt)) * axes).as_matrix())
+    return np.stack(out)
+
+
+def expand_views(anchor_poses: np.ndarray, anchor_edges: np.ndarray, views: tuple[tuple[float, int], ...]
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """anchor_poses: [K, 4, 4]; anchor_edges: [K-1, 2] -> (poses [V K, 4, 4], edges [V (K-1), 2]):
+    view set v is anchors v K .. v K + K-1, each anchor turned by view_rotations(views)[v] about its own
+    centre, and its own copy of the anchor tree (the GCN sees each view set as the paper's anchor graph)."""
+    K = len(anchor_poses)
+    R = view_rotations(views)
+    poses = np.repeat(np.asarray(anchor_poses, np.float64)[None], len(R), 0)        # [V, K, 4, 4]
+    poses[:, :, :3, :3] = poses[:, :, :3, :3] @ R[:, None]
+    edges = np.concatenate([np.asarray(anchor_edges, np.int64) + v * K for v in range(len(R))])
+    return poses.reshape(-1, 4, 4), edges
 
 
 def reference_poses(anchor_poses: np.ndarray, canonical_from_ct: np.ndarray) -> np.ndarray:

@@ -14,7 +14,7 @@ from tqdm import tqdm
 from ..airway.tree import CenterlineTree
 from ..camera import Intrinsics
 from ..errors import AirwayError, ModelError
-from .anchors import AnchorConf, make_anchors
+from .anchors import AnchorConf, expand_views, make_anchors
 from .bundle import PriorBundle, mesh_sha256
 
 DEFAULT_DEPTH_SIZE = 64  # the shipped model's anchor depth size (docs/architecture.md)
@@ -101,6 +101,10 @@ def build_prior(airway: Any, conf: PriorConf = PriorConf(), tree: CenterlineTree
 
     t = time.perf_counter()
     nodes, edges, poses, roll = make_anchors(tree, conf.anchors)
+    view_sets = 1 + sum(int(n) for _, n in conf.anchors.views)
+    if view_sets > 1:
+        poses, edges = expand_views(poses, edges, conf.anchors.views)
+        nodes, roll = np.tile(nodes, view_sets), np.tile(roll, view_sets)
     timings["anchors"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -112,9 +116,10 @@ def build_prior(airway: Any, conf: PriorConf = PriorConf(), tree: CenterlineTree
               "frame": str(getattr(airway, "frame", "unknown") or "unknown"), "units": "mm",
               "anchors": {"num_anchors": conf.anchors.num_anchors, "max_spacing_mm": conf.anchors.max_spacing_mm,
                           "look_ahead_mm": conf.anchors.look_ahead_mm,
-                          "seed": conf.anchors.seed}, **(source or {})}
+                          "seed": conf.anchors.seed, "views": [list(v) for v in conf.anchors.views]},
+              **(source or {})}
     bundle = PriorBundle(tree=tree, anchor_positions=tree.points[nodes].astype(np.float64), anchor_poses=poses,
                          anchor_roll=roll, anchor_node=nodes, anchor_edges=edges, anchor_depths=depths,
-                         intrinsics=intr, canonical_from_ct=canonical, source=source)
+                         intrinsics=intr, canonical_from_ct=canonical, source=source, view_sets=view_sets)
     timings["total"] = time.perf_counter() - t0
     return bundle

@@ -29,7 +29,10 @@ class PriorBundle:
     anchor_roll: [K] rad; anchor_node: [K] index of the anchor's centerline node;
     anchor_edges: [K-1, 2] (parent, child) anchor indices, a tree rooted at the trachea;
     anchor_depths: [K, h, w] float32 mm; canonical_from_ct: [4, 4] rigid transform to the
-    patient-independent airway frame the network sees (origin at the carina, see docs/architecture.md)."""
+    patient-independent airway frame the network sees (origin at the carina, see docs/architecture.md).
+    view_sets V (AnchorConf.views; 1: the paper's anchors): the K anchors are V sets of K / V, set v the
+    same centres seen along tilted axes (anchors v K/V .. (v+1) K/V - 1), and anchor_edges holds one copy
+    of the anchor tree per set, V (K/V - 1) edges."""
     tree: CenterlineTree
     anchor_positions: np.ndarray
     anchor_poses: np.ndarray
@@ -42,23 +45,50 @@ class PriorBundle:
     source: dict = field(default_factory=dict)   # {"name", "sha256" (of the mesh), "frame": RAS|LPS|unknown, "units": "mm"}
     embeddings: dict[str, np.ndarray] = field(default_factory=dict)  # model hash -> [K, d]
     version: int = BUNDLE_VERSION
+    view_sets: int = 1
+
+    def __post_init__(self):
+        K, V = len(self.anchor_positions), self.view_sets
+        if V < 1 or K % V or len(self.anchor_edges) != K - V:
+            raise BundleError(f"prior bundle has {K} anchors in {V} view sets with {len(self.anchor_edges)} edges, "
+                              f"expected a multiple of {V} anchors and one tree ({K // max(V, 1) - 1} edges) per set",
+                              "rebuild it with `gabl prior build`")
 
     @property
     def num_anchors(self) -> int:
         return len(self.anchor_positions)
 
-    def anchor_adjacency(self) -> np.ndarray:
-        """[K, K] symmetric 0/1 adjacency of the anchor tree (no self loops)."""
-        K = self.num_anchors
+    @property
+    def anchors_per_view(self) -> int:
+        """K / V: anchors in one view set (all of them without view sets)."""
+        return self.num_anchors // self.view_sets
+
+    def view_set(self, v: int) -> slice:
+        """The anchor indices of view set v (0: the paper's look-at anchors)."""
+        k = self.anchors_per_view
+        return slice(v * k, (v + 1) * k)
+
+    def filter_edges(self) -> np.ndarray:
+        """[E, 2] the anchor tree of every view set plus a link from each anchor to its other views (zero
+        length: the same centre), the graph the anchor filter moves along (runtime/anchor_filter.py)."""
+        k = np.arange(self.anchors_per_view)
+        links = [np.stack([k, k + v * len(k)], 1) for v in range(1, self.view_sets)]
+        return np.concatenate([self.anchor_edges.astype(np.int64).reshape(-1, 2)] + links)
+
+    def anchor_adjacency(self, view_set: int | None = None) -> np.ndarray:
+        """[K, K] symmetric 0/1 adjacency of the anchor trees (no self loops; block diagonal over the view
+        sets), or [K/V, K/V] that of one view set's tree (the same for every set)."""
+        K = self.num_anchors if view_set is None else self.anchors_per_view
+        e = self.anchor_edges if view_set is None else self.anchor_edges[: K - 1]
         A = np.zeros((K, K), dtype=np.float32)
-        A[self.anchor_edges[:, 0], self.anchor_edges[:, 1]] = 1
-        A[self.anchor_edges[:, 1], self.anchor_edges[:, 0]] = 1
+        A[e[:, 0], e[:, 1]] = 1
+        A[e[:, 1], e[:, 0]] = 1
         return A
 
     # --- file io ------------------------------------------------------------------
     def save(self, path: str | Path, overwrite: bool = True) -> Path:
         path = Path(path)
-        meta = {"format": BUNDLE_FORMAT, "version": self.version, "source": self.source,
+        meta = {"format": BUNDLE_FORMAT, "version": self.version, "view_sets": self.view_sets, "source": self.source,
                 "intrinsics": self.intrinsics.to_dict(), "tree": self.tree.meta(),
                 "embeddings": sorted(self.embeddings)}
         arrays = dict(self.tree.to_arrays())
@@ -98,7 +128,7 @@ class PriorBundle:
         if meta.get("version") != BUNDLE_VERSION:
             raise BundleError(f"{path} is prior bundle version {meta.get('version')}, this gabl reads "
                               f"version {BUNDLE_VERSION}", "rebuild it with this version's `gabl prior build`")
-        return cls(tree=CenterlineTree.from_arrays(arrays, meta["tree"]),
+        return cls(tree=CenterlineTree.from_arrays(arrays, meta["tree"]), view_sets=int(meta.get("view_sets", 1)),
                    anchor_positions=arrays["anchor_positions"], anchor_poses=arrays["anchor_poses"],
                    anchor_roll=arrays["anchor_roll"], anchor_node=arrays["anchor_node"],
                    anchor_edges=arrays["anchor_edges"], anchor_depths=arrays["anchor_depths"],

@@ -27,6 +27,22 @@ def load_source(path: str | Path, units: str = "mm"):
     return load_airway(path, units=units), None, {"kind": "file", "path": str(path)}
 
 
+def parse_views(text: str) -> tuple[tuple[float, int], ...]:
+    """'12x4,24x6' -> ((12.0, 4), (24.0, 6)) (AnchorConf.views); '' -> () (the paper's anchors only)."""
+    rings = []
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        tilt, _, count = part.partition("x")
+        try:
+            ring = (float(tilt), int(count))
+        except ValueError:
+            ring = None
+        if ring is None or not (0 < ring[0] < 90 and ring[1] >= 1):
+            raise GablError(f"--views: '{part}' is not a ring TILTxCOUNT",
+                            "pass rings like 12x4,24x6: COUNT views tilted by TILT degrees (0 < TILT < 90)")
+        rings.append(ring)
+    return tuple(rings)
+
+
 def _build(args: argparse.Namespace) -> int:
     from .anchors import AnchorConf
     from .build import DEFAULT_DEPTH_SIZE, PriorConf, build_prior, depth_camera_from_model
@@ -49,13 +65,13 @@ def _build(args: argparse.Namespace) -> int:
     if not (args.max_spacing_mm >= 0):
         raise GablError(f"--max-spacing-mm {args.max_spacing_mm} is negative", "pass a spacing in mm, or 0 for exactly --anchors")
     conf = PriorConf(anchors=AnchorConf(num_anchors=args.anchors, seed=args.seed,
-                                        max_spacing_mm=args.max_spacing_mm or None),
+                                        max_spacing_mm=args.max_spacing_mm or None, views=parse_views(args.views)),
                      depth_size=size, intrinsics=intr, progress=not args.quiet)
     airway, tree, source = load_source(args.airway, args.units)
     timings: dict[str, float] = {}
     bundle = build_prior(airway, conf, tree=tree, timings=timings, source=source)
     bundle.save(out, overwrite=args.overwrite)
-    print(f"wrote {out}: {bundle.num_anchors} anchors, depth {size[1]}x{size[0]}, "
+    print(f"wrote {out}: {bundle.num_anchors} anchors ({bundle.view_sets} view set{'s' * (bundle.view_sets > 1)}), depth {size[1]}x{size[0]}, "
           f"{len(bundle.tree.points)} centerline nodes, {len(bundle.tree.tips())} tips; "
           + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()))
     return 0
@@ -70,7 +86,7 @@ def describe(bundle) -> dict:
         "tree": {"nodes": len(tree.points), "branches": len(tree.branches), "tips": len(tree.tips()),
                  "generations": tree.max_generation(), "length_mm": round(tree.total_length(), 1),
                  "named": [b.name for b in tree.branches if b.name]},
-        "anchors": {"count": bundle.num_anchors, "edges": len(bundle.anchor_edges)},
+        "anchors": {"count": bundle.num_anchors, "edges": len(bundle.anchor_edges), "view_sets": bundle.view_sets},
         "depth": {"size": list(d.shape[1:]), "hit_share": round(float(hit.mean()), 4),
                   "median_mm": round(float(np.median(d[hit])), 2) if hit.any() else None},
         "intrinsics": bundle.intrinsics.to_dict(),
@@ -122,6 +138,9 @@ def main(argv: list[str], prog: str = "gabl prior") -> int:
     b.add_argument("--max-spacing-mm", type=float, default=0.0,
                    help="more anchors on a long tree: at most this much centerline per anchor, within "
                         f"{AnchorConf.max_anchors} (2 is the shipped model's training density; default 0: exactly --anchors)")
+    b.add_argument("--views", default="",
+                   help="extra view sets, rings TILTxCOUNT (e.g. 12x4,24x6: 10 more sets; default none, the "
+                        "paper's look-at anchors; docs/model.md, 'View sets')")
     b.add_argument("--size", type=int, default=None, help="depth map size in pixels (default 64, or the model's)")
     b.add_argument("--seed", type=int, default=0, help="seed of the anchor roll angles (default 0)")
     b.add_argument("--model", help="a model folder: take depth size and intrinsics from its anchor_encoder.onnx")

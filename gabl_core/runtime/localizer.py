@@ -74,7 +74,7 @@ class Localizer:
         bundle.check_compatible(info.depth_size, info.depth_intrinsics)
         self.bundle = bundle
         self.fusion = Fusion(fusion)
-        self.anchor_filter = (AnchorFilter(bundle.anchor_positions, bundle.anchor_edges, anchor_filter)
+        self.anchor_filter = (AnchorFilter(bundle.anchor_positions, bundle.filter_edges(), anchor_filter)
                               if anchor_filter.enabled else None)
         self._branches = {b.id: b for b in bundle.tree.branches}
         # CenterlineTree.nearest_branch, with its KD-tree built once instead of per frame (~1 ms each).
@@ -101,10 +101,13 @@ class Localizer:
         if cached is not None and cached.shape == (b.num_anchors, info.embed_dim):
             return np.ascontiguousarray(cached, np.float32)
         T_can = b.canonical_from_ct[None] @ b.anchor_poses            # [K, 4, 4] in the canonical airway frame
-        feeds = {"anchor_depth": b.anchor_depths[:, None].astype(np.float32),
-                 "anchor_pose": pose_vector(T_can, info.anchor_scale_mm),
-                 "adjacency": b.anchor_adjacency()}
-        emb = self.anchor_sess.run(["anchor_embedding"], feeds)[0]
+        pose = pose_vector(T_can, info.anchor_scale_mm)
+        # One view set at a time: each is one anchor tree, and the graph stays [K/V, K/V] (prior/bundle.py).
+        adjacency = b.anchor_adjacency(view_set=0)
+        emb = np.concatenate([
+            self.anchor_sess.run(["anchor_embedding"], {"anchor_depth": b.anchor_depths[s, None].astype(np.float32),
+                                                        "anchor_pose": pose[s], "adjacency": adjacency})[0]
+            for s in map(b.view_set, range(b.view_sets))])
         if emb.shape != (b.num_anchors, info.embed_dim) or not np.all(np.isfinite(emb)):
             raise ModelError(f"the anchor encoder returned {list(emb.shape)} (finite: {np.all(np.isfinite(emb))}), "
                              f"expected [{b.num_anchors}, {info.embed_dim}] finite values", "re-export the model")
