@@ -105,7 +105,11 @@ class Case:
         self.fine_target = relative_vector(self.fine_frames[self.labels], self.poses, model.fine_scale_mm)
         self.anchor_pose = pose_vector(C @ self.prior.anchor_poses, model.translation_scale_mm)
         self.adjacency = self.prior.anchor_adjacency(view_set=0)    # one view set's tree
-        self.anchor_depth = self.prior.anchor_depths.astype(np.float32)[:, None]
+        # With view sets a prior holds V x 512 depth maps (75 MB in float32 for 9 sets): kept in float16, as
+        # the frames' depth.npy is, and widened per batch (anchor_inputs), so that 200 such cases fit in RAM.
+        dtype = np.float32 if self.prior.view_sets == 1 else np.float16
+        self.anchor_depth = self.prior.anchor_depths.astype(dtype)[:, None]
+        self.prior.anchor_depths = self.anchor_depth[:, 0]      # one copy, not two
 
     def draw_view_sets(self, rng: np.random.Generator, n: int) -> np.ndarray | None:
         """-> anchor indices of the look-at set and n - 1 other view sets drawn at random, in set order
@@ -159,7 +163,7 @@ def make_batch(cases: list[Case], rng: np.random.Generator, model: ModelConf, cl
 
     -> numpy dict: rgb [B, S, 3, H, W], depth [B, S, 1, h, w], pose [B, S, 9], match_pose [B, S, 9],
     anchor_label [B, S], anchor_target [B, S, K] (soft coarse target), fine_target [B, S, 9], track_target [B, S, 9], track_valid [B, S],
-    case_slot [B] (index into `anchors`), anchors: list of (anchor_depth [K,1,h,w], anchor_pose [K,9],
+    case_slot [B] (index into `anchors`), case_index [C] (into `cases`), anchors: list of (anchor_depth [K,1,h,w], anchor_pose [K,9],
     adjacency [K,K]) per distinct case.
     """
     chosen = rng.choice(len(cases), size=min(clip.cases_per_batch, len(cases)), replace=False)
@@ -192,6 +196,7 @@ def make_batch(cases: list[Case], rng: np.random.Generator, model: ModelConf, cl
         cols["track_valid"].append(valid)
     batch = {k: np.stack(v) for k, v in cols.items()}
     batch["case_slot"] = slots
+    batch["case_index"] = chosen          # into `cases`, per slot of `anchors`
     batch["anchors"] = [anchor_inputs(cases[i], sub) for i, sub in zip(chosen, subsets)]
     return batch
 
@@ -202,5 +207,5 @@ def anchor_inputs(case: Case, sub: np.ndarray | None) -> tuple[np.ndarray, np.nd
     sets = case.prior.view_sets if sub is None else len(sub) // case.prior.anchors_per_view
     adjacency = np.kron(np.eye(sets, dtype=np.float32), case.adjacency) if sets > 1 else case.adjacency
     if sub is None:
-        return case.anchor_depth, case.anchor_pose, adjacency
-    return case.anchor_depth[sub], case.anchor_pose[sub], adjacency
+        return case.anchor_depth.astype(np.float32, copy=False), case.anchor_pose, adjacency
+    return case.anchor_depth[sub].astype(np.float32), case.anchor_pose[sub], adjacency

@@ -89,7 +89,7 @@ def _run(model, cases, model_conf, clip_conf, batches, rng, acc: dict, seen: dic
         for _ in range(batches):
             b = make_batch(cases, rng, model_conf, clip_conf)
             other = b
-            while other["anchors"][0][0] is b["anchors"][0][0]:    # frames of another case
+            while other["case_index"][0] == b["case_index"][0]:    # frames of another case
                 other = make_batch(cases, rng, model_conf, clip_conf)
             t = {k: torch.as_tensor(v) for k, v in b.items() if k != "anchors"}
             # The own clip's pose tokens in both runs; drawn only when asked, so the default's batches stay those of before.
