@@ -139,6 +139,8 @@ def test_training_batches_draw_view_sets(tmp_path):
     batch = make_batch([case], np.random.default_rng(0), model, clip)
     depth, pose, adjacency = batch["anchors"][0]
     assert depth.shape[0] == pose.shape[0] == 36 and adjacency.shape == (36, 36)
+    # Nine sets of depth maps are kept in float16 (RAM for hundreds of cases), widened for the network.
+    assert case.anchor_depth.dtype == np.float16 and depth.dtype == np.float32
     np.testing.assert_array_equal(adjacency[:12, :12], b.anchor_adjacency())
     assert adjacency[:12, 12:].sum() == 0, "one tree per drawn view set"
     np.testing.assert_array_equal(depth[:12], case.anchor_depth[:12])      # the look-at set is always drawn
