@@ -17,9 +17,10 @@ for case in "$src"/case_*; do
   # A procedural airway from a `gabl airway generate --out DIR` folder (e.g. deeper trees) is read back from
   # it; one simulated from a seed alone is generated again from that seed.
   src_airway=$(python -c "import json,os,sys; a=json.load(open(sys.argv[1]))['airway']; \
-gen = a['kind'] == 'procedural' and not (a.get('path') and os.path.isdir(a['path'])); \
-print('seed' if gen else 'path', a['seed'] if gen else a['path'])" "$case/meta.json") \
-    || { echo "$case/meta.json names no airway to rebuild from; regenerate the case with gabl simulate" >&2; exit 2; }
+p = a.get('path'); gen = a['kind'] == 'procedural' and not p; \
+sys.exit(f'its airway {p} is missing') if p and not os.path.exists(p) else None; \
+print('seed' if gen else 'path', a['seed'] if gen else p)" "$case/meta.json") \
+    || { echo "$case/meta.json names no airway to rebuild from (see above); put the airway back or regenerate the case with gabl simulate" >&2; exit 2; }
   read -r kind ref <<< "$src_airway"
   if [[ $kind == seed ]]; then
     gabl airway generate --seed "$ref" --out "$tmp/$name" --overwrite > /dev/null

@@ -7,21 +7,23 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
 views=${VIEWS:-12x4,24x4}
+# Each VIEWS gets its own folders (the rebuild keeps a case's prior once written): _v9 for the default.
+suffix=_v9; [[ $views == 12x4,24x4 ]] || suffix=_views_${views//,/_}
 sets=("$@"); (( ${#sets[@]} )) || sets=(val_procedural_60s val_deep_60s)
 model=(); [[ -n "${MODEL_DIR:-}" ]] && model=(--model "$MODEL_DIR")
 for set in "${sets[@]}"; do
-  bash scripts/rebuild_case_priors.sh "data/$set" "data/${set}_v9" --views "$views" > /dev/null
+  bash scripts/rebuild_case_priors.sh "data/$set" "data/${set}${suffix}" --views "$views" > /dev/null
 done
 report() {
   echo "# MODEL_DIR=${MODEL_DIR:-} bash scripts/view_sets.sh ${sets[*]}   ($(date -u '+%Y-%m-%d %H:%M UTC'), $(hostname), $(nproc) cores)"
   for set in "${sets[@]}"; do
     echo "# data/$set: the paper's look-at anchors (as simulated)"
     gabl evaluate "${model[@]}" --data "data/$set" --oracle | grep -E "^mean +(fused|detect|detect-argmax|depth-oracle) "
-    echo "# data/${set}_v9: gabl prior build --views $views"
-    gabl evaluate "${model[@]}" --data "data/${set}_v9" --oracle | grep -E "^mean +(fused|detect|detect-argmax|depth-oracle) "
+    echo "# data/${set}${suffix}: gabl prior build --views $views"
+    gabl evaluate "${model[@]}" --data "data/${set}${suffix}" --oracle | grep -E "^mean +(fused|detect|detect-argmax|depth-oracle) "
   done
-  echo "# tilt probe: python scripts/probes/tilt_bins.py data/${sets[0]} (then _v9)"
+  echo "# tilt probe: python scripts/probes/tilt_bins.py data/${sets[0]} (then $suffix)"
   python scripts/probes/tilt_bins.py "data/${sets[0]}" "${model[@]}"
-  python scripts/probes/tilt_bins.py "data/${sets[0]}_v9" "${model[@]}"
+  python scripts/probes/tilt_bins.py "data/${sets[0]}${suffix}" "${model[@]}"
 }
 results "docs/results/${PREFIX:-}view_sets_${sets[0]}.txt" report

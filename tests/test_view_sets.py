@@ -62,7 +62,10 @@ def test_build_with_views_keeps_the_paper_anchors_as_set_zero(y_airway, tmp_path
     # The filter's graph: every set's tree, plus a zero-length link from each anchor to its other views.
     E = views.filter_edges()
     assert len(E) == 9 * (K - 1) + 8 * K
-    assert np.allclose(views.anchor_positions[E[-K:, 0]], views.anchor_positions[E[-K:, 1]])
+    links = E[9 * (K - 1):]
+    np.testing.assert_array_equal(links[:, 0], np.tile(np.arange(K), 8))          # each centre's look-at anchor
+    np.testing.assert_array_equal(links[:, 1], np.arange(K, 9 * K))               # to each of its other views
+    assert np.allclose(views.anchor_positions[links[:, 0]], views.anchor_positions[links[:, 1]])
     # The file keeps the view sets; a bundle whose edges do not fit its view sets is refused.
     loaded = PriorBundle.load(views.save(tmp_path / "v.npz"))
     assert loaded.view_sets == 9 and loaded.num_anchors == 9 * K

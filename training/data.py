@@ -98,11 +98,14 @@ class Case:
             raise GablError(f"case {path} has {n} frames, fewer than a clip ({clip.clip_len})",
                             "simulate longer cases or pass a shorter --clip-len")
         C = self.prior.canonical_from_ct
-        self.labels = anchor_labels(self.poses, self.prior.anchor_poses, clip.label_view_mm)
+        # Labels over all anchors, unless batches draw among view sets (then per clip, make_batch).
+        all_sets = self.prior.view_sets <= clip.view_sets_per_batch
+        self.labels = anchor_labels(self.poses, self.prior.anchor_poses, clip.label_view_mm) if all_sets else None
         self.pose_in = pose_vector(C @ self.poses, model.translation_scale_mm)
         self.match_pose = pose_vector(C @ self.poses, model.match_scale_mm)
         self.fine_frames = fine_frames(self.prior.anchor_poses, C, model.fine_frame)
-        self.fine_target = relative_vector(self.fine_frames[self.labels], self.poses, model.fine_scale_mm)
+        self.fine_target = (relative_vector(self.fine_frames[self.labels], self.poses, model.fine_scale_mm)
+                            if all_sets else None)
         self.anchor_pose = pose_vector(C @ self.prior.anchor_poses, model.translation_scale_mm)
         self.adjacency = self.prior.anchor_adjacency(view_set=0)    # one view set's tree
         # With view sets a prior holds V x 512 depth maps (75 MB in float32 for 9 sets): kept in float16, as

@@ -14,7 +14,7 @@ from tqdm import tqdm
 from ..airway.tree import CenterlineTree
 from ..camera import Intrinsics
 from ..errors import AirwayError, ModelError
-from .anchors import AnchorConf, expand_views, make_anchors
+from .anchors import AnchorConf, expand_views, make_anchors, view_rotations
 from .bundle import PriorBundle, mesh_sha256
 
 DEFAULT_DEPTH_SIZE = 64  # the shipped model's anchor depth size (docs/architecture.md)
@@ -101,7 +101,7 @@ def build_prior(airway: Any, conf: PriorConf = PriorConf(), tree: CenterlineTree
 
     t = time.perf_counter()
     nodes, edges, poses, roll = make_anchors(tree, conf.anchors)
-    view_sets = 1 + sum(int(n) for _, n in conf.anchors.views)
+    view_sets = len(view_rotations(conf.anchors.views))     # validates the rings too
     if view_sets > 1:
         poses, edges = expand_views(poses, edges, conf.anchors.views)
         nodes, roll = np.tile(nodes, view_sets), np.tile(roll, view_sets)

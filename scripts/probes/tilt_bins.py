@@ -3,7 +3,9 @@ nearest anchor (docs/model.md, "View sets").
 
     python scripts/probes/tilt_bins.py DATA [--model DIR] [--frames N]
 
-Per frame: the tilt (deg) between the true optical axis and the nearest anchor's (any view set), and the
+Per frame: the tilt (deg) between the true optical axis and that of the nearest centre's look-at anchor
+(view set 0, the paper's: all views of a centre share its position, so the bins are the same frames with
+or without view sets), and the
 distance (mm) from the camera to the anchor chosen by (a) the depth-oracle (training/depth_oracle.py, the
 frame's exact depth) and (b) the model's own argmax (the Localizer's anchor_model, filter off). Printed
 per tilt bin, pooled over the cases.
