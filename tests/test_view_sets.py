@@ -50,7 +50,8 @@ def test_build_with_views_keeps_the_paper_anchors_as_set_zero(y_airway, tmp_path
     s0 = views.view_set(0)
     np.testing.assert_array_equal(views.anchor_depths[s0], base.anchor_depths)
     np.testing.assert_array_equal(views.anchor_poses[s0], base.anchor_poses)
-    np.testing.assert_array_equal(views.anchor_adjacency(view_set=0), base.anchor_adjacency())
+    for v in range(9):    # every set is the paper's anchor tree, in its own indices
+        np.testing.assert_array_equal(views.anchor_adjacency(view_set=v), base.anchor_adjacency())
     A = views.anchor_adjacency()
     assert A.shape == (9 * K, 9 * K) and A[:K, K:].sum() == 0, "the GCN sees each view set apart"
     for v, tilt in enumerate(TILTS):

@@ -218,9 +218,10 @@ def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, r
     device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
 
     cases = [Case(p, model_conf, clip_conf) for p in find_cases(data)]
-    Ks = {c.prior.num_anchors for c in cases}
+    # The anchors a batch holds per case (all of them, or the drawn view sets'): stacked across cases.
+    Ks = {c.prior.anchors_per_view * min(c.prior.view_sets, clip_conf.view_sets_per_batch) for c in cases}
     if len(Ks) > 1 and clip_conf.cases_per_batch > 1:
-        raise GablError(f"cases have different anchor counts {sorted(Ks)}", "use --cases-per-batch 1")
+        raise GablError(f"cases have different anchor counts per batch {sorted(Ks)}", "use --cases-per-batch 1")
     out = Path(out)
     ckpt_path = out / "checkpoint.pt"
     torch.manual_seed(train_conf.seed)

@@ -77,9 +77,10 @@ class PriorBundle:
 
     def anchor_adjacency(self, view_set: int | None = None) -> np.ndarray:
         """[K, K] symmetric 0/1 adjacency of the anchor trees (no self loops; block diagonal over the view
-        sets), or [K/V, K/V] that of one view set's tree (the same for every set)."""
+        sets), or [K/V, K/V] that of view set `view_set`'s tree, in its own indices."""
         K = self.num_anchors if view_set is None else self.anchors_per_view
-        e = self.anchor_edges if view_set is None else self.anchor_edges[: K - 1]
+        e = (self.anchor_edges if view_set is None else
+             self.anchor_edges[view_set * (K - 1):(view_set + 1) * (K - 1)] - view_set * K)
         A = np.zeros((K, K), dtype=np.float32)
         A[e[:, 0], e[:, 1]] = 1
         A[e[:, 1], e[:, 0]] = 1

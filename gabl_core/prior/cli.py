@@ -29,16 +29,17 @@ def load_source(path: str | Path, units: str = "mm"):
 
 def parse_views(text: str) -> tuple[tuple[float, int], ...]:
     """'12x4,24x6' -> ((12.0, 4), (24.0, 6)) (AnchorConf.views); '' -> () (the paper's anchors only)."""
+    from .anchors import view_rotations
+
     rings = []
     for part in filter(None, (p.strip() for p in text.split(","))):
         tilt, _, count = part.partition("x")
         try:
             ring = (float(tilt), int(count))
-        except ValueError:
-            ring = None
-        if ring is None or not (0 < ring[0] < 90 and ring[1] >= 1):
+            view_rotations((ring,))          # the ring's bounds live there
+        except (ValueError, GablError):
             raise GablError(f"--views: '{part}' is not a ring TILTxCOUNT",
-                            "pass rings like 12x4,24x6: COUNT views tilted by TILT degrees (0 < TILT < 90)")
+                            "pass rings like 12x4,24x6: COUNT views tilted by TILT degrees (0 < TILT < 90)") from None
         rings.append(ring)
     return tuple(rings)
 
