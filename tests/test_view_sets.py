@@ -162,3 +162,45 @@ def test_training_batches_draw_view_sets(tmp_path):
     full = make_batch([Case(path, model, replace(clip, view_sets_per_batch=9))], np.random.default_rng(0), model,
                       replace(clip, view_sets_per_batch=9))
     assert full["anchors"][0][0].shape[0] == 108 and full["anchor_target"].shape[-1] == 108
+
+
+def test_batches_of_one_set_priors_are_those_without_view_sets(tmp_path):
+    """A prior without view sets draws no random numbers for them: its batches are the same, bit for bit, for
+    any --view-sets-per-batch, and are the clips a reconstruction without view sets draws."""
+    from gabl_core.model.presets import get_preset
+    from training.data import Case, ClipConf, anchor_labels, make_batch, sample_indices
+
+    root = tmp_path / "data"
+    for i in range(3):
+        make_case(root / f"case_{i:04d}", seed=i, num_frames=40, num_anchors=12)
+    model = get_preset("tiny")
+    clip = ClipConf(clip_len=8, clips_per_batch=2, cases_per_batch=2, label_view_mm=100.0)
+    batches = []
+    for v in (1, 2, 3):
+        c = replace(clip, view_sets_per_batch=v)
+        cases = [Case(p, model, c) for p in sorted(root.iterdir())]
+        rng = np.random.default_rng(7)
+        batches.append((make_batch(cases, rng, model, c), rng.random()))
+    (ref, after), others = batches[0], batches[1:]
+    for b, a in others:
+        assert a == after, "the same random numbers were drawn"
+        for k, x in ref.items():
+            if k != "anchors":
+                np.testing.assert_array_equal(b[k], x, err_msg=k)
+        for (d0, p0, a0), (d1, p1, a1) in zip(ref["anchors"], b["anchors"]):
+            np.testing.assert_array_equal(d0, d1), np.testing.assert_array_equal(p0, p1)
+            np.testing.assert_array_equal(a0, a1)
+    # The reconstruction: cases, then one clip per slot; the anchors are each prior's, whole.
+    rng = np.random.default_rng(7)
+    chosen = rng.choice(3, size=2, replace=False)
+    np.testing.assert_array_equal(ref["case_index"], chosen)
+    for slot, i in enumerate(chosen):
+        case = cases[i]
+        idx = sample_indices(rng, len(case), clip)
+        np.testing.assert_array_equal(ref["pose"][slot], case.pose_in[idx])
+        np.testing.assert_array_equal(ref["anchor_label"][slot],
+                                      anchor_labels(case.poses[idx], case.prior.anchor_poses, 100.0))
+        depth, pose, adjacency = ref["anchors"][slot]
+        assert depth.dtype == np.float32 and depth.shape[0] == case.prior.num_anchors == 12
+        np.testing.assert_array_equal(depth[:, 0], case.prior.anchor_depths)
+        np.testing.assert_array_equal(adjacency, case.prior.anchor_adjacency())

@@ -28,33 +28,45 @@ from training.depth_oracle import retrieve  # noqa: E402
 BINS = [(0, 5), (5, 10), (10, 20), (20, 180)]
 
 
+def frame_errors(case: Path, model: str | None = None, frames: int | None = None) -> tuple[np.ndarray, ...]:
+    """-> (tilt deg, oracle error mm, model error mm), each [N], for the first `frames` frames of one case."""
+    b = PriorBundle.load(case / "prior.npz")
+    T = np.load(case / "poses.npy")[:frames]
+    depth = np.load(case / "depth.npy", mmap_mode="r")[:len(T)].astype(np.float32)
+    rgb = np.load(case / "rgb.npy", mmap_mode="r")
+    P = b.anchor_positions
+    # argmin takes the first of equal distances: set 0's anchor, as the views of a centre share its position
+    near = np.linalg.norm(P[None] - T[:, None, :3, 3], axis=2).argmin(1)
+    tilt = np.degrees(np.arccos(np.clip((b.anchor_poses[near, :3, 2] * T[:, :3, 2]).sum(1), -1, 1)))
+    e_oracle = np.linalg.norm(P[retrieve(depth, b)[0]] - T[:, :3, 3], axis=1)
+    loc = Localizer(model, b, anchor_filter=AnchorFilterConfig(enabled=False))
+    k = [loc.step(prepare_image(np.asarray(rgb[i]), loc.input_size)).anchor_model for i in range(len(T))]
+    return tilt, e_oracle, np.linalg.norm(P[k] - T[:, :3, 3], axis=1)
+
+
+def table(tilt: np.ndarray, e_oracle: np.ndarray, e_model: np.ndarray) -> list[str]:
+    """The printed rows: share of the frames, mean error and SR-10 of each tilt bin, then of all."""
+    rows = [f"{'tilt (deg)':<11} {'frames %':>8}  {'oracle mm':>9} {'SR-10':>6}  {'model mm':>8} {'SR-10':>6}"]
+    for lo, hi in BINS + [(0, 180)]:
+        m = (tilt >= lo) & (tilt < hi)
+        if m.any():
+            rows.append(f"{f'{lo}-{hi}':<11} {100 * m.mean():8.1f}  {e_oracle[m].mean():9.2f} {100 * (e_oracle[m] < 10).mean():6.1f}"
+                        f"  {e_model[m].mean():8.2f} {100 * (e_model[m] < 10).mean():6.1f}")
+    return rows
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("data")
     p.add_argument("--model", default=None, help="model folder (default: the shipped one)")
     p.add_argument("--frames", type=int, default=None, help="first N frames of each case")
     a = p.parse_args()
-    tilt, e_oracle, e_model = [], [], []
-    for case in find_cases(Path(a.data)):
-        b = PriorBundle.load(case / "prior.npz")
-        T = np.load(case / "poses.npy")[:a.frames]
-        depth = np.load(case / "depth.npy", mmap_mode="r")[:len(T)].astype(np.float32)
-        rgb = np.load(case / "rgb.npy", mmap_mode="r")
-        P = b.anchor_positions
-        near = np.linalg.norm(P[None] - T[:, None, :3, 3], axis=2).argmin(1)
-        tilt.append(np.degrees(np.arccos(np.clip((b.anchor_poses[near, :3, 2] * T[:, :3, 2]).sum(1), -1, 1))))
-        e_oracle.append(np.linalg.norm(P[retrieve(depth, b)[0]] - T[:, :3, 3], axis=1))
-        loc = Localizer(a.model, b, anchor_filter=AnchorFilterConfig(enabled=False))
-        k = [loc.step(prepare_image(np.asarray(rgb[i]), loc.input_size)).anchor_model for i in range(len(T))]
-        e_model.append(np.linalg.norm(P[k] - T[:, :3, 3], axis=1))
-    tilt, e_oracle, e_model = map(np.concatenate, (tilt, e_oracle, e_model))
-    print(f"{a.data}: {len(tilt)} frames, view sets per prior: {b.view_sets}")
-    print(f"{'tilt (deg)':<11} {'frames %':>8}  {'oracle mm':>9} {'SR-10':>6}  {'model mm':>8} {'SR-10':>6}")
-    for lo, hi in BINS + [(0, 180)]:
-        m = (tilt >= lo) & (tilt < hi)
-        if m.any():
-            print(f"{f'{lo}-{hi}':<11} {100 * m.mean():8.1f}  {e_oracle[m].mean():9.2f} {100 * (e_oracle[m] < 10).mean():6.1f}"
-                  f"  {e_model[m].mean():8.2f} {100 * (e_model[m] < 10).mean():6.1f}")
+    cases = find_cases(Path(a.data))
+    per_case = [frame_errors(case, a.model, a.frames) for case in cases]
+    tilt, e_oracle, e_model = (np.concatenate(x) for x in zip(*per_case))
+    view_sets = PriorBundle.load(cases[-1] / "prior.npz").view_sets
+    print(f"{a.data}: {len(tilt)} frames, view sets per prior: {view_sets}")
+    print("\n".join(table(tilt, e_oracle, e_model)))
     return 0
 
 
