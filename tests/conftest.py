@@ -50,3 +50,21 @@ def _y_airway(step_mm: float = 0.5):
 def y_airway():
     """A Y-shaped airway: (mesh, exact CenterlineTree), trachea root at node 0, along -z."""
     return _y_airway()
+
+
+@_pytest.fixture(scope="session")
+def y_prior(y_airway):
+    """(mesh, PriorBundle) of the Y airway: 32 look-at anchors, depth maps really rendered at 64x64."""
+    from gabl_core.camera import Intrinsics
+    from gabl_core.prior.anchors import AnchorConf, make_anchors
+    from gabl_core.prior.build import render_depths
+    from gabl_core.prior.bundle import PriorBundle
+
+    mesh, tree = y_airway
+    intr = Intrinsics.snrlab().scaled(64)
+    nodes, edges, poses, roll = make_anchors(tree, AnchorConf(num_anchors=32, seed=3))
+    bundle = PriorBundle(tree=tree, anchor_positions=tree.points[nodes], anchor_poses=poses, anchor_roll=roll,
+                         anchor_node=nodes, anchor_edges=edges, anchor_depths=render_depths(mesh, poses, intr, progress=False),
+                         intrinsics=intr, canonical_from_ct=_np.eye(4),
+                         source={"name": "Y", "sha256": "0", "frame": "unknown", "units": "mm"})
+    return mesh, bundle

@@ -2,27 +2,11 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 from scipy.spatial.transform import Rotation
 
-from gabl_core.camera import Intrinsics
-from gabl_core.prior.anchors import AnchorConf, make_anchors
 from gabl_core.prior.build import render_depths
-from gabl_core.prior.bundle import PriorBundle
 from gabl_core.runtime.metrics import rotation_errors
 from training.depth_oracle import OracleConf, oracle_poses, polar_descriptor, retrieve
-
-
-@pytest.fixture(scope="module")
-def y_prior(y_airway):
-    mesh, tree = y_airway
-    intr = Intrinsics.snrlab().scaled(64)
-    nodes, edges, poses, roll = make_anchors(tree, AnchorConf(num_anchors=32, seed=3))
-    bundle = PriorBundle(tree=tree, anchor_positions=tree.points[nodes], anchor_poses=poses, anchor_roll=roll,
-                         anchor_node=nodes, anchor_edges=edges, anchor_depths=render_depths(mesh, poses, intr, progress=False),
-                         intrinsics=intr, canonical_from_ct=np.eye(4),
-                         source={"name": "Y", "sha256": "0", "frame": "unknown", "units": "mm"})
-    return mesh, bundle
 
 
 def _asymmetric(bundle, n: int) -> list[int]:

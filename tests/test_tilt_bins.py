@@ -10,10 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from gabl_core.camera import Intrinsics
-from gabl_core.prior.anchors import AnchorConf, make_anchors
 from gabl_core.prior.build import render_depths
-from gabl_core.prior.bundle import PriorBundle
 
 ROOT = Path(__file__).resolve().parents[1]
 TILTS = np.array([0.0, 3.0, 7.0, 15.0, 25.0, 40.0])
@@ -27,15 +24,10 @@ def _probe():
 
 
 @pytest.fixture(scope="module")
-def tilted_case(y_airway, tmp_path_factory):
-    """One case whose frames sit on anchor 5, 9 and 20 of a rendered Y prior, turned by TILTS about the camera x."""
-    mesh, tree = y_airway
-    intr = Intrinsics.snrlab().scaled(64)
-    nodes, edges, poses, roll = make_anchors(tree, AnchorConf(num_anchors=32, seed=3))
-    bundle = PriorBundle(tree=tree, anchor_positions=tree.points[nodes], anchor_poses=poses, anchor_roll=roll,
-                         anchor_node=nodes, anchor_edges=edges, anchor_depths=render_depths(mesh, poses, intr, progress=False),
-                         intrinsics=intr, canonical_from_ct=np.eye(4),
-                         source={"name": "Y", "sha256": "0", "frame": "unknown", "units": "mm"})
+def tilted_case(y_prior, tmp_path_factory):
+    """One case whose frames sit on anchor 5, 9 and 20 of the rendered Y prior, turned by TILTS about the camera x."""
+    mesh, bundle = y_prior
+    poses, intr = bundle.anchor_poses, bundle.intrinsics
     frames = []
     for k in (5, 9, 20):
         for deg in TILTS:
