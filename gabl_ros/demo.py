@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -38,7 +37,7 @@ class Monitor:
         from geometry_msgs.msg import PoseStamped
 
         from .conversions import qos
-        from .entry import init_rclpy
+        from .entry import SpinThread, init_rclpy
         init_rclpy()
         self.rclpy = rclpy
         self.node = rclpy.create_node("gabl_demo_monitor")
@@ -50,10 +49,7 @@ class Monitor:
         self.node.create_subscription(PoseStamped, "/bronchoscope/pose", self._on_pose, qos("reliable", 100))
         from std_msgs.msg import String
         self.node.create_subscription(String, "/bronchoscope/branch", self._on_branch, qos("reliable", 10))
-        self.executor = rclpy.executors.SingleThreadedExecutor()
-        self.executor.add_node(self.node)
-        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
-        self.thread.start()
+        self.spin = SpinThread(self.node)
 
     def _on_diag(self, msg):
         for st in msg.status:
@@ -76,8 +72,7 @@ class Monitor:
                 f"drops {d.get('drops', 0)}  bad {d.get('bad_frames', 0)}  mode {d.get('mode', '-'):6s}  {self.branch}")
 
     def close(self):
-        self.executor.shutdown()
-        self.node.destroy_node()
+        self.spin.close()
         self.rclpy.try_shutdown()
 
 

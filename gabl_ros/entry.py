@@ -1,5 +1,6 @@
-"""What every executable of the package shares: ROS argument stripping, one-line errors, and a
-stop flag set by SIGINT/SIGTERM (so bags are closed and nodes destroyed in `finally`)."""
+"""What every executable of the package shares: ROS argument stripping, one-line errors, a stop
+flag set by SIGINT/SIGTERM (so bags are closed and nodes destroyed in `finally`), and a node spun
+on a background thread."""
 from __future__ import annotations
 
 import signal
@@ -58,3 +59,29 @@ def init_rclpy(args: list[str] | None = None):
     from rclpy.signals import SignalHandlerOptions
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     return rclpy
+
+
+class SpinThread:
+    """`node` spun by its own executor on a daemon thread, for a process whose main thread does other
+    work (the demo's monitor, the tests' client).
+
+    close() stops the executor and joins the thread before it destroys the node, so that no entity
+    is freed under a wait that the spinning thread still holds."""
+
+    def __init__(self, node):
+        from rclpy.executors import SingleThreadedExecutor
+        self.node = node
+        self.executor = SingleThreadedExecutor(context=node.context)
+        self.executor.add_node(node)
+        self.thread = threading.Thread(target=self.executor.spin, name=f"spin {node.get_name()}", daemon=True)
+        self.thread.start()
+
+    def close(self, timeout: float = 5.0) -> bool:
+        """-> whether the thread ended within `timeout` s. Only then is the node destroyed; a stuck
+        thread keeps it, and process exit frees both."""
+        self.executor.shutdown(timeout_sec=timeout)
+        self.thread.join(timeout)
+        if self.thread.is_alive():
+            return False
+        self.node.destroy_node()
+        return True

@@ -17,13 +17,23 @@ from gabl_ros.procs import Child, isolated_ros_env  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 UNTRAINED = REPO / "data" / "untrained_realtime"
+FASTDDS_PROFILE = Path(__file__).with_name("fastdds_udp_loopback.xml")
 
 
 def ros_env() -> dict[str, str]:
     """os.environ for this test session (set in this process too, for the in-process clients): one
-    random ROS domain (gabl_ros.procs.isolated_ros_env), discovery on localhost only."""
+    random ROS domain (gabl_ros.procs.isolated_ros_env), and Fast DDS on UDP over loopback alone
+    (FASTDDS_PROFILE: no shared memory, discovery and data on 127.0.0.1 only).
+
+    Why not the shared-memory transport: it keeps port mutexes and segments in /dev/shm across
+    processes, the tests SIGKILL a child that does not stop, and Fast DDS is known to deadlock there
+    (eProsima/Fast-DDS#1144, ros2/rmw_fastrtps#908); CI once hung in these tests past its limit. UDP on
+    loopback is the same DDS, with nothing shared between processes but sockets. The discovery range
+    is SUBNET because rmw_fastrtps's LOCALHOST range turns shared memory back on; the profile's
+    interface whitelist keeps it on loopback."""
     os.environ.setdefault("GABL_TEST_DOMAIN", str(random.SystemRandom().randint(20, 200)))
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"
+    os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(FASTDDS_PROFILE)
     os.environ.pop("ROS_LOCALHOST_ONLY", None)   # deprecated in Jazzy; the range above replaces it
     os.environ.update(isolated_ros_env(int(os.environ["GABL_TEST_DOMAIN"])))
     return dict(os.environ)

@@ -40,7 +40,7 @@ def resolve(install: Path, exe: str) -> Path:
     code = ("from ament_index_python.packages import get_package_prefix; "
             "print(get_package_prefix('gabl_ros'))")
     prefix = subprocess.run([sys.executable, "-c", code], env=ros2_run_env(install), capture_output=True,
-                            text=True, check=True).stdout.strip()
+                            text=True, check=True, timeout=60).stdout.strip()
     assert Path(prefix) == install / "gabl_ros"
     path = Path(prefix) / "lib" / "gabl_ros" / exe
     assert path.is_file() and os.access(path, os.X_OK), f"{path} is not an executable"

@@ -47,6 +47,7 @@ class Client:
         from visualization_msgs.msg import MarkerArray
 
         from gabl_ros.conversions import qos
+        from gabl_ros.entry import SpinThread
         rf.ros_env()
         rclpy.init()
         self.node = rclpy.create_node("gabl_test_client")
@@ -62,10 +63,7 @@ class Client:
         sub(MarkerArray, "/bronchoscope/markers", lambda m: self.markers.append(m), qos("reliable", 1, "transient_local"))
         sub(DiagnosticArray, "/diagnostics", self._on_diag, qos("reliable", 10))
         self.reset = self.node.create_client(Trigger, "/localizer/reset")
-        self.executor = rclpy.executors.SingleThreadedExecutor()
-        self.executor.add_node(self.node)
-        self.spinner = threading.Thread(target=self.executor.spin, daemon=True)
-        self.spinner.start()
+        self.spin = SpinThread(self.node)
 
     def _on_diag(self, msg):
         for st in msg.status:
@@ -116,9 +114,9 @@ class Client:
         return [stamp_to_ns(m.header.stamp) for m in list(self.poses)]
 
     def close(self):
-        self.executor.shutdown()
-        self.node.destroy_node()
+        ended = self.spin.close()
         rclpy.try_shutdown()
+        assert ended, "the client's executor thread did not end in 5 s"
 
 
 @pytest.fixture(scope="module")

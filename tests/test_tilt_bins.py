@@ -72,3 +72,14 @@ def test_table_partitions_the_frames_into_bins(tilted_case):
     assert first[0] == "0-5" and float(first[2]) == pytest.approx(1.5) and float(first[3]) == 100.0
     assert float(first[4]) == pytest.approx(3.0)
     assert last[0] == "0-180" and float(last[1]) == 100.0 and float(last[3]) == pytest.approx(100 * 3 / 6, abs=0.05)
+
+
+def test_a_case_missing_a_file_is_a_clear_error(tilted_case, tmp_path, monkeypatch, capsys):
+    case = tmp_path / "case_0000"
+    case.mkdir()
+    for f in ("meta.json", "prior.npz", "poses.npy", "rgb.npy"):   # no depth.npy
+        (case / f).symlink_to(tilted_case[0] / f)
+    monkeypatch.setattr("sys.argv", ["tilt_bins.py", str(tmp_path)])
+    assert _probe().main() == 2
+    err = capsys.readouterr().err
+    assert "lacks depth.npy" in err and "gabl simulate" in err and "Traceback" not in err

@@ -77,11 +77,7 @@ class Case:
 
     def __init__(self, path: Path, model: ModelConf, clip: ClipConf):
         self.path = path
-        need = ["meta.json", "rgb.npy", "depth.npy", "poses.npy", "prior.npz"]
-        missing = [n for n in need if not (path / n).is_file()]
-        if missing:
-            raise GablError(f"case {path} lacks {', '.join(missing)}",
-                            "point --data at a folder written by `gabl simulate` (re-run it if it was interrupted)")
+        require_case_files(path, TRAIN_FILES)
         self.meta = json.loads((path / "meta.json").read_text())
         self.rgb = np.load(path / "rgb.npy", mmap_mode="r")
         self.depth = np.load(path / "depth.npy", mmap_mode="r")
@@ -126,6 +122,17 @@ class Case:
 
     def __len__(self) -> int:
         return len(self.poses)
+
+
+TRAIN_FILES = ("meta.json", "rgb.npy", "depth.npy", "poses.npy", "prior.npz")
+
+
+def require_case_files(case: Path, names: tuple[str, ...]) -> None:
+    """GablError naming the files of `names` that the case folder lacks (train, evaluate, probes)."""
+    missing = [n for n in names if not (case / n).is_file()]
+    if missing:
+        raise GablError(f"case {case} lacks {', '.join(missing)}",
+                        "point at a folder written by `gabl simulate` (re-run it if it was interrupted)")
 
 
 def find_cases(data: Path) -> list[Path]:

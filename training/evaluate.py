@@ -27,7 +27,7 @@ import numpy as np
 
 from gabl_core.errors import GablError
 
-from .data import find_cases
+from .data import find_cases, require_case_files
 
 CASE_FILES = ("meta.json", "rgb.npy", "poses.npy", "prior.npz")
 COLUMNS = ("case", "estimate", "frames", "ATE_trans", "ATE_rot", "axis_err", "SR-5", "SR-10", "branch_acc", "track_%", "fps")
@@ -56,9 +56,7 @@ def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_
     from gabl_core.prior.bundle import PriorBundle
     from gabl_core.runtime import AnchorFilterConfig, FusionConfig, Localizer, prepare_image
 
-    missing = [f for f in CASE_FILES if not (case / f).is_file()]
-    if missing:
-        raise GablError(f"case {case} lacks {', '.join(missing)}", "regenerate it with `gabl simulate`")
+    require_case_files(case, CASE_FILES)
     try:
         rgb = np.load(case / "rgb.npy", mmap_mode="r")
         T_gt = np.load(case / "poses.npy")

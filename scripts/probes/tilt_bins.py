@@ -20,9 +20,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
+from gabl_core.errors import GablError  # noqa: E402
 from gabl_core.prior.bundle import PriorBundle  # noqa: E402
 from gabl_core.runtime import AnchorFilterConfig, Localizer, prepare_image  # noqa: E402
-from training.data import find_cases  # noqa: E402
+from training.data import find_cases, require_case_files  # noqa: E402
 from training.depth_oracle import retrieve  # noqa: E402
 
 BINS = [(0, 5), (5, 10), (10, 20), (20, 180)]
@@ -30,6 +31,7 @@ BINS = [(0, 5), (5, 10), (10, 20), (20, 180)]
 
 def frame_errors(case: Path, model: str | None = None, frames: int | None = None) -> tuple[np.ndarray, ...]:
     """-> (tilt deg, oracle error mm, model error mm), each [N], for the first `frames` frames of one case."""
+    require_case_files(case, ("rgb.npy", "depth.npy", "poses.npy", "prior.npz"))
     b = PriorBundle.load(case / "prior.npz")
     T = np.load(case / "poses.npy")[:frames]
     depth = np.load(case / "depth.npy", mmap_mode="r")[:len(T)].astype(np.float32)
@@ -61,8 +63,12 @@ def main() -> int:
     p.add_argument("--model", default=None, help="model folder (default: the shipped one)")
     p.add_argument("--frames", type=int, default=None, help="first N frames of each case")
     a = p.parse_args()
-    cases = find_cases(Path(a.data))
-    per_case = [frame_errors(case, a.model, a.frames) for case in cases]
+    try:
+        cases = find_cases(Path(a.data))
+        per_case = [frame_errors(case, a.model, a.frames) for case in cases]
+    except GablError as e:
+        print(f"tilt_bins: error: {e}", file=sys.stderr)
+        return 2
     tilt, e_oracle, e_model = (np.concatenate(x) for x in zip(*per_case))
     view_sets = PriorBundle.load(cases[-1] / "prior.npz").view_sets
     print(f"{a.data}: {len(tilt)} frames, view sets per prior: {view_sets}")
