@@ -11,6 +11,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "priors": ("gabl_core.prior.bench", "centerline accuracy, prior build time, lumen checks on real airways"),
     "simulate": ("gabl_core.sim.bench", "rendered frames per second and lumen clearance"),
     "model": ("training.bench_model", "per-frame onnxruntime latency of the presets"),
+    "train": ("training.bench_train", "seconds per training step at each precision (fp32, bf16)"),
     "ros": ("gabl_ros.bench", "publisher -> localizer node -> subscriber over real DDS"),
 }
 

@@ -8,7 +8,7 @@ source scripts/env.sh
 # A failed command leaves no half-written results file behind.
 trap 'rm -f "${out:-}.partial"' EXIT
 mkdir -p docs/results
-names=("$@"); [ ${#names[@]} -eq 0 ] && names=(model ros simulate priors airways)
+names=("$@"); [ ${#names[@]} -eq 0 ] && names=(model ros simulate priors airways train)
 for name in "${names[@]}"; do
   out=docs/results/bench_$name.txt
   echo "== gabl bench $name"

@@ -298,3 +298,33 @@ def test_init_may_split_the_log_variance(data, tmp_path, capsys):
     assert torch.allclose(p1, p2) and s2.shape == (3, 2) and torch.allclose(s2, s1[:, None].expand(3, 2))
     assert main(args + ["--out", str(tmp_path / "c"), "--init", str(tmp_path / "b" / "checkpoint.pt")]) == 2
     assert "trained with 2 log variances per pose head" in (err := capsys.readouterr().err) and "--logvar-parts 2" in err
+
+
+def test_precision_option(data, tmp_path, capsys):
+    """--precision bf16: the forward under bfloat16 autocast; the first step's losses are fp32's to
+    within bf16's rounding, the weights stay float32, and the choice is kept in the checkpoint."""
+    args = ["train", "--preset", "tiny", "--data", str(data), "--clip-len", "8", "--log-every", "1",
+            "--no-progress", "--steps", "1", "--seed", "3"]
+    assert main(args + ["--out", str(tmp_path / "a")]) == 0
+    assert main(args + ["--out", str(tmp_path / "b"), "--precision", "bf16"]) == 0
+    a, b = rows(tmp_path / "a")[0], rows(tmp_path / "b")[0]
+    for k in ("total", "coarse", "fine", "track", "match"):
+        assert float(b[k]) == pytest.approx(float(a[k]), rel=0.02), k
+    state = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)
+    assert state["train_conf"]["precision"] == "bf16"
+    assert all(v.dtype == torch.float32 for v in state["model"].values() if v.is_floating_point())
+    with pytest.raises(SystemExit):
+        main(args + ["--out", str(tmp_path / "c"), "--precision", "fp16"])
+    assert "invalid choice: 'fp16'" in capsys.readouterr().err
+
+
+def test_bench_train_times_both_precisions(tmp_path):
+    """`gabl bench train` (a rendered case, 512 anchors, short clips): a row per precision, fp32 the
+    reference, and bf16's first step from the same weights and batch agreeing with it (loss within 2%,
+    gradients' cosine > 0.99)."""
+    from training.bench_train import BenchConf, bench_preset
+    rows_ = bench_preset("realtime", BenchConf(steps=1, warmup=0, clips=1, clip_len=8), tmp_path, ("fp32", "bf16"))
+    assert [r["precision"] for r in rows_] == ["fp32", "bf16"]
+    assert all(r["s_per_step"] > 0 and r["frames_per_s"] > 0 for r in rows_)
+    assert rows_[0]["speedup"] == 1.0 and rows_[0]["grad_cosine"] == 1.0
+    assert rows_[1]["loss_rel_diff"] < 0.02 and rows_[1]["grad_cosine"] > 0.99

@@ -38,6 +38,13 @@ class TrainConf:
     loss_weights: tuple = (1.0, 1.0, 1.0, 1.0)   # coarse, fine, track, match: the paper's 1:1:1:1
     freeze_bn: bool = False   # BatchNorm layers normalise with their running statistics in training too,
                               # as the exported model does at inference (docs/model.md, "Train as it runs")
+    precision: str = "fp32"   # forward pass: "fp32", or "bf16" autocast (PRECISIONS)
+
+
+# "bf16": the forward under bfloat16 autocast, everything else float32. On a CPU with AMX or
+# AVX512-BF16 (this machine) or a GPU it is ~1.7x faster per step (`gabl bench train`); elsewhere
+# bfloat16 is emulated and slower. The exported ONNX model is float32 either way.
+PRECISIONS = ("fp32", "bf16")
 
 
 def lr_at(step: int, conf: TrainConf) -> float:
@@ -47,8 +54,10 @@ def lr_at(step: int, conf: TrainConf) -> float:
     return conf.lr * (conf.min_lr_ratio + (1 - conf.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * p)))
 
 
-def _train_step_module(model):
-    """One nn.Module whose forward is the whole loss, so DistributedDataParallel sees every parameter."""
+def _train_step_module(model, precision: str = "fp32"):
+    """One nn.Module whose forward is the whole loss, so DistributedDataParallel sees every parameter.
+    precision "bf16": the forward under bfloat16 autocast (weights, gradients, optimiser and the losses
+    themselves stay float32; see PRECISIONS)."""
     import torch
 
     from gabl_core.model.losses import gabl_losses
@@ -61,14 +70,18 @@ def _train_step_module(model):
         def forward(self, batch: dict, keep: torch.Tensor, generator: torch.Generator, fine_anchor: str,
                     frame_coarse_weight: float = 0.0, loss_weights: tuple = (1.0, 1.0, 1.0, 1.0)):
             m = self.model
-            emb = torch.stack([m.encode_anchors(d, p, a) for d, p, a in batch["anchors"]])   # [C, K, D]
-            out = m(batch["rgb"], emb[batch["case_slot"]], batch["pose"], keep,
-                    batch["anchor_label"] if fine_anchor == "gt" else None)
-            losses = gabl_losses(m, out, batch, generator, frame_coarse_weight, emb[batch["case_slot"]],
-                                 dict(zip(("coarse", "fine", "track", "match"), loss_weights)))
+            device = batch["rgb"].device.type
+            with torch.autocast(device, dtype=torch.bfloat16, enabled=precision == "bf16"):
+                emb = torch.stack([m.encode_anchors(d, p, a) for d, p, a in batch["anchors"]])   # [C, K, D]
+                out = m(batch["rgb"], emb[batch["case_slot"]], batch["pose"], keep,
+                        batch["anchor_label"] if fine_anchor == "gt" else None)
+                losses = gabl_losses(m, out, batch, generator, frame_coarse_weight, emb[batch["case_slot"]],
+                                     dict(zip(("coarse", "fine", "track", "match"), loss_weights)))
             losses["anchor_acc"] = (out["anchor_index"] == batch["anchor_label"]).float().mean().detach()
             return losses
 
+    if precision not in PRECISIONS:
+        raise GablError(f"unknown precision '{precision}'", f"pass one of {', '.join(PRECISIONS)}")
     return TrainStep(model)
 
 
@@ -245,7 +258,7 @@ def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, r
         start = int(state["step"])
     elif resume and rank == 0:
         print(f"no checkpoint in {out}: starting from step 0", file=sys.stderr)
-    step_module = _train_step_module(model)
+    step_module = _train_step_module(model, train_conf.precision)
     if world > 1:
         step_module = torch.nn.parallel.DistributedDataParallel(step_module, device_ids=[device.index] if device.type == "cuda" else None)
     if rank == 0:
@@ -390,6 +403,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                         "(0: the paper's losses only)")
     p.add_argument("--freeze-bn", action="store_true",
                    help="BatchNorm uses its running statistics in training too, as the exported model does")
+    p.add_argument("--precision", choices=PRECISIONS, default=TrainConf.precision,
+                   help="forward pass precision: bf16 autocast is ~1.7x faster on CPUs with AMX/AVX512-BF16 and on GPUs "
+                        "(`gabl bench train`); weights and losses stay float32")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     p.add_argument("--no-progress", action="store_true")
     for s in ("gcn", "regressor", "tracker", "matcher"):
@@ -425,7 +441,7 @@ def main(argv: list[str], prog: str = "gabl train") -> int:
         print(f"note: clips of {args.clip_len} frames exceed the window {model_conf.transformer.window}", file=sys.stderr)
     train_conf = replace(TrainConf(), steps=args.steps, seed=args.seed, lr=args.lr, warmup=args.warmup,
                          checkpoint_every=args.checkpoint_every, log_every=args.log_every, fine_anchor=args.fine_anchor,
-                         frame_coarse_weight=args.frame_coarse_weight, freeze_bn=args.freeze_bn,
+                         frame_coarse_weight=args.frame_coarse_weight, freeze_bn=args.freeze_bn, precision=args.precision,
                          loss_weights=_loss_weights(args.loss_weights))
     if args.freeze_bn and args.init is None and not args.resume:
         raise GablError("--freeze-bn keeps the running statistics of the weights it starts from; from scratch "

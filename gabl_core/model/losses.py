@@ -49,6 +49,8 @@ def gabl_losses(model, out: dict, batch: dict, generator: torch.Generator | None
     (needed when frame_coarse_weight > 0); weights: per-loss weights of the total (default 1 each, the
     paper's) -> {"coarse", "fine", "track", "match", "coarse_frame", "total"} scalars (switched-off parts
     are absent; each part is reported unweighted)."""
+    # The losses are taken in float32 whatever the forward's precision (training with --precision bf16).
+    out = {k: v.float() if torch.is_tensor(v) and v.is_floating_point() else v for k, v in out.items()}
     target = batch.get("anchor_target")
     target = (batch["anchor_label"] if target is None else target).flatten(0, 1)
     losses = {"coarse": F.cross_entropy(out["anchor_logits"].flatten(0, 1), target)}
@@ -68,11 +70,11 @@ def gabl_losses(model, out: dict, batch: dict, generator: torch.Generator | None
         z_depth = model.encode_depth(depth)
         pose = batch["match_pose"].flatten(0, 1)
         labels = match_labels(pose, pose[j])
-        losses["match"] = F.binary_cross_entropy_with_logits(model.matcher(z_rgb, z_depth), labels)
+        losses["match"] = F.binary_cross_entropy_with_logits(model.matcher(z_rgb, z_depth).float(), labels)
     weights = weights or {}
     total = sum(weights.get(k, 1.0) * v for k, v in losses.items())
     if frame_coarse_weight > 0:
-        frame_logits = coarse_logits(out["z_rgb"], anchor_embedding[:, None])   # [B, S, K]
+        frame_logits = coarse_logits(out["z_rgb"], anchor_embedding[:, None]).float()   # [B, S, K]
         losses["coarse_frame"] = F.cross_entropy(frame_logits.flatten(0, 1), target)
         total = total + frame_coarse_weight * losses["coarse_frame"]
     losses["total"] = total
