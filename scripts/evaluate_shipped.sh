@@ -4,9 +4,9 @@
 # split on spaces, no quoting).
 # Reproduce the data first (see docs/model_card.md):
 #   gabl simulate --cases 4 --frames 1800 --seed 5000 --size 128 --out data/eval_procedural_60s
-#   gabl simulate --airways data/real_airways.txt --frames 1800 --seed 7000 --size 128 --out data/eval_real_60s
+#   gabl simulate --airways config/real_airways.txt --frames 1800 --seed 7000 --size 128 --out data/eval_real_60s
 #   gabl simulate --cases 4 --frames 300 --seed 5000 --size 128 --out data/eval_procedural    # the first, short sets
-#   gabl simulate --airways data/real_airways.txt --frames 300 --seed 7000 --size 128 --out data/eval_real
+#   gabl simulate --airways config/real_airways.txt --frames 300 --seed 7000 --size 128 --out data/eval_real
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh

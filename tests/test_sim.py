@@ -277,3 +277,30 @@ def test_specialised_shader_renders_as_pyrenders_own(y_case):
                 imgs.append(np.stack([r.render(T)[0] for T in poses]).astype(int))
         assert imgs[0].mean() > 10  # lit, not black
         assert np.abs(imgs[0] - imgs[1]).max() <= 1
+
+
+def test_airway_lists_resolve_relative_paths_against_their_folder(tmp_path, monkeypatch):
+    from gabl_core.sim.cli import _airway_list
+    (tmp_path / "lists").mkdir()
+    lst = tmp_path / "lists" / "airways.txt"
+    lst.write_text(f"../a/one.ply\n{tmp_path / 'two.ply'}\n")
+    monkeypatch.chdir(tmp_path / "lists")   # not where the list's paths are relative to
+    assert _airway_list(str(lst)) == [str(tmp_path / "a" / "one.ply"), str(tmp_path / "two.ply")]
+    assert _airway_list("x.ply,y.ply") == ["x.ply", "y.ply"]   # a comma list: as given
+    (tmp_path / "empty.txt").write_text("\n")
+    with pytest.raises(GablError, match="lists no airways"):
+        _airway_list(str(tmp_path / "empty.txt"))
+
+
+def test_the_real_airway_list_names_every_real_airway():
+    """config/real_airways.txt (the real-CT test set of docs/model_card.md): the 7 airways of
+    ../shared/airways in the order the published test figures were made with (it fixes each one's seed)."""
+    from gabl_core.airway.bench import real_airway_paths
+    from gabl_core.sim.cli import _airway_list
+    repo = Path(__file__).resolve().parents[1]
+    shared = repo.parent / "shared" / "airways"
+    if not shared.is_dir():
+        pytest.skip("../shared/airways is absent")
+    listed = [Path(p).resolve() for p in _airway_list(str(repo / "config" / "real_airways.txt"))]
+    assert listed == [p.resolve() for p in real_airway_paths(shared)]
+    assert len(listed) == 7

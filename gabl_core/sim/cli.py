@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 from ..errors import GablError
@@ -14,7 +15,7 @@ def parser(prog: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description=__doc__)
     src = p.add_mutually_exclusive_group()
     src.add_argument("--airway", help="airway mask/mesh file, or a folder from `gabl airway generate`")
-    src.add_argument("--airways", help="a text file with one airway path per line (or a comma-separated list)")
+    src.add_argument("--airways", help="a text file with one airway path per line, relative ones relative to the file (or a comma-separated list)")
     src.add_argument("--cases", type=int, help="N procedural airways with seeds SEED..SEED+N-1")
     p.add_argument("--prior", help="the airway's prior bundle (built when not given; one --airway only)")
     p.add_argument("--target", help="drive to this point: X,Y,Z in mm (CT frame) or a file of 3 numbers")
@@ -57,8 +58,13 @@ def parse_target(text: str | None) -> tuple[float, float, float] | None:
 
 
 def _airway_list(text: str) -> list[str]:
+    """--airways: a file with one path per line (relative ones are relative to the file's folder, so a
+    list works from any directory: config/real_airways.txt), or a comma-separated list."""
     p = Path(text)
-    items = p.read_text().split() if p.is_file() else [t for t in text.split(",") if t]
+    if p.is_file():
+        items = [line if Path(line).is_absolute() else os.path.normpath(p.parent / line) for line in p.read_text().split()]
+    else:
+        items = [t for t in text.split(",") if t]
     if not items:
         raise GablError(f"--airways {text} lists no airways", "give a file with one path per line")
     return items
