@@ -27,7 +27,8 @@ def ros_env() -> dict[str, str]:
 
     Why not the shared-memory transport: it keeps port mutexes and segments in /dev/shm across
     processes, the tests SIGKILL a child that does not stop, and Fast DDS is known to deadlock there
-    (eProsima/Fast-DDS#1144, ros2/rmw_fastrtps#908); CI once hung in these tests past its limit. UDP on
+    (eProsima/Fast-DDS#1144, ros2/rmw_fastrtps#908). CI once hung past its limit in test_node.py's
+    teardown or test_node_bag.py's first test, with no output to say where. UDP on
     loopback is the same DDS, with nothing shared between processes but sockets. The discovery range
     is SUBNET because rmw_fastrtps's LOCALHOST range turns shared memory back on; the profile's
     interface whitelist keeps it on loopback."""
