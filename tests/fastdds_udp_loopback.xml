@@ -6,6 +6,8 @@
       <transport_id>udp_loopback</transport_id>
       <type>UDPv4</type>
       <interfaceWhiteList><address>127.0.0.1</address></interfaceWhiteList>
+      <!-- unicast discovery reaches this many participants per initial peer (Fast DDS default 4) -->
+      <maxInitialPeersRange>32</maxInitialPeersRange>
     </transport_descriptor>
   </transport_descriptors>
   <participant profile_name="gabl_tests_udp_loopback" is_default_profile="true">

@@ -33,8 +33,12 @@ def ros_env() -> dict[str, str]:
     is SUBNET because rmw_fastrtps's LOCALHOST range turns shared memory back on; the profile's
     interface whitelist keeps it on loopback."""
     os.environ.setdefault("GABL_TEST_DOMAIN", str(random.SystemRandom().randint(20, 200)))
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"
-    os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(FASTDDS_PROFILE)
+    if os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp") == "rmw_fastrtps_cpp":
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"
+        for var in ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE"):   # Fast DDS 2, 3
+            os.environ[var] = str(FASTDDS_PROFILE)
+    else:   # another DDS: the profile means nothing to it, so keep discovery on this host
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     os.environ.pop("ROS_LOCALHOST_ONLY", None)   # deprecated in Jazzy; the range above replaces it
     os.environ.update(isolated_ros_env(int(os.environ["GABL_TEST_DOMAIN"])))
     return dict(os.environ)

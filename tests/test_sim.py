@@ -283,9 +283,10 @@ def test_airway_lists_resolve_relative_paths_against_their_folder(tmp_path, monk
     from gabl_core.sim.cli import _airway_list
     (tmp_path / "lists").mkdir()
     lst = tmp_path / "lists" / "airways.txt"
-    lst.write_text(f"../a/one.ply\n{tmp_path / 'two.ply'}\n")
-    monkeypatch.chdir(tmp_path / "lists")   # not where the list's paths are relative to
-    assert _airway_list(str(lst)) == [str(tmp_path / "a" / "one.ply"), str(tmp_path / "two.ply")]
+    lst.write_text(f"# real and generated\n../a/one.ply\n\n{tmp_path / 'two.ply'}\n  my airways/three.ply  \n")
+    monkeypatch.chdir(tmp_path)   # not where the list's paths are relative to
+    assert _airway_list(str(lst)) == [str(tmp_path / "a" / "one.ply"), str(tmp_path / "two.ply"),
+                                      str(tmp_path / "lists" / "my airways" / "three.ply")]
     assert _airway_list("x.ply,y.ply") == ["x.ply", "y.ply"]   # a comma list: as given
     (tmp_path / "empty.txt").write_text("\n")
     with pytest.raises(GablError, match="lists no airways"):

@@ -41,9 +41,9 @@ class TrainConf:
     precision: str = "fp32"   # forward pass: "fp32", or "bf16" autocast (PRECISIONS)
 
 
-# "bf16": the forward under bfloat16 autocast, everything else float32. On a CPU with AMX or
-# AVX512-BF16 (this machine) or a GPU it is ~1.7x faster per step (`gabl bench train`); elsewhere
-# bfloat16 is emulated and slower. The exported ONNX model is float32 either way.
+# "bf16": the forward under bfloat16 autocast; weights, gradients, AdamW and the loss reductions float32.
+# On this machine's CPU (AMX, AVX512-BF16) a step is 1.45x faster (`gabl bench train`); GPUs were not
+# measured; on a CPU without those instructions bfloat16 is emulated and slower. The export is float32.
 PRECISIONS = ("fp32", "bf16")
 
 
@@ -56,8 +56,8 @@ def lr_at(step: int, conf: TrainConf) -> float:
 
 def _train_step_module(model, precision: str = "fp32"):
     """One nn.Module whose forward is the whole loss, so DistributedDataParallel sees every parameter.
-    precision "bf16": the forward under bfloat16 autocast (weights, gradients, optimiser and the losses
-    themselves stay float32; see PRECISIONS)."""
+    precision "bf16": the model's forward, heads included, under bfloat16 autocast; weights, gradients,
+    the optimiser and the loss functions' inputs and reductions stay float32 (PRECISIONS)."""
     import torch
 
     from gabl_core.model.losses import gabl_losses
@@ -404,8 +404,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--freeze-bn", action="store_true",
                    help="BatchNorm uses its running statistics in training too, as the exported model does")
     p.add_argument("--precision", choices=PRECISIONS, default=TrainConf.precision,
-                   help="forward pass precision: bf16 autocast is ~1.7x faster on CPUs with AMX/AVX512-BF16 and on GPUs "
-                        "(`gabl bench train`); weights and losses stay float32")
+                   help="forward pass precision: bf16 autocast (1.45x faster per step on this project's AMX CPU, "
+                        "`gabl bench train`; slower where bfloat16 is emulated); weights and optimiser stay float32")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     p.add_argument("--no-progress", action="store_true")
     for s in ("gcn", "regressor", "tracker", "matcher"):

@@ -49,7 +49,8 @@ def gabl_losses(model, out: dict, batch: dict, generator: torch.Generator | None
     (needed when frame_coarse_weight > 0); weights: per-loss weights of the total (default 1 each, the
     paper's) -> {"coarse", "fine", "track", "match", "coarse_frame", "total"} scalars (switched-off parts
     are absent; each part is reported unweighted)."""
-    # The losses are taken in float32 whatever the forward's precision (training with --precision bf16).
+    # The loss functions take float32 inputs whatever the forward's precision (--precision bf16 computes
+    # the outputs, the matcher's and the frame-coarse logits in bfloat16; the reductions are float32).
     out = {k: v.float() if torch.is_tensor(v) and v.is_floating_point() else v for k, v in out.items()}
     target = batch.get("anchor_target")
     target = (batch["anchor_label"] if target is None else target).flatten(0, 1)

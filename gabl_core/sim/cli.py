@@ -58,11 +58,14 @@ def parse_target(text: str | None) -> tuple[float, float, float] | None:
 
 
 def _airway_list(text: str) -> list[str]:
-    """--airways: a file with one path per line (relative ones are relative to the file's folder, so a
-    list works from any directory: config/real_airways.txt), or a comma-separated list."""
+    """--airways: a file with one path per line (blank lines and '#' comments skipped; relative paths
+    are relative to the file's folder, so a list works from any directory: config/real_airways.txt),
+    or a comma-separated list (as given)."""
     p = Path(text)
     if p.is_file():
-        items = [line if Path(line).is_absolute() else os.path.normpath(p.parent / line) for line in p.read_text().split()]
+        lines = [ln.strip() for ln in p.read_text().splitlines()]
+        items = [ln if Path(ln).is_absolute() else os.path.normpath(p.parent / ln)
+                 for ln in lines if ln and not ln.startswith("#")]
     else:
         items = [t for t in text.split(",") if t]
     if not items:
