@@ -68,7 +68,7 @@ class SpinThread:
     close() stops the executor and joins the thread before it destroys the node, so that no entity
     is freed under a wait that the spinning thread still holds."""
 
-    def __init__(self, node):
+    def __init__(self, node: "rclpy.node.Node"):
         from rclpy.executors import SingleThreadedExecutor
         self.node = node
         self.executor = SingleThreadedExecutor(context=node.context)

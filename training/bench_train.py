@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from gabl_core.errors import GablError
+from gabl_core.model.presets import ModelConf
 
 
 @dataclass(frozen=True)
@@ -28,7 +29,8 @@ class BenchConf:
     threads: int = 0           # torch CPU threads (0: torch's default, all cores)
 
 
-def _case(preset, tmp: Path, frames: int) -> Path:
+def _case(preset: ModelConf, tmp: Path, frames: int) -> Path:
+    """One simulated procedural case (seed 0) at the preset's input size -> its folder."""
     from gabl_core.sim.dataset import CaseSpec, SimConf, simulate_case
     return simulate_case(CaseSpec(index=0, seed=0, frames=frames, airway_seed=0), tmp / "case_0000",
                          SimConf(size=preset.input_size))
@@ -48,7 +50,7 @@ def bench_preset(name: str, conf: BenchConf, tmp: Path, precisions: tuple[str, .
     from gabl_core.model.presets import get_preset
 
     from .data import Case, ClipConf, make_batch
-    from .train import _to_torch, _train_step_module
+    from .train import batch_to_torch, train_step_module
 
     mc = get_preset(name, skip_rgb=True)
     clip = ClipConf(clip_len=conf.clip_len, clips_per_batch=conf.clips)
@@ -57,12 +59,12 @@ def bench_preset(name: str, conf: BenchConf, tmp: Path, precisions: tuple[str, .
     print(f"simulated one '{name}' case ({len(case.prior.anchor_poses)} anchors) in {time.perf_counter() - t0:.1f} s", flush=True)
     torch.manual_seed(0)
     base = GABL(mc)
-    batch = _to_torch(make_batch([case], np.random.default_rng(0), mc, clip), "cpu")
+    batch = batch_to_torch(make_batch([case], np.random.default_rng(0), mc, clip), "cpu")
     keep = torch.zeros(batch["rgb"].shape[:2], dtype=torch.bool)
     rows, ref = [], None
     for precision in precisions:
         model = copy.deepcopy(base).train()
-        step = _train_step_module(model, precision)
+        step = train_step_module(model, precision)
         losses = step(batch, keep, torch.Generator().manual_seed(0), "gt", 1.0)
         losses["total"].backward()
         total, grads = float(losses["total"]), _grads(model)
@@ -70,7 +72,7 @@ def bench_preset(name: str, conf: BenchConf, tmp: Path, precisions: tuple[str, .
         times = []
         for i in range(conf.warmup + conf.steps):
             t = time.perf_counter()
-            b = _to_torch(make_batch([case], np.random.default_rng(i + 1), mc, clip), "cpu")
+            b = batch_to_torch(make_batch([case], np.random.default_rng(i + 1), mc, clip), "cpu")
             out = step(b, keep, torch.Generator().manual_seed(i + 1), "gt", 1.0)
             optim.zero_grad(set_to_none=True)
             out["total"].backward()

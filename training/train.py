@@ -54,7 +54,7 @@ def lr_at(step: int, conf: TrainConf) -> float:
     return conf.lr * (conf.min_lr_ratio + (1 - conf.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * p)))
 
 
-def _train_step_module(model, precision: str = "fp32"):
+def train_step_module(model, precision: str = "fp32"):
     """One nn.Module whose forward is the whole loss, so DistributedDataParallel sees every parameter.
     precision "bf16": the model's forward, heads included, under bfloat16 autocast; weights, gradients,
     the optimiser and the loss functions' inputs and reductions stay float32 (PRECISIONS)."""
@@ -85,7 +85,8 @@ def _train_step_module(model, precision: str = "fp32"):
     return TrainStep(model)
 
 
-def _to_torch(batch: dict, device):
+def batch_to_torch(batch: dict, device) -> dict:
+    """A batch of training.data.make_batch (numpy) -> the same keys as torch tensors on `device`."""
     import torch
     out = {k: torch.as_tensor(v, device=device) for k, v in batch.items() if k != "anchors"}
     out["anchors"] = [tuple(torch.as_tensor(x, device=device) for x in a) for a in batch["anchors"]]
@@ -258,7 +259,7 @@ def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, r
         start = int(state["step"])
     elif resume and rank == 0:
         print(f"no checkpoint in {out}: starting from step 0", file=sys.stderr)
-    step_module = _train_step_module(model, train_conf.precision)
+    step_module = train_step_module(model, train_conf.precision)
     if world > 1:
         step_module = torch.nn.parallel.DistributedDataParallel(step_module, device_ids=[device.index] if device.type == "cuda" else None)
     if rank == 0:
@@ -298,7 +299,7 @@ def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, r
     for step in range(start, train_conf.steps):
         rng = np.random.default_rng([train_conf.seed, rank, step])
         gen = torch.Generator().manual_seed(int(rng.integers(2 ** 62)))
-        batch = _to_torch(make_batch(cases, rng, model_conf, clip_conf), device)
+        batch = batch_to_torch(make_batch(cases, rng, model_conf, clip_conf), device)
         B, S = batch["rgb"].shape[:2]
         keep = (torch.rand(B, S, generator=gen) < model_conf.pose_keep_prob).to(device)
         for g in optim.param_groups:
