@@ -1,8 +1,10 @@
 """The localizer node in its own process over real DDS: outputs, bad input, bursts, resets, start errors."""
 from __future__ import annotations
 
+import os
 import threading
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -270,6 +272,14 @@ def _start_error(*params, timeout=60):
     finally:
         proc.stop()
     return proc.proc.returncode, proc.output
+
+
+def test_the_tests_dds_maps_no_shared_memory(node, client):
+    """Fast DDS runs on UDP loopback alone here (ros_fixtures.ros_env): neither the node's process nor
+    this one maps a Fast DDS shared-memory segment (with the LOCALHOST range both would)."""
+    for pid in (node.proc.pid, os.getpid()):
+        maps = Path(f"/proc/{pid}/maps").read_text()
+        assert "/dev/shm/fastrtps" not in maps, f"process {pid} maps Fast DDS shared memory"
 
 
 def test_missing_prior_is_a_clear_error():

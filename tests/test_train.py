@@ -328,3 +328,30 @@ def test_bench_train_times_both_precisions(tmp_path):
     assert all(r["s_per_step"] > 0 and r["frames_per_s"] > 0 for r in rows_)
     assert rows_[0]["speedup"] == 1.0 and rows_[0]["grad_cosine"] == 1.0
     assert rows_[1]["loss_rel_diff"] < 0.02 and rows_[1]["grad_cosine"] > 0.99
+
+
+def test_bf16_runs_the_convolutions_in_bfloat16(data):
+    """The precision reaches the model: under "bf16" the encoders' convolutions compute in bfloat16,
+    under "fp32" in float32 (a switch that did nothing would pass the loss-agreement tests)."""
+    import numpy as np
+
+    from gabl_core.model.gabl import GABL
+    from gabl_core.model.presets import get_preset
+    from training.data import Case, ClipConf, find_cases, make_batch
+    from training.train import batch_to_torch, train_step_module
+    mc = get_preset("tiny")
+    clip = ClipConf(clip_len=8, clips_per_batch=1)
+    cases = [Case(p, mc, clip) for p in find_cases(data)]
+    batch = batch_to_torch(make_batch(cases, np.random.default_rng(0), mc, clip), "cpu")
+    keep = torch.zeros(batch["rgb"].shape[:2], dtype=torch.bool)
+    model = GABL(mc)
+    seen = []
+    convs = [m for m in model.modules() if isinstance(m, torch.nn.Conv2d)]
+    hooks = [c.register_forward_hook(lambda mod, inp, out: seen.append(out.dtype)) for c in convs]
+    for precision, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
+        seen.clear()
+        losses = train_step_module(model, precision)(batch, keep, torch.Generator().manual_seed(0), "gt")
+        assert seen and set(seen) == {dtype}, (precision, set(seen))
+        assert losses["total"].dtype == torch.float32
+    for h in hooks:
+        h.remove()
