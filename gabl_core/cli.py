@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("gabl_core.sim.cli", "virtual bronchoscopy: video with exact poses, datasets, bags"),
     "train": ("training.train", "train a GABL model (torch; torchrun for several processes)"),
     "export": ("training.export", "export a checkpoint to the two ONNX graphs"),
+    "import": ("training.import_onnx", "an exported model's ONNX graphs back to a torch checkpoint (to train on)"),
     "evaluate": ("training.evaluate", "accuracy of a model on simulated cases or a recorded bag"),
     "diagnose": ("training.diagnose", "does a trained checkpoint use the images (collapse, image gain)"),
     "replay": ("bags.replay", "publish a rosbag2 MCAP with its original timing"),

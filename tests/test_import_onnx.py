@@ -1,0 +1,83 @@
+"""`gabl import`: exported ONNX graphs back to torch weights that compute what the graphs compute, and
+train on with `gabl train --init ... --freeze-bn`."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from gabl_core.cli import main
+from gabl_core.errors import GablError
+from gabl_core.model.gabl import GABL
+from gabl_core.model.presets import get_preset
+from model_data import make_dataset
+from training.export import export_model
+from training.import_onnx import check_against_onnx, import_model
+
+pytest.importorskip("onnxruntime")
+SHIPPED = Path(__file__).resolve().parents[1] / "gabl_core" / "models" / "realtime"
+
+
+def trained_like(conf) -> GABL:
+    """A model whose BatchNorms hold non-trivial running statistics and affine weights (as a trained one
+    does), so that folding them into the convolutions is really exercised."""
+    torch.manual_seed(1)
+    model = GABL(conf)
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.uniform_(-0.2, 0.2)
+    return model.eval()
+
+
+@pytest.mark.parametrize("overrides", [{}, {"skip_rgb": True}, {"use_regressor": False, "use_gcn": False}],
+                         ids=["paper_heads", "skip_rgb", "ablated"])
+def test_export_then_import_gives_the_same_function(tmp_path, overrides):
+    model = trained_like(get_preset("tiny", **overrides))
+    out = export_model(model, tmp_path / "m")
+    imported, info = import_model(out, seed=5)
+    assert info["max_abs_diff"] < 1e-4
+    assert {k.split(".")[0] for k in info["fresh"]} == {"matcher"}   # the training-only head
+    # the batched training-mode forward (eval BatchNorm, as --freeze-bn trains) agrees with the original's
+    rgb = torch.rand(1, 10, 3, model.conf.input_size, model.conf.input_size)
+    K = 6
+    adj = torch.diag(torch.ones(K - 1), 1)
+    adj = adj + adj.T
+    emb_args = (torch.rand(K, 1, model.conf.depth_size, model.conf.depth_size) * 30, torch.randn(K, 9), adj)
+    with torch.no_grad():
+        a, b = (m.eval()(rgb, m.encode_anchors(*emb_args)[None]) for m in (model, imported))
+    for k in ("anchor_logits", "z_video", "fine_pose", "track_pose"):
+        if k in a:
+            torch.testing.assert_close(b[k], a[k], atol=2e-5, rtol=1e-4)
+    # a corrupted import is caught by the check against onnxruntime
+    imported.transformer.layers[0].mlp.up.weight.data += 0.05
+    assert check_against_onnx(imported, out) > 1e-3
+
+
+def test_the_shipped_model_imports_and_trains(tmp_path, capsys):
+    """The shipped graphs -> a checkpoint whose re-export computes the shipped outputs; --init takes it."""
+    ckpt = tmp_path / "shipped.pt"
+    assert main(["import", str(SHIPPED), "--out", str(ckpt)]) == 0
+    assert "torch and onnxruntime agree" in capsys.readouterr().out
+    state = torch.load(ckpt, weights_only=False)
+    model = GABL(get_preset("realtime"))
+    model = GABL(type(model.conf).from_dict(state["model_conf"]))
+    model.load_state_dict(state["model"])
+    assert check_against_onnx(model, SHIPPED, frames=3) < 1e-4
+    # a few steps of fine-tuning from it, as the model card's recipe does
+    data = make_dataset(tmp_path / "data", cases=1, size=128, depth_size=64, num_anchors=8)
+    args = ["train", "--preset", "realtime", "--skip-rgb", "--pose-keep-prob", "0", "--freeze-bn", "--data", str(data),
+            "--out", str(tmp_path / "run"), "--init", str(ckpt), "--steps", "1", "--clip-len", "4",
+            "--no-progress", "--log-every", "1"]
+    assert main(args) == 0, capsys.readouterr().err
+    assert torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)["step"] == 1
+
+
+def test_a_folder_without_graphs_is_a_clear_error(tmp_path, capsys):
+    with pytest.raises(GablError, match="holds no anchor_encoder.onnx"):
+        import_model(tmp_path)
+    assert main(["import", str(tmp_path), "--out", str(tmp_path / "x.pt")]) == 2
+    assert "gabl export" in capsys.readouterr().err
+    assert not (tmp_path / "x.pt").exists()
