@@ -305,3 +305,26 @@ def test_the_real_airway_list_names_every_real_airway():
     listed = [Path(p).resolve() for p in _airway_list(str(repo / "config" / "real_airways.txt"))]
     assert listed == [p.resolve() for p in real_airway_paths(shared)]
     assert len(listed) == 7
+
+
+def test_positions_outside_the_wall_are_brought_back_inside():
+    """keep_inside: positions near the wall step away from it, positions outside the lumen step back
+    through it (stepping 'away' from the nearest wall point there goes further out: procedural seed 2128
+    failed so). All end at least the required distance inside."""
+    from gabl_core.sim.trajectory import LumenClearance, keep_inside
+
+    mesh, tree = y_airway()
+    clear = LumenClearance(mesh)
+    rng = np.random.default_rng(0)
+    centre = tree.points[rng.choice(len(tree.points), 60)]
+    direction = rng.normal(size=(60, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    r = tree.radii.min()
+    eye = centre + direction * np.linspace(0.5 * r, 1.3 * r, 60)[:, None]   # near the wall, on it, beyond it
+    before = clear.exact(eye)
+    assert (before < 0).any() and (before > 1.0).any()
+    moved, d = keep_inside(eye, centre, clear, 1.0, 0.5)
+    assert d.min() >= 1.0
+    np.testing.assert_allclose(d, clear.exact(moved))
+    ok = before >= 1.0 + 1e-3
+    np.testing.assert_array_equal(moved[ok], eye[ok])     # what was clear does not move

@@ -110,6 +110,30 @@ class LumenClearance:
         return out
 
 
+
+def keep_inside(eye: np.ndarray, centre: np.ndarray, clearance: "LumenClearance", need_mm: float,
+                margin_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """eye, centre: [N, 3] camera positions and their centerline points -> (eye moved where it was less than
+    need_mm inside the wall, its exact signed clearance [N]). A position still short after 10 steps restarts
+    from its centerline point; the caller decides what a position short after 20 means."""
+    eye = eye.copy()
+    d = clearance.exact(eye)
+    for attempt in range(20):
+        bad = d < need_mm + 1e-3
+        if not bad.any():
+            break
+        if attempt == 10:
+            eye[bad] = centre[bad]
+            d[bad] = clearance.exact(eye[bad])
+            continue
+        _, near = clearance.estimate(eye[bad])
+        # Away from the nearest wall point when inside; towards it (back through the wall) when outside.
+        away = (eye[bad] - near) * np.where(d[bad] < 0, -1.0, 1.0)[:, None]
+        away /= np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-9)
+        eye[bad] += np.maximum(need_mm + margin_mm - d[bad], 0.1)[:, None] * away
+        d[bad] = clearance.exact(eye[bad])
+    return eye, d
+
 def _refined(mesh: trimesh.Trimesh, max_edge_mm: float) -> trimesh.Trimesh:
     """The same surface with edges split to <= max_edge_mm (manifold3d), or the mesh as it is."""
     import manifold3d
@@ -329,20 +353,10 @@ def sample_trajectory(tree: CenterlineTree, clearance: LumenClearance, num_frame
     eye = centre + offset * factor[:, None]
     # Check exactly; where the centerline itself is near the wall (real, extracted centerlines),
     # step away from the nearest wall point until the camera is clear.
-    need_exact = conf.min_clearance_mm
-    d = clearance.exact(eye)
-    for _ in range(10):
-        bad = d < need_exact + 1e-3
-        if not bad.any():
-            break
-        _, near = clearance.estimate(eye[bad])
-        away = eye[bad] - near
-        away /= np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-9)
-        eye[bad] += np.maximum(need_exact + conf.clearance_margin_mm - d[bad], 0.1)[:, None] * away
-        d[bad] = clearance.exact(eye[bad])
-    if (d < need_exact).any():
-        raise AirwayError(f"{int((d < need_exact).sum())} camera positions could not be kept "
-                          f"{need_exact:g} mm inside the wall (the centerline leaves the lumen)",
+    eye, d = keep_inside(eye, centre, clearance, conf.min_clearance_mm, conf.clearance_margin_mm)
+    if (d < conf.min_clearance_mm).any():
+        raise AirwayError(f"{int((d < conf.min_clearance_mm).sum())} camera positions could not be kept "
+                          f"{conf.min_clearance_mm:g} mm inside the wall (the centerline leaves the lumen)",
                           "check the airway mesh and its centerline (`gabl prior show`)")
 
     # View: the tangent tilted by a smooth random angle (|tilt| <= max), then a smooth roll.
