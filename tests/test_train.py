@@ -306,7 +306,18 @@ def test_precision_option(data, tmp_path, capsys):
     args = ["train", "--preset", "tiny", "--data", str(data), "--clip-len", "8", "--log-every", "1",
             "--no-progress", "--steps", "1", "--seed", "3"]
     assert main(args + ["--out", str(tmp_path / "a")]) == 0
+    capsys.readouterr()
     assert main(args + ["--out", str(tmp_path / "b"), "--precision", "bf16"]) == 0
+    from training.train import native_bf16_cpu
+    # warned exactly where bfloat16 is emulated (Linux: the CPU flags say whether it is native)
+    assert ("no fast bfloat16" in capsys.readouterr().err) != native_bf16_cpu()
+    flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else None
+    if flags is not None:   # oneDNN's bfloat16 kernels need AVX512 (AVX512-BF16 and AMX run them natively)
+        words = set(flags.split())
+        if words & {"avx512_bf16", "amx_bf16"}:
+            assert native_bf16_cpu()
+        if "avx512bw" not in words:
+            assert not native_bf16_cpu()
     a, b = rows(tmp_path / "a")[0], rows(tmp_path / "b")[0]
     for k in ("total", "coarse", "fine", "track", "match"):
         assert float(b[k]) == pytest.approx(float(a[k]), rel=0.02), k

@@ -85,6 +85,22 @@ def train_step_module(model, precision: str = "fp32"):
     return TrainStep(model)
 
 
+def native_bf16_cpu() -> bool:
+    """Has oneDNN fast bfloat16 kernels for this CPU (AVX512 or newer; AVX512-BF16 and AMX run them natively)?"""
+    import torch
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def precision_warning(precision: str, device_type: str) -> str | None:
+    """A warning when bf16 would be slower than fp32: on a CPU without AVX512 oneDNN emulates bfloat16
+    (measured on an AVX2-only AMD EPYC: a training step 13 times slower, convolutions 15-20 times)."""
+    if precision != "bf16" or device_type != "cpu" or native_bf16_cpu():
+        return None
+    return ("warning: this CPU has no fast bfloat16 (no AVX512), so --precision bf16 is emulated "
+            "and much slower than fp32 here (13x per step on an AVX2 CPU); use --precision fp32 "
+            "(`gabl bench train` measures both)")
+
+
 def batch_to_torch(batch: dict, device) -> dict:
     """A batch of training.data.make_batch (numpy) -> the same keys as torch tensors on `device`."""
     import torch
@@ -260,6 +276,8 @@ def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, r
     elif resume and rank == 0:
         print(f"no checkpoint in {out}: starting from step 0", file=sys.stderr)
     step_module = train_step_module(model, train_conf.precision)
+    if rank == 0 and (warning := precision_warning(train_conf.precision, device.type)):
+        print(warning, file=sys.stderr)
     if world > 1:
         step_module = torch.nn.parallel.DistributedDataParallel(step_module, device_ids=[device.index] if device.type == "cuda" else None)
     if rank == 0:
@@ -405,8 +423,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--freeze-bn", action="store_true",
                    help="BatchNorm uses its running statistics in training too, as the exported model does")
     p.add_argument("--precision", choices=PRECISIONS, default=TrainConf.precision,
-                   help="forward pass precision: bf16 autocast (1.45x faster per step on this project's AMX CPU, "
-                        "`gabl bench train`; slower where bfloat16 is emulated); weights and optimiser stay float32")
+                   help="forward pass precision: bf16 autocast (1.45x faster per step on an AMX CPU, 13x slower on an "
+                        "AVX2-only one, where bfloat16 is emulated: `gabl bench train`); weights and optimiser stay float32")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     p.add_argument("--no-progress", action="store_true")
     for s in ("gcn", "regressor", "tracker", "matcher"):
