@@ -119,13 +119,17 @@ def keep_inside(eye: np.ndarray, centre: np.ndarray, clearance: "LumenClearance"
     eye = eye.copy()
     d = clearance.exact(eye)
     for attempt in range(20):
+        if attempt == 10:   # only what is really short restarts: a position within 1e-3 of need_mm is kept
+            stuck = d < need_mm
+            if not stuck.any():
+                break
+            eye[stuck] = centre[stuck]
+            d[stuck] = clearance.exact(eye[stuck])
         bad = d < need_mm + 1e-3
+        if attempt >= 10:
+            bad &= d < need_mm
         if not bad.any():
             break
-        if attempt == 10:
-            eye[bad] = centre[bad]
-            d[bad] = clearance.exact(eye[bad])
-            continue
         _, near = clearance.estimate(eye[bad])
         # Away from the nearest wall point when inside; towards it (back through the wall) when outside.
         away = (eye[bad] - near) * np.where(d[bad] < 0, -1.0, 1.0)[:, None]
