@@ -81,3 +81,8 @@ def test_a_folder_without_graphs_is_a_clear_error(tmp_path, capsys):
     assert main(["import", str(tmp_path), "--out", str(tmp_path / "x.pt")]) == 2
     assert "gabl export" in capsys.readouterr().err
     assert not (tmp_path / "x.pt").exists()
+    # a damaged graph file: named, not a traceback
+    for f in ("anchor_encoder.onnx", "frame_step.onnx"):
+        (tmp_path / f).write_bytes(b"not a graph")
+    with pytest.raises(GablError, match="anchor_encoder.onnx is not a readable ONNX graph"):
+        import_model(tmp_path)

@@ -210,12 +210,19 @@ def import_model(model_dir: Path, seed: int = 0, tolerance: float = 1e-3):
     if missing_files:
         raise GablError(f"{model_dir} holds no {', '.join(missing_files)}",
                         "pass a MODEL_DIR written by `gabl export` (e.g. gabl_core/models/realtime)")
-    graphs = [onnx.load(str(model_dir / f)) for f in GRAPHS]
+    graphs = []
+    for f in GRAPHS:
+        try:
+            graphs.append(onnx.load(str(model_dir / f)))
+        except Exception as e:  # noqa: BLE001 - protobuf raises several kinds on a damaged file
+            raise GablError(f"{model_dir / f} is not a readable ONNX graph ({type(e).__name__})",
+                            "export the model again with `gabl export`") from None
     meta = {p.key: p.value for p in graphs[1].metadata_props}
-    if "model_conf" not in meta:
-        raise GablError(f"{model_dir / GRAPHS[1]} has no model_conf metadata",
-                        "re-export it with `gabl export` of this version")
-    conf = ModelConf.from_dict(json.loads(meta["model_conf"]))
+    try:
+        conf = ModelConf.from_dict(json.loads(meta["model_conf"]))
+    except (KeyError, ValueError, TypeError):
+        raise GablError(f"{model_dir / GRAPHS[1]} has no readable model_conf metadata",
+                        "re-export it with `gabl export` of this version") from None
     torch.manual_seed(seed)
     model = GABL(conf)
     state, fresh = onnx_to_state_dict(model, graphs)

@@ -93,7 +93,7 @@ def native_bf16_cpu() -> bool:
 
 def precision_warning(precision: str, device_type: str) -> str | None:
     """A warning when bf16 would be slower than fp32: on a CPU without AVX512 oneDNN emulates bfloat16
-    (measured on an AVX2-only AMD EPYC: a training step 13 times slower, convolutions 15-20 times)."""
+    (measured on an AVX2-only AMD EPYC: a training step 13 times slower, docs/results/bf16_avx2_check.txt)."""
     if precision != "bf16" or device_type != "cpu" or native_bf16_cpu():
         return None
     return ("warning: this CPU has no fast bfloat16 (no AVX512), so --precision bf16 is emulated "

@@ -110,7 +110,6 @@ class LumenClearance:
         return out
 
 
-
 def keep_inside(eye: np.ndarray, centre: np.ndarray, clearance: "LumenClearance", need_mm: float,
                 margin_mm: float) -> tuple[np.ndarray, np.ndarray]:
     """eye, centre: [N, 3] camera positions and their centerline points -> (eye moved where it was less than
@@ -119,15 +118,11 @@ def keep_inside(eye: np.ndarray, centre: np.ndarray, clearance: "LumenClearance"
     eye = eye.copy()
     d = clearance.exact(eye)
     for attempt in range(20):
-        if attempt == 10:   # only what is really short restarts: a position within 1e-3 of need_mm is kept
+        if attempt == 10:   # only what is really short restarts (then the 1e-3 margin no longer applies)
             stuck = d < need_mm
-            if not stuck.any():
-                break
             eye[stuck] = centre[stuck]
             d[stuck] = clearance.exact(eye[stuck])
-        bad = d < need_mm + 1e-3
-        if attempt >= 10:
-            bad &= d < need_mm
+        bad = d < need_mm + (1e-3 if attempt < 10 else 0.0)
         if not bad.any():
             break
         _, near = clearance.estimate(eye[bad])
@@ -137,6 +132,7 @@ def keep_inside(eye: np.ndarray, centre: np.ndarray, clearance: "LumenClearance"
         eye[bad] += np.maximum(need_mm + margin_mm - d[bad], 0.1)[:, None] * away
         d[bad] = clearance.exact(eye[bad])
     return eye, d
+
 
 def _refined(mesh: trimesh.Trimesh, max_edge_mm: float) -> trimesh.Trimesh:
     """The same surface with edges split to <= max_edge_mm (manifold3d), or the mesh as it is."""
