@@ -56,6 +56,22 @@ def test_export_then_import_gives_the_same_function(tmp_path, overrides):
     assert check_against_onnx(imported, out) > 1e-3
 
 
+def test_norm_scale_init_puts_the_scale_back_into_the_batchnorm(tmp_path):
+    """--norm-scale init: the same function, each folded convolution at its initialisation's size."""
+    model = trained_like(get_preset("tiny"))
+    out = export_model(model, tmp_path / "m")
+    (plain, _), (scaled, info) = (import_model(out, seed=5, norm_scale=n) for n in ("identity", "init"))
+    assert info["max_abs_diff"] < 1e-4 and info["norm_scale"] == "init"
+    torch.manual_seed(5)
+    fresh = GABL(model.conf).state_dict()
+    a, b = plain.state_dict(), scaled.state_dict()
+    conv = "depth_encoder.stem.0.weight"          # folded with the BatchNorm stem.1
+    rms = b[conv].flatten(1).pow(2).mean(1).sqrt()
+    torch.testing.assert_close(rms, torch.full_like(rms, fresh[conv].pow(2).mean().sqrt().item()))
+    assert not torch.allclose(b["depth_encoder.stem.1.weight"], torch.ones(1))
+    torch.testing.assert_close(b[conv] * b["depth_encoder.stem.1.weight"][:, None, None, None], a[conv])
+
+
 def test_the_shipped_model_imports_and_trains(tmp_path, capsys):
     """The shipped graphs -> a checkpoint whose re-export computes the shipped outputs; --init takes it."""
     ckpt = tmp_path / "shipped.pt"

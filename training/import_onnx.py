@@ -8,6 +8,9 @@ the folded weights in the convolution and makes that BatchNorm the identity on i
 (mean 0, variance 1 - eps, scale 1, the folded bias as its shift). In eval mode, and in training with
 --freeze-bn (BatchNorm on its running statistics, the shipped recipe), that is the same function. In
 training with batch statistics it is not: fine-tune an imported model with --freeze-bn.
+`--norm-scale init` splits the fold again: each convolution back at its initialisation's RMS per output
+channel, the rest of the scale in its BatchNorm's weight. The same function, with the convolution weights
+at the size AdamW's steps were tuned for (docs/results/selection_val2.md, twelfth session, measures it).
 
 The RGB-depth Matcher is a training-only head, absent from the graphs: it starts from a fresh (seeded)
 initialisation. The import is checked: torch and onnxruntime must agree on random inputs, or it fails.
@@ -72,9 +75,20 @@ def _folded_norms(model) -> dict[str, str]:
     return pairs
 
 
-def onnx_to_state_dict(model, graphs: list) -> tuple[dict, list[str]]:
-    """model: a GABL of the graphs' configuration; graphs: the loaded ONNX protos -> (state dict for
-    `model`, the keys no graph holds, left at `model`'s initialisation)."""
+def _split_scale(folded: np.ndarray, fresh: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """folded: [C_out, C_in, k, k] conv weight with its BatchNorm's scale in it; fresh: the same conv's
+    initialisation -> (weight with each output channel at the initialisation's RMS, [C_out] scale for the
+    BatchNorm). weight * scale == folded."""
+    rms = np.sqrt((folded.reshape(len(folded), -1) ** 2).mean(1))
+    scale = np.where(rms > 0, rms / max(float(np.sqrt((fresh ** 2).mean())), 1e-12), 1.0).astype(folded.dtype)
+    return folded / scale[:, None, None, None], scale
+
+
+def onnx_to_state_dict(model, graphs: list, norm_scale: str = "identity") -> tuple[dict, list[str]]:
+    """model: a GABL of the graphs' configuration; graphs: the loaded ONNX protos; norm_scale: where a
+    folded BatchNorm's scale goes, 'identity' (all in the convolution) or 'init' (the convolution back at
+    its initialisation's size, the rest in the BatchNorm's weight) -> (state dict for `model`, the keys no
+    graph holds, left at `model`'s initialisation)."""
     import torch
     from onnx import numpy_helper
 
@@ -115,14 +129,19 @@ def onnx_to_state_dict(model, graphs: list) -> tuple[dict, list[str]]:
             path = _module_path(node.name)
             if node.op_type == "Conv":          # weight and bias of a conv with its BatchNorm folded in
                 conv = ".".join(path)
-                put(f"{conv}.weight", inits[names[0]])
                 norm = folded.get(conv)
-                if len(names) > 1:
+                if len(names) == 1:
+                    put(f"{conv}.weight", inits[names[0]])
+                else:
                     if norm is None:
                         raise GablError(f"the graph's '{conv}' has a bias but no BatchNorm follows it here",
                                         "import a MODEL_DIR written by `gabl export` of this version")
                     eps = dict(model.named_modules())[norm].eps
-                    put(f"{norm}.weight", np.ones_like(inits[names[1]]))
+                    weight, scale = inits[names[0]], np.ones_like(inits[names[1]])
+                    if norm_scale == "init":
+                        weight, scale = _split_scale(weight, target[f"{conv}.weight"].numpy())
+                    put(f"{conv}.weight", weight)
+                    put(f"{norm}.weight", scale)
                     put(f"{norm}.bias", inits[names[1]])
                     put(f"{norm}.running_mean", np.zeros_like(inits[names[1]]))
                     put(f"{norm}.running_var", np.full_like(inits[names[1]], 1.0 - eps))
@@ -197,7 +216,7 @@ def check_against_onnx(model, model_dir: Path, frames: int = 4, anchors: int = 3
     return worst
 
 
-def import_model(model_dir: Path, seed: int = 0, tolerance: float = 1e-3):
+def import_model(model_dir: Path, seed: int = 0, tolerance: float = 1e-3, norm_scale: str = "identity"):
     """MODEL_DIR -> (GABL with the graphs' weights, info dict). Fails if torch and onnxruntime disagree."""
     import onnx
     import torch
@@ -225,14 +244,14 @@ def import_model(model_dir: Path, seed: int = 0, tolerance: float = 1e-3):
                         "re-export it with `gabl export` of this version") from None
     torch.manual_seed(seed)
     model = GABL(conf)
-    state, fresh = onnx_to_state_dict(model, graphs)
+    state, fresh = onnx_to_state_dict(model, graphs, norm_scale)
     model.load_state_dict(state)
     diff = check_against_onnx(model, model_dir)
     if not diff <= tolerance:
         raise GablError(f"the imported weights differ from the graphs' (largest output difference {diff:.2e} > "
                         f"{tolerance:g})", "import a MODEL_DIR written by `gabl export` of this version")
     return model, {"model_dir": str(model_dir), "model_hash": meta.get("model_hash"), "max_abs_diff": diff,
-                   "fresh": fresh}
+                   "fresh": fresh, "norm_scale": norm_scale}
 
 
 def main(argv: list[str], prog: str = "gabl import") -> int:
@@ -240,11 +259,14 @@ def main(argv: list[str], prog: str = "gabl import") -> int:
     p.add_argument("model_dir", type=Path, help="MODEL_DIR from `gabl export` (e.g. gabl_core/models/realtime)")
     p.add_argument("--out", required=True, type=Path, help="checkpoint to write (atomically), e.g. data/runs/shipped.pt")
     p.add_argument("--seed", type=int, default=0, help="initialisation of the training-only parts (the matcher)")
+    p.add_argument("--norm-scale", choices=("identity", "init"), default="identity",
+                   help="where a folded BatchNorm's scale goes: all in the convolution ('identity'), or the "
+                        "convolution back at its initialisation's size and the rest in the BatchNorm ('init')")
     args = p.parse_args(argv)
     import torch
 
     from gabl_core.fileio import atomic_path
-    model, info = import_model(args.model_dir, args.seed)
+    model, info = import_model(args.model_dir, args.seed, norm_scale=args.norm_scale)
     state = {"model": model.state_dict(), "optim": None, "step": 0, "model_conf": model.conf.to_dict(),
              "train_conf": None, "clip_conf": None, "imported": info}
     args.out.parent.mkdir(parents=True, exist_ok=True)
