@@ -1,5 +1,6 @@
 """`gabl train`: a few steps on a synthetic dataset, resume, 2-process DDP (gloo), the paper preset."""
 import csv
+import json
 import os
 import subprocess
 import sys
@@ -170,6 +171,22 @@ def test_ablation_switches_train(data, tmp_path):
                  "--no-tracker", "--no-matcher"]) == 0
     r = rows(run)[0]
     assert r["fine"] == r["track"] == r["match"] == "" and float(r["coarse"]) > 0
+
+
+def test_several_data_folders_train_together(data, tmp_path, capsys):
+    """--data repeated: the cases of every folder; a case reached twice (here through a link) counts once."""
+    other = make_dataset(tmp_path / "other", cases=1)
+    (tmp_path / "links").mkdir()
+    (tmp_path / "links" / "again").symlink_to(other / "case_0000")
+    args = ["train", "--preset", "tiny", "--data", str(data), "--data", str(other), "--data", str(tmp_path / "links"),
+            "--out", str(tmp_path / "run"), "--clip-len", "8", "--steps", "1", "--no-progress"]
+    assert main(args) == 0
+    assert "3 cases" in capsys.readouterr().out
+    recorded = json.loads((tmp_path / "run" / "config.json").read_text())["data"]
+    assert recorded == [str(data), str(other), str(tmp_path / "links")]
+    # a missing folder among them is named
+    assert main(args[:5] + ["--data", str(tmp_path / "nowhere")] + args[9:]) == 2
+    assert "nowhere does not exist" in capsys.readouterr().err
 
 
 def test_bad_data_is_a_clear_error(tmp_path, capsys):

@@ -225,9 +225,10 @@ def set_batchnorm_training(model, training: bool) -> None:
             m.train(training)
 
 
-def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, resume: bool = False,
+def train(data: Path | list[Path], out: Path, model_conf, train_conf: TrainConf, clip_conf, resume: bool = False,
           progress: bool = True, init: Path | None = None) -> dict:
-    """Train; returns {"step", "frames_per_s", "losses"} of the last logged window (rank 0).
+    """Train on the cases of one or several dataset folders; returns {"step", "frames_per_s", "losses"} of
+    the last logged window (rank 0).
 
     init: a checkpoint whose weights start this run (fine-tuning or continuing across sessions with a
     new schedule: fresh optimiser, step 0); `resume` continues this run's own checkpoint instead.
@@ -247,7 +248,10 @@ def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, r
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
 
-    cases = [Case(p, model_conf, clip_conf) for p in find_cases(data)]
+    folders = [Path(d) for d in (data if isinstance(data, (list, tuple)) else [data])]
+    # A case reached through two folders (or links) is trained on once.
+    paths = list(dict.fromkeys(p.resolve() for d in folders for p in find_cases(d)))
+    cases = [Case(p, model_conf, clip_conf) for p in paths]
     # The anchors a batch holds per case (all of them, or the drawn view sets'): stacked across cases.
     Ks = {c.prior.anchors_per_view * min(c.prior.view_sets, clip_conf.view_sets_per_batch) for c in cases}
     if len(Ks) > 1 and clip_conf.cases_per_batch > 1:
@@ -287,7 +291,8 @@ def train(data: Path, out: Path, model_conf, train_conf: TrainConf, clip_conf, r
         print(f"{len(cases)} cases, {world} process(es), {clip_conf.clips_per_batch} clips x {clip_conf.clip_len} "
               f"frames per process per step, steps {start} -> {train_conf.steps}")
         (out / "config.json").write_text(json.dumps({"model": model_conf.to_dict(), "train": asdict(train_conf),
-                                                      "clip": asdict(clip_conf), "world_size": world}, indent=1))
+                                                      "clip": asdict(clip_conf), "world_size": world,
+                                                      "data": [str(d) for d in folders]}, indent=1))
     log_path = out / "log.csv"
     fields = ["step", "total", "coarse", "fine", "track", "match", "coarse_frame", "anchor_acc", "lr", "frames_per_s", "elapsed_s"]
     log_file = None
@@ -383,7 +388,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     from .data import ClipConf
     p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", default="realtime", help="model preset (gabl_core/model/presets.py)")
-    p.add_argument("--data", required=True, type=Path, help="dataset folder written by `gabl simulate`")
+    p.add_argument("--data", required=True, type=Path, action="append",
+                   help="dataset folder written by `gabl simulate`; repeat to train on several (e.g. clips from "
+                        "the start and clips --start-s 0,60 in: docs/model_card.md)")
     p.add_argument("--out", required=True, type=Path, help="RUN_DIR: checkpoint.pt, log.csv, config.json")
     p.add_argument("--steps", type=int, default=TrainConf.steps)
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
