@@ -9,8 +9,9 @@ the folded weights in the convolution and makes that BatchNorm the identity on i
 --freeze-bn (BatchNorm on its running statistics, the shipped recipe), that is the same function. In
 training with batch statistics it is not: fine-tune an imported model with --freeze-bn.
 `--norm-scale init` splits the fold again: each convolution back at its initialisation's RMS per output
-channel, the rest of the scale in its BatchNorm's weight. The same function, with the convolution weights
-at the size AdamW's steps were tuned for (docs/results/selection_val2.md, twelfth session, measures it).
+channel, the rest of the scale in its BatchNorm's weight. The same function in another parametrisation,
+so AdamW's steps have the relative size they had in training from scratch. On 400-step continuations of
+the shipped model it made no difference (docs/results/selection_val2.md, twelfth session).
 
 The RGB-depth Matcher is a training-only head, absent from the graphs: it starts from a fresh (seeded)
 initialisation. The import is checked: torch and onnxruntime must agree on random inputs, or it fails.
