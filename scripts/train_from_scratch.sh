@@ -18,7 +18,7 @@ out=$1; shift
 data=()
 for d in "$@"; do data+=(--data "$d"); done
 steps_a=${STEPS_A:-500}
-steps_b=${STEPS_B:-2000}
+steps_b=${STEPS_B:-2400}
 lr_b=${LR_B:-2e-4}
 seed=${SEED:-41}
 # Without this, torch's OpenMP threads spin-wait beside any other process (10 s per step instead of 2).
