@@ -6,7 +6,8 @@
 #   stage B: from A's weights with --freeze-bn, so training computes what the exported graph computes.
 # Usage: bash scripts/train_from_scratch.sh OUT DATA [DATA ...]
 #   DATA: `gabl simulate` folders; keep clips from the start of the procedure among them (README,
-#   "Training data of your own"). STEPS_A, STEPS_B, LR_B, SEED override the defaults below.
+#   "Training data of your own"). STEPS_A, STEPS_B, LR_B, SEED override the defaults below; PRESET and
+#   TRAIN_ARGS (more `gabl train` options, split on spaces) are for quick checks (tests/test_train.py).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -21,9 +22,10 @@ steps_a=${STEPS_A:-500}
 steps_b=${STEPS_B:-2400}
 lr_b=${LR_B:-2e-4}
 seed=${SEED:-41}
+read -r -a extra <<< "${TRAIN_ARGS:-}"
 # Without this, torch's OpenMP threads spin-wait beside any other process (10 s per step instead of 2).
 export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}
-flags=(--preset realtime --skip-rgb --frame-coarse-weight 1 --pose-keep-prob 0 --no-progress)
+flags=(--preset "${PRESET:-realtime}" "${extra[@]}" --skip-rgb --frame-coarse-weight 1 --pose-keep-prob 0 --no-progress)
 gabl train "${flags[@]}" "${data[@]}" --out "$out/stage_a" --steps "$steps_a" --warmup 50 --seed "$seed"
 gabl train "${flags[@]}" --freeze-bn "${data[@]}" --out "$out/stage_b" --init "$out/stage_a/checkpoint.pt" \
   --steps "$steps_b" --lr "$lr_b" --warmup 20 --seed "$((seed + 1))"

@@ -383,3 +383,25 @@ def test_bf16_runs_the_convolutions_in_bfloat16(data):
         assert losses["total"].dtype == torch.float32
     for h in hooks:
         h.remove()
+
+
+def test_the_from_scratch_recipe_chains_its_two_stages_and_exports(data, tmp_path):
+    """scripts/train_from_scratch.sh (the model card's planned recipe): stage A from random weights with
+    batch statistics, stage B from A's weights with --freeze-bn, then the two ONNX graphs."""
+    env = dict(os.environ, STEPS_A="2", STEPS_B="2", PRESET="tiny", TRAIN_ARGS="--clip-len 8", OMP_NUM_THREADS="1")
+    script = REPO / "scripts" / "train_from_scratch.sh"
+    res = subprocess.run(["bash", str(script), str(tmp_path / "run"), str(data)], env=env, capture_output=True,
+                         text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    a, b = (torch.load(tmp_path / "run" / s / "checkpoint.pt", weights_only=False) for s in ("stage_a", "stage_b"))
+    assert (a["step"], b["step"]) == (2, 2)
+    assert a["train_conf"]["freeze_bn"] is False and b["train_conf"]["freeze_bn"] is True
+    assert a["model_conf"]["pose_keep_prob"] == b["model_conf"]["pose_keep_prob"] == 0
+    # B started from A: it kept A's running statistics (random weights would have 0 and 1)
+    stats = [k for k in a["model"] if k.endswith("running_var")]
+    assert stats and all(torch.equal(a["model"][k], b["model"][k]) for k in stats)
+    assert not all(torch.equal(a["model"][k], torch.ones_like(a["model"][k])) for k in stats)
+    assert {p.name for p in (tmp_path / "run" / "model").glob("*.onnx")} == {"anchor_encoder.onnx", "frame_step.onnx"}
+    # without data it says how it is called
+    res = subprocess.run(["bash", str(script), str(tmp_path / "x")], env=env, capture_output=True, text=True)
+    assert res.returncode == 2 and "usage: bash scripts/train_from_scratch.sh OUT DATA" in res.stderr
