@@ -19,7 +19,7 @@ out=$1; shift
 data=()
 for d in "$@"; do data+=(--data "$d"); done
 steps_a=${STEPS_A:-500}
-steps_b=${STEPS_B:-2400}
+steps_b=${STEPS_B:-1500}
 lr_b=${LR_B:-2e-4}
 seed=${SEED:-41}
 read -r -a extra <<< "${TRAIN_ARGS:-}"
