@@ -79,6 +79,8 @@ def test_cli_table_json_and_errors(tmp_path, capsys):
         assert "do not fit its configuration" in capsys.readouterr().err
     assert not (tmp_path / "model").exists()
     assert main(args + ["--threads", "0"]) == 2
+    assert main(args + ["--clip-len", "1"]) == 2
+    assert "--clip-len >= 2" in capsys.readouterr().err
 
 
 def test_training_conditions_pose_tokens_and_batch_statistics(tmp_path):

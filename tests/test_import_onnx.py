@@ -83,12 +83,21 @@ def test_the_shipped_model_imports_and_trains(tmp_path, capsys):
     model.load_state_dict(state["model"])
     assert check_against_onnx(model, SHIPPED, frames=3) < 1e-4
     # a few steps of fine-tuning from it, as the model card's recipe does
-    data = make_dataset(tmp_path / "data", cases=1, size=128, depth_size=64, num_anchors=8)
+    data = make_dataset(tmp_path / "data", cases=2, size=128, depth_size=64, num_anchors=8)
     args = ["train", "--preset", "realtime", "--skip-rgb", "--pose-keep-prob", "0", "--freeze-bn", "--data", str(data),
             "--out", str(tmp_path / "run"), "--init", str(ckpt), "--steps", "1", "--clip-len", "4",
             "--no-progress", "--log-every", "1"]
     assert main(args) == 0, capsys.readouterr().err
     assert torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)["step"] == 1
+    # `gabl diagnose` reads it too (it holds no clip_conf), and resuming it is a clear error, not a traceback
+    assert main(["diagnose", "--checkpoint", str(ckpt), "--data", str(data), "--batches", "1", "--clip-len", "8"]) == 0
+    assert f"{ckpt} (step 0) on 2 cases" in capsys.readouterr().out
+    resumed = tmp_path / "resumed"
+    resumed.mkdir()
+    (resumed / "checkpoint.pt").write_bytes(ckpt.read_bytes())
+    assert main(args[:args.index("--out") + 1] + [str(resumed), "--resume", "--steps", "2", "--clip-len", "4",
+                                                "--no-progress"]) == 2
+    assert "train from it with --init" in capsys.readouterr().err
 
 
 def test_a_folder_without_graphs_is_a_clear_error(tmp_path, capsys):

@@ -148,6 +148,8 @@ def main(argv: list[str], prog: str = "gabl diagnose") -> int:
     p.add_argument("--data", required=True, type=Path, help="cases written by `gabl simulate` (at least 2)")
     p.add_argument("--batches", type=int, default=8, help="batches of training-shaped clips to average")
     p.add_argument("--max-cases", type=int, default=20, help="load at most this many cases")
+    p.add_argument("--clip-len", type=int, default=None,
+                   help="frames per clip (default: the checkpoint's training clips; 64 for one from `gabl import`)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--layers", action="store_true", help="also print what each Transformer block adds")
@@ -157,8 +159,8 @@ def main(argv: list[str], prog: str = "gabl diagnose") -> int:
                    help="BatchNorm normalises by each batch's statistics, as training does without --freeze-bn")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
-    if args.batches < 1 or args.max_cases < 2 or args.threads < 1:
-        raise GablError("--batches and --threads must be >= 1 and --max-cases >= 2", "pass larger values")
+    if args.batches < 1 or args.max_cases < 2 or args.threads < 1 or (args.clip_len is not None and args.clip_len < 2):
+        raise GablError("--batches and --threads must be >= 1, --max-cases and --clip-len >= 2", "pass larger values")
     import torch
 
     from .data import Case, ClipConf, find_cases
@@ -166,7 +168,11 @@ def main(argv: list[str], prog: str = "gabl diagnose") -> int:
     torch.set_num_threads(args.threads)
     model, state = load_trained(args.checkpoint)
     model_conf = model.conf
-    clip_conf = ClipConf(**{k: v for k, v in state.get("clip_conf", {}).items() if k in ClipConf.__dataclass_fields__})
+    # `gabl import` writes no clip_conf (None): the clips are then shaped as ClipConf's defaults.
+    saved = dict(state.get("clip_conf") or {})
+    if args.clip_len is not None:
+        saved["clip_len"] = args.clip_len
+    clip_conf = ClipConf(**{k: v for k, v in saved.items() if k in ClipConf.__dataclass_fields__})
     cases = [Case(c, model_conf, clip_conf) for c in find_cases(args.data)[:args.max_cases]]
     if not 0.0 <= args.pose_keep_prob <= 1.0:
         raise GablError(f"--pose-keep-prob must be in [0, 1] (got {args.pose_keep_prob})", "pass a probability")

@@ -271,6 +271,9 @@ def train(data: Path | list[Path], out: Path, model_conf, train_conf: TrainConf,
                   + (f"; switched off: {', '.join(k.removeprefix('use_') for k in off)}" if off else ""))
     if resume and ckpt_path.is_file():
         state = load_checkpoint(ckpt_path)
+        if state.get("optim") is None:
+            raise GablError(f"{ckpt_path} holds weights without an optimiser state (written by `gabl import`), "
+                            "so it cannot be resumed", "train from it with --init instead of --resume")
         if not _same_conf(state["model_conf"], model_conf):
             raise GablError(f"{ckpt_path} was trained with another model configuration",
                             "resume with the same --preset and switches, or choose another --out")
