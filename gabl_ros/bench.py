@@ -1,6 +1,7 @@
 """`gabl bench ros`: a publisher process -> the localizer node (own process) -> this process as the
 subscriber, over real DDS. Per setting: sustained pose rate, latency image stamp -> pose receipt
 (p50, p99), frames dropped, node CPU %. The publisher stamps each frame with the wall clock at publish.
+`--threads 1,2` runs every setting once per onnxruntime thread count (the node's `threads`), in one run.
 """
 from __future__ import annotations
 
@@ -60,7 +61,8 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def run_setting(name, size, reliability, model: Path, prior: Path, fps: float, seconds: float, env) -> dict:
+def run_setting(name, size, reliability, model: Path, prior: Path, fps: float, seconds: float, env,
+                threads: int) -> dict:
     import rclpy
     from geometry_msgs.msg import PoseStamped
 
@@ -69,8 +71,8 @@ def run_setting(name, size, reliability, model: Path, prior: Path, fps: float, s
     from .conversions import qos, stamp_to_ns
     from .procs import Child
     h, w = size or load_model(model, 1)[2].input_size
-    node = Child("localizer", ["-m", "gabl_ros.localizer", "--ros-args", "-p", f"prior:={prior}", "-p", f"model:={model}",
-                               "-p", f"qos_reliability:={reliability}"], env)
+    params = [f"prior:={prior}", f"model:={model}", f"qos_reliability:={reliability}", f"threads:={threads}"]
+    node = Child("localizer", ["-m", "gabl_ros.localizer", "--ros-args"] + [a for x in params for a in ("-p", x)], env)
     pub = None
     received: list[tuple[int, int]] = []
     sub_node = None
@@ -102,8 +104,8 @@ def run_setting(name, size, reliability, model: Path, prior: Path, fps: float, s
     lat = np.array([(r - s) / 1e6 for s, r in received]) if received else np.array([np.nan])
     stamps = np.array([s for s, _ in received])
     rate = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e9) if len(stamps) > 1 else 0.0
-    return {"setting": name, "image": f"{w}x{h}", "qos": reliability, "sent": sent, "poses": len(received),
-            "dropped": sent - len(received), "rate_hz": rate, "latency_p50_ms": float(np.percentile(lat, 50)),
+    return {"setting": name, "image": f"{w}x{h}", "qos": reliability, "threads": threads, "sent": sent,
+            "poses": len(received), "dropped": sent - len(received), "rate_hz": rate, "latency_p50_ms": float(np.percentile(lat, 50)),
             "latency_p99_ms": float(np.percentile(lat, 99)), "node_cpu_%": cpu}
 
 
@@ -114,6 +116,8 @@ def main(argv: list[str], prog: str = "gabl bench ros") -> int:
     p.add_argument("--fps", type=float, default=30.0, help="camera rate")
     p.add_argument("--seconds", type=float, default=10.0, help="duration per setting")
     p.add_argument("--only", type=int, nargs="+", help="run only these settings (0-based)")
+    p.add_argument("--threads", help="comma-separated onnxruntime thread counts for the node, each a run of every "
+                                     "setting (default: the node's default, config/localizer.yaml)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--publisher", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
@@ -131,6 +135,15 @@ def main(argv: list[str], prog: str = "gabl bench ros") -> int:
         raise GablError(f"--only {' '.join(map(str, bad))}: no such setting",
                         f"choose from 0..{len(SETTINGS) - 1} ({'; '.join(f'{i}: {s[0]}' for i, s in enumerate(SETTINGS))})")
 
+    from .localizer import PARAMS
+    default, _, (lo, hi) = PARAMS["threads"]
+    try:
+        threads = [int(t) for t in a.threads.split(",")] if a.threads else [int(default)]
+    except ValueError:
+        threads = [0]
+    if not all(lo <= t <= hi for t in threads):
+        raise GablError(f"--threads {a.threads}: not a list of thread counts in [{lo}, {hi}]", "pass e.g. --threads 1,2")
+
     from .entry import init_rclpy
     from .procs import isolated_ros_env
     model = a.model or default_model_dir()
@@ -143,8 +156,8 @@ def main(argv: list[str], prog: str = "gabl bench ros") -> int:
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
     rclpy = init_rclpy()
     try:
-        rows = [run_setting(*SETTINGS[i], model, prior, a.fps, a.seconds, env)
-                for i in (a.only if a.only is not None else range(len(SETTINGS)))]
+        rows = [run_setting(*SETTINGS[i], model, prior, a.fps, a.seconds, env, t)
+                for t in threads for i in (a.only if a.only is not None else range(len(SETTINGS)))]
     finally:
         rclpy.try_shutdown()
     emit({"fps": a.fps, "seconds": a.seconds, "model": str(model), "rows": rows},
