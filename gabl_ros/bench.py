@@ -1,7 +1,8 @@
 """`gabl bench ros`: a publisher process -> the localizer node (own process) -> this process as the
 subscriber, over real DDS. Per setting: sustained pose rate, latency image stamp -> pose receipt
 (p50, p99), frames dropped, node CPU %. The publisher stamps each frame with the wall clock at publish.
-`--threads 1,2` runs every setting once per onnxruntime thread count (the node's `threads`), in one run.
+The subscriber also takes /bronchoscope/path, as RViz showing the trajectory does. `--sweep NAME=V1,V2`
+runs every setting once per value of one node parameter (e.g. `threads=1,2`), all in one run.
 """
 from __future__ import annotations
 
@@ -62,7 +63,7 @@ def _cpu_s(pid: int) -> float:
 
 
 def run_setting(name, size, reliability, model: Path, prior: Path, fps: float, seconds: float, env,
-                threads: int) -> dict:
+                node_param: tuple[str, str] | None = None) -> dict:
     import rclpy
     from geometry_msgs.msg import PoseStamped
 
@@ -71,10 +72,13 @@ def run_setting(name, size, reliability, model: Path, prior: Path, fps: float, s
     from .conversions import qos, stamp_to_ns
     from .procs import Child
     h, w = size or load_model(model, 1)[2].input_size
-    params = [f"prior:={prior}", f"model:={model}", f"qos_reliability:={reliability}", f"threads:={threads}"]
+    from nav_msgs.msg import Path as PathMsg
+    params = [f"prior:={prior}", f"model:={model}", f"qos_reliability:={reliability}"]
+    params += [f"{node_param[0]}:={node_param[1]}"] if node_param else []
     node = Child("localizer", ["-m", "gabl_ros.localizer", "--ros-args"] + [a for x in params for a in ("-p", x)], env)
     pub = None
     received: list[tuple[int, int]] = []
+    paths: list[int] = []   # poses in each path message
     sub_node = None
     try:
         node.wait_for("localizing on", 120)
@@ -82,6 +86,8 @@ def run_setting(name, size, reliability, model: Path, prior: Path, fps: float, s
         sub_node.create_subscription(PoseStamped, "/bronchoscope/pose",
                                      lambda m: received.append((stamp_to_ns(m.header.stamp), time.time_ns())),
                                      qos("reliable", 100))
+        sub_node.create_subscription(PathMsg, "/bronchoscope/path", lambda m: paths.append(len(m.poses)),
+                                     qos("reliable", 10))
         pub = Child("camera", ["-m", "gabl_ros.bench", "--publisher", f"{h},{w},{fps},{seconds},{reliability}"], env)
         t_end = time.monotonic() + 60
         while "publishing" not in pub.output and time.monotonic() < t_end and pub.proc.poll() is None:
@@ -104,9 +110,10 @@ def run_setting(name, size, reliability, model: Path, prior: Path, fps: float, s
     lat = np.array([(r - s) / 1e6 for s, r in received]) if received else np.array([np.nan])
     stamps = np.array([s for s, _ in received])
     rate = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e9) if len(stamps) > 1 else 0.0
-    return {"setting": name, "image": f"{w}x{h}", "qos": reliability, "threads": threads, "sent": sent,
+    swept = {node_param[0]: node_param[1]} if node_param else {}
+    return {"setting": name, "image": f"{w}x{h}", "qos": reliability, **swept, "sent": sent,
             "poses": len(received), "dropped": sent - len(received), "rate_hz": rate, "latency_p50_ms": float(np.percentile(lat, 50)),
-            "latency_p99_ms": float(np.percentile(lat, 99)), "node_cpu_%": cpu}
+            "latency_p99_ms": float(np.percentile(lat, 99)), "node_cpu_%": cpu, "paths": len(paths)}
 
 
 def main(argv: list[str], prog: str = "gabl bench ros") -> int:
@@ -116,8 +123,8 @@ def main(argv: list[str], prog: str = "gabl bench ros") -> int:
     p.add_argument("--fps", type=float, default=30.0, help="camera rate")
     p.add_argument("--seconds", type=float, default=10.0, help="duration per setting")
     p.add_argument("--only", type=int, nargs="+", help="run only these settings (0-based)")
-    p.add_argument("--threads", help="comma-separated onnxruntime thread counts for the node, each a run of every "
-                                     "setting (default: the node's default, config/localizer.yaml)")
+    p.add_argument("--sweep", metavar="NAME=V1,V2", help="one node parameter (config/localizer.yaml) and its "
+                                                         "values, each a run of every setting (e.g. threads=1,2)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--publisher", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
@@ -135,14 +142,22 @@ def main(argv: list[str], prog: str = "gabl bench ros") -> int:
         raise GablError(f"--only {' '.join(map(str, bad))}: no such setting",
                         f"choose from 0..{len(SETTINGS) - 1} ({'; '.join(f'{i}: {s[0]}' for i, s in enumerate(SETTINGS))})")
 
-    from .localizer import PARAMS
-    default, _, (lo, hi) = PARAMS["threads"]
-    try:
-        threads = [int(t) for t in a.threads.split(",")] if a.threads else [int(default)]
-    except ValueError:
-        threads = [0]
-    if not all(lo <= t <= hi for t in threads):
-        raise GablError(f"--threads {a.threads}: not a list of thread counts in [{lo}, {hi}]", "pass e.g. --threads 1,2")
+    swept: list[tuple[str, str] | None] = [None]
+    if a.sweep is not None:
+        from .localizer import PARAMS
+        name, _, values = a.sweep.partition("=")
+        own = ("prior", "model", "qos_reliability")   # set by each setting
+        if name not in PARAMS or name in own or not values or "" in values.split(","):
+            raise GablError(f"--sweep {a.sweep}: not NAME=V1,V2,... with NAME a node parameter other than "
+                            f"{', '.join(own)}", "pass e.g. --sweep threads=1,2 (names: config/localizer.yaml)")
+        # as the YAML types it (rcl refuses 1000 for a float parameter): 1000 -> 1000.0
+        kind = type(PARAMS[name][0])
+        try:
+            swept = [(name, repr(float(v)) if kind is float else str(int(v)) if kind is int else v)
+                     for v in values.split(",")]
+        except ValueError:
+            raise GablError(f"--sweep {a.sweep}: {name} takes {kind.__name__} values",
+                            f"pass e.g. --sweep {name}={PARAMS[name][0]}") from None
 
     from .entry import init_rclpy
     from .procs import isolated_ros_env
@@ -156,8 +171,8 @@ def main(argv: list[str], prog: str = "gabl bench ros") -> int:
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
     rclpy = init_rclpy()
     try:
-        rows = [run_setting(*SETTINGS[i], model, prior, a.fps, a.seconds, env, t)
-                for t in threads for i in (a.only if a.only is not None else range(len(SETTINGS)))]
+        rows = [run_setting(*SETTINGS[i], model, prior, a.fps, a.seconds, env, sw)
+                for sw in swept for i in (a.only if a.only is not None else range(len(SETTINGS)))]
     finally:
         rclpy.try_shutdown()
     emit({"fps": a.fps, "seconds": a.seconds, "model": str(model), "rows": rows},

@@ -55,6 +55,8 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
                        "more = every frame in order while the node catches up (bag replay, offline runs; "
                        "each waiting frame holds its image in memory)", (1, 1000)),
     "path_length": (1000, "poses kept in the published path", (1, 100000)),
+    "path_rate_hz": (2.0, "how often the path is published, by image stamps (Hz; the camera's rate or more = "
+                          "with every pose); rclpy takes ~10 ms to convert a path of 1000 poses", (0.01, 1000.0)),
     "publish_tf": (False, "also broadcast frame_id -> camera_frame_id on /tf (needs tf2_ros)", None),
     "diagnostics_period_s": (1.0, "how often /diagnostics is published (s)", (0.05, 60.0)),
 }
@@ -109,6 +111,8 @@ def _load_node_class():
             self._running = True
             self._warned_info = False
             self._path = collections.deque(maxlen=int(p["path_length"]))
+            self._path_period_ns = round(1e9 / float(p["path_rate_hz"]))
+            self._path_stamp: int | None = None   # image stamp of the last published path
             self._mode, self._tau, self._branch = "-", float(p["fusion_base_mm"]), None
             self._create_io(p)
             self._worker = threading.Thread(target=self._work, name="gabl-inference", daemon=True)
@@ -249,6 +253,7 @@ def _load_node_class():
         def _reset(self, why: str) -> None:
             self.loc.reset()
             self._path.clear()
+            self._path_stamp = None
             self._last_stamp = None
             self.stats.resets += 1
             self.get_logger().info(f"state reset ({why})")
@@ -261,9 +266,13 @@ def _load_node_class():
             self.pub_pose.publish(pose)
             self.pub_cov.publish(cv.pose_with_covariance(res.T_ct_cam, res.covariance, stamp, fid))
             self._path.append(pose)
-            path = PathMsg(poses=list(self._path))
-            path.header = pose.header
-            self.pub_path.publish(path)
+            # Not with every pose: converting a long path costs more than the model's step (PARAMS).
+            if self._path_stamp is None or stamp - self._path_stamp >= self._path_period_ns:
+                self._path_stamp = stamp
+                if self.pub_path.get_subscription_count() > 0:
+                    path = PathMsg(poses=list(self._path))
+                    path.header = pose.header
+                    self.pub_path.publish(path)
             self.pub_branch.publish(String(data=res.branch_name))
             if self.tf is not None:
                 self.tf.sendTransform(cv.transform_stamped(res.T_ct_cam, stamp, fid, self.p["camera_frame_id"]))

@@ -1,5 +1,5 @@
 """`gabl bench ros`: the benchmark runs end to end over real DDS (publisher, node and subscriber in their own
-processes) and reports each onnxruntime thread count it sweeps."""
+processes) and reports each value of the node parameter it sweeps."""
 import json
 import subprocess
 import sys
@@ -12,19 +12,29 @@ from gabl_core.cli import main
 pytest.importorskip("rclpy", reason="rclpy (ROS 2 Jazzy) is not installed: run `make setup`")
 
 
-def test_bench_ros_sweeps_thread_counts_in_one_run():
+def test_bench_ros_sweeps_a_node_parameter_in_one_run():
     cmd = [sys.executable, "-m", "gabl_core.cli", "bench", "ros", "--only", "0", "--seconds", "1",
-           "--threads", "1,2", "--json"]
+           "--sweep", "threads=1,2", "--json"]
     r = subprocess.run(cmd, cwd=rf.REPO, env=rf.ros_env(), capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     rows = json.loads(r.stdout.strip().splitlines()[-1])["rows"]
-    assert [row["threads"] for row in rows] == [1, 2]
+    assert [row["threads"] for row in rows] == ["1", "2"]
     # the shipped model at its input size, 30 fps for 1 s: poses come back, never more than were sent
     assert all(row["image"] == "128x128" and row["sent"] == 30 and 0 < row["poses"] <= 30 for row in rows)
     assert all(row["latency_p50_ms"] > 0 and row["latency_p99_ms"] >= row["latency_p50_ms"] for row in rows)
+    assert all(1 <= row["paths"] <= 3 for row in rows)    # the path at 2 Hz by image stamps, over 1 s
 
 
-@pytest.mark.parametrize("bad", ["0", "a,1", "1,65"])
-def test_bench_ros_bad_thread_counts_are_a_clear_error(bad, capsys):
-    assert main(["bench", "ros", "--threads", bad]) == 2
-    assert f"--threads {bad}: not a list of thread counts in [1, 64]" in capsys.readouterr().err
+@pytest.mark.parametrize("bad", ["threads", "threads=", "threads=1,", "no_such=1", "prior=x.npz"])
+def test_bench_ros_bad_sweeps_are_a_clear_error(bad, capsys):
+    assert main(["bench", "ros", "--sweep", bad]) == 2
+    assert f"--sweep {bad}: not NAME=V1,V2,..." in capsys.readouterr().err
+    assert main(["bench", "ros", "--sweep", "threads=two"]) == 2
+    assert "--sweep threads=two: threads takes int values" in capsys.readouterr().err
+
+
+def test_bench_ros_a_swept_value_out_of_range_names_the_range():
+    cmd = [sys.executable, "-m", "gabl_core.cli", "bench", "ros", "--only", "0", "--seconds", "1",
+           "--sweep", "path_rate_hz=0"]      # an int for a float parameter: typed as the YAML types it
+    r = subprocess.run(cmd, cwd=rf.REPO, env=rf.ros_env(), capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "parameter 'path_rate_hz' is out of its range [0.01, 1000.0]" in r.stderr, r.stderr[-2000:]

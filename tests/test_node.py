@@ -139,6 +139,11 @@ def offline(model, prior, rgbs) -> np.ndarray:
     return np.stack([loc.step(prepare_image(f, loc.input_size)).T_ct_cam for f in rgbs])
 
 
+def pose_stamp_ns(msg) -> int:
+    from gabl_ros.conversions import stamp_to_ns
+    return stamp_to_ns(msg.header.stamp)
+
+
 def pose_mm(msg) -> np.ndarray:
     from bags.io import pose_from_msg_m_to_mm
     return pose_from_msg_m_to_mm(msg.pose)
@@ -177,6 +182,22 @@ def test_outputs_match_offline_runtime(node, client, assets):
     assert client.wait(lambda: client.markers, 5), "no latched markers"
     ns = {m.ns for m in client.markers[-1].markers}
     assert {"centerline", "anchors", "current_branch"} <= ns
+
+
+def test_the_path_is_published_at_its_rate_not_with_every_pose(node, client):
+    """path_rate_hz (2 Hz by default) by image stamps: 30 frames 1/30 s apart -> paths with frame 0 and
+    with the first frame >= 0.5 s later (frame 16: 15 * DT is 5 ns short), each ending with that frame's pose;
+    a reset starts the path (and its clock) anew."""
+    client.reset_state()
+    stamps = STAMP0 + 10**10 + np.arange(30) * DT
+    n0 = len(client.paths)
+    send_in_step(client, rf.frames(30, seed=3), stamps)
+    assert client.wait(lambda: len(client.paths) >= n0 + 2)
+    time.sleep(0.3)                      # nothing more is on its way
+    got = client.paths[n0:]
+    ends = [pose_stamp_ns(m.poses[-1]) for m in got]
+    assert ends == [int(stamps[0]), int(stamps[16])] and [len(m.poses) for m in got] == [1, 17]
+    assert [pose_stamp_ns(m) for m in got] == ends
 
 
 def test_compressed_jpeg_and_png(node, client):
