@@ -10,6 +10,8 @@
     image_topic: "/bronchoscope/image_raw"
     # sensor_msgs/CompressedImage input (jpeg, png)
     compressed_topic: "/bronchoscope/image_raw/compressed"
+    # which image input to take: raw (image_topic), compressed (compressed_topic), or auto: whichever delivers, one at a time (a driver publishing both sends each frame twice; set raw or compressed to spare it the other)
+    image_transport: "auto"
     # sensor_msgs/CameraInfo (checked against the model's camera)
     camera_info_topic: "/bronchoscope/camera_info"
     # geometry_msgs/PoseStamped output (metres)

@@ -24,6 +24,10 @@ from gabl_core.runtime.fusion import FusionConfig
 from . import conversions as cv
 
 NODE_NAME = "localizer"
+TRANSPORTS = ("auto", "raw", "compressed")
+# image_transport:=auto takes frames from one input at a time; it switches to the other input once the one
+# it takes has been silent this long (a replay of another bag, a driver restarted with another transport).
+AUTO_SWITCH_S = 1.0
 
 # name -> (default, description, (min, max) or None). Defaults match config/localizer.yaml.
 PARAMS: dict[str, tuple[object, str, tuple | None]] = {
@@ -31,6 +35,9 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
     "prior": ("", "the patient's prior bundle (.npz from `gabl prior build`), required", None),
     "image_topic": ("/bronchoscope/image_raw", "sensor_msgs/Image input (rgb8, bgr8, mono8, rgba8, bgra8)", None),
     "compressed_topic": ("/bronchoscope/image_raw/compressed", "sensor_msgs/CompressedImage input (jpeg, png)", None),
+    "image_transport": ("auto", "which image input to take: raw (image_topic), compressed (compressed_topic), or "
+                                "auto: whichever delivers, one at a time (a driver publishing both sends each "
+                                "frame twice; set raw or compressed to spare it the other)", None),
     "camera_info_topic": ("/bronchoscope/camera_info", "sensor_msgs/CameraInfo (checked against the model's camera)", None),
     "pose_topic": ("/bronchoscope/pose", "geometry_msgs/PoseStamped output (metres)", None),
     "pose_covariance_topic": ("/bronchoscope/pose_with_covariance", "PoseWithCovarianceStamped output", None),
@@ -64,7 +71,8 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
 
 def _descriptor(name: str, default, description: str, rng):
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-    d = ParameterDescriptor(name=name, description=description)
+    # Read once at start-up: `ros2 param set` is refused rather than accepted and ignored.
+    d = ParameterDescriptor(name=name, description=description, read_only=True)
     if rng is not None and isinstance(default, float):
         d.floating_point_range = [FloatingPointRange(from_value=float(rng[0]), to_value=float(rng[1]), step=0.0)]
     elif rng is not None and isinstance(default, int) and not isinstance(default, bool):
@@ -79,6 +87,7 @@ class Stats:
         self.done = collections.deque(maxlen=window)       # wall times of published poses
         self.latency_ms = collections.deque(maxlen=window)  # receipt -> publish
         self.frames = self.drops = self.bad = self.resets = 0
+        self.other_input = 0   # frames ignored from the input not taken (image_transport:=auto)
 
     def rate_hz(self) -> float:
         if len(self.done) < 2 or time.monotonic() - self.done[-1] > 2.0:
@@ -111,6 +120,10 @@ def _load_node_class():
             self._running = True
             self._warned_info = False
             self._path = collections.deque(maxlen=int(p["path_length"]))
+            # the input frames are taken from (auto: the first to deliver), and when it last delivered
+            self._source = None if p["image_transport"] == "auto" else p["image_transport"]
+            self._source_t = 0.0
+            self._warned_zero_stamp = False
             self._path_period_ns = round(1e9 / float(p["path_rate_hz"]))
             self._path_stamp: int | None = None   # image stamp of the last published path
             self._mode, self._tau, self._branch = "-", float(p["fusion_base_mm"]), None
@@ -118,8 +131,10 @@ def _load_node_class():
             self._worker = threading.Thread(target=self._work, name="gabl-inference", daemon=True)
             self._worker.start()
             h, w = self.input_size
+            topics = {"auto": f"{p['image_topic']} or {p['compressed_topic']}", "raw": p["image_topic"],
+                      "compressed": p["compressed_topic"]}[p["image_transport"]]
             self.get_logger().info(
-                f"localizing on {p['image_topic']} and {p['compressed_topic']} with model "
+                f"localizing on {topics} with model "
                 f"{self.loc.info.preset} ({w}x{h}), prior {p['prior']} ({self.loc.bundle.num_anchors} anchors); "
                 f"poses on {p['pose_topic']} in frame '{p['frame_id']}'")
 
@@ -145,6 +160,8 @@ def _load_node_class():
                                 "(build one with `gabl prior build AIRWAY --out PRIOR.npz`)")
             if p["qos_reliability"] not in ("best_effort", "reliable"):
                 raise GablError(f"qos_reliability is {p['qos_reliability']!r}", "set it to best_effort or reliable")
+            if p["image_transport"] not in TRANSPORTS:
+                raise GablError(f"image_transport is {p['image_transport']!r}", f"set it to {', '.join(TRANSPORTS)}")
             bundle = PriorBundle.load(p["prior"])
             return Localizer(p["model"] or None, bundle, threads=int(p["threads"]),
                              fusion=FusionConfig(base_mm=float(p["fusion_base_mm"]),
@@ -163,8 +180,12 @@ def _load_node_class():
             from visualization_msgs.msg import MarkerArray
 
             image_qos = cv.qos(p["qos_reliability"], int(p["qos_depth"]))
-            self.create_subscription(Image, p["image_topic"], self._on_image, image_qos)
-            self.create_subscription(CompressedImage, p["compressed_topic"], self._on_image, image_qos)
+            self._inputs = {"raw": p["image_topic"], "compressed": p["compressed_topic"]}
+            if p["image_transport"] != "compressed":
+                self.create_subscription(Image, p["image_topic"], lambda m: self._on_image(m, "raw"), image_qos)
+            if p["image_transport"] != "raw":
+                self.create_subscription(CompressedImage, p["compressed_topic"],
+                                         lambda m: self._on_image(m, "compressed"), image_qos)
             self.create_subscription(CameraInfo, p["camera_info_topic"], self._on_info, cv.qos("best_effort", 1))
             # Deep enough that a slow reliable subscriber does not lose poses to KEEP_LAST overwrites.
             out = cv.qos("reliable", 100)
@@ -187,8 +208,17 @@ def _load_node_class():
             self._publish_markers()
 
         # --- callbacks: store only -----------------------------------------------------------
-        def _on_image(self, msg) -> None:
+        def _on_image(self, msg, source: str) -> None:
+            now = time.monotonic()
             with self._lock:
+                if source != self._source:   # only under image_transport:=auto
+                    if self._source is not None and now - self._source_t < AUTO_SWITCH_S:
+                        self.stats.other_input += 1   # the same frames again, from the other input
+                        return
+                    self.get_logger().info(f"taking images from {self._inputs[source]}"
+                                           + (f" ({self._inputs[self._source]} went silent)" if self._source else ""))
+                    self._source = source
+                self._source_t = now
                 self.stats.frames += 1
                 if len(self._pending) >= self._queue_len:
                     self._pending.popleft()
@@ -232,6 +262,12 @@ def _load_node_class():
                     msg, t_recv = self._pending.popleft()
                     reset, self._reset_requested = self._reset_requested, False
                 stamp = cv.stamp_to_ns(msg.header.stamp)
+                if stamp == 0:   # a driver that does not stamp: outputs, path and TF need a time
+                    stamp = self.get_clock().now().nanoseconds
+                    if not self._warned_zero_stamp:
+                        self._warned_zero_stamp = True
+                        self.get_logger().warning("images arrive with a zero header stamp: stamping them on "
+                                                  "receipt; set the camera driver to stamp its frames")
                 if reset or (self._last_stamp is not None and stamp < self._last_stamp):
                     self._reset(("time jumped back" if not reset else "~/reset called"))
                 try:
@@ -246,7 +282,13 @@ def _load_node_class():
                     self.get_logger().error(f"skipping a frame: {type(e).__name__}: {e}", throttle_duration_sec=2.0)
                     continue
                 self._last_stamp = stamp
-                self._publish(res, stamp)
+                try:
+                    self._publish(res, stamp)
+                except Exception as e:  # noqa: BLE001 - at shutdown the context goes first; else log and go on
+                    if not self.context.ok():
+                        return
+                    self.get_logger().error(f"publishing failed: {type(e).__name__}: {e}", throttle_duration_sec=2.0)
+                    continue
                 self.stats.done.append(time.monotonic())
                 self.stats.latency_ms.append(1e3 * (time.monotonic() - t_recv))
 
@@ -294,7 +336,8 @@ def _load_node_class():
             st.message = f"{rate:.1f} Hz, {self._mode}" if rate > 0 else "no frames"
             values = {"rate_hz": f"{rate:.2f}", "latency_ms_p50": f"{np.percentile(lat, 50):.2f}",
                       "latency_ms_p99": f"{np.percentile(lat, 99):.2f}", "frames": s.frames, "drops": s.drops,
-                      "bad_frames": s.bad, "resets": s.resets, "mode": self._mode,
+                      "bad_frames": s.bad, "resets": s.resets, "other_input_frames": s.other_input,
+                      "mode": self._mode,
                       "threshold_mm": f"{self._tau:.2f}",
                       "branch": "" if self._branch is None else str(self._branch)}
             st.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]

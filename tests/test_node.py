@@ -57,6 +57,7 @@ class Client:
         self.pub_c = self.node.create_publisher(CompressedImage, "/bronchoscope/image_raw/compressed", qos("best_effort", 5))
         self.poses, self.covs, self.branches, self.diag, self.paths, self.markers = [], [], [], {}, [], []
         self.lock = threading.Lock()
+        self._last_input, self._last_sent = None, 0.0
         sub = self.node.create_subscription
         sub(PoseStamped, "/bronchoscope/pose", lambda m: self.poses.append(m), qos("reliable", 100))
         sub(PoseWithCovarianceStamped, "/bronchoscope/pose_with_covariance", lambda m: self.covs.append(m), qos("reliable", 100))
@@ -94,7 +95,16 @@ class Client:
         msg.data = rgb.tobytes() if data is None else data
         return msg
 
+    def _input(self, name: str) -> None:
+        """The node takes one input at a time (image_transport:=auto): on a change of input, wait until
+        the other has been silent for the node's switch time."""
+        from gabl_ros.localizer import AUTO_SWITCH_S
+        if self._last_input not in (None, name):
+            time.sleep(max(0.0, self._last_sent + AUTO_SWITCH_S + 0.3 - time.monotonic()))
+        self._last_input, self._last_sent = name, time.monotonic()
+
     def send(self, rgb, stamp_ns, **kw):
+        self._input("raw")
         self.pub.publish(self.image(rgb, stamp_ns, **kw))
 
     def send_jpeg(self, data: bytes, stamp_ns):
@@ -103,6 +113,7 @@ class Client:
         from gabl_ros.conversions import ns_to_stamp
         msg = CompressedImage(format="jpeg", data=data)
         msg.header.stamp = ns_to_stamp(stamp_ns)
+        self._input("compressed")
         self.pub_c.publish(msg)
 
     def reset_state(self):
@@ -231,7 +242,10 @@ def test_bad_frames_are_skipped_and_node_keeps_running(node, client, bad):
         ok, jpg = cv2.imencode(".jpg", rgb)
         client.send_jpeg(jpg.tobytes()[: len(jpg) // 2], base)
     assert client.wait(lambda: int(client.diag.get("bad_frames", 0)) > bad0, 5), client.diag
-    client.send(rgb, base + DT)       # the next good frame still gets its pose
+    if bad == "corrupt_jpeg":          # the next good frame (on the same input) still gets its pose
+        client.send_jpeg(cv2.imencode(".jpg", rgb)[1].tobytes(), base + DT)
+    else:
+        client.send(rgb, base + DT)
     assert client.wait(lambda: len(client.poses) > n0), node.output[-2000:]
     assert client.stamps()[-1] == base + DT and node.alive()
     assert "skipping a bad frame" in node.output
@@ -284,6 +298,68 @@ def test_time_going_back_resets_state_and_reset_service(node, client, assets):
     send_in_step(client, rgbs[:1], [back[-1] + DT])
     assert client.wait(lambda: int(client.diag["resets"]) == resets0 + 2, 3), client.diag
     assert node.alive()
+
+
+def test_a_frame_sent_on_both_inputs_is_localized_once(node, client):
+    """A driver publishing image_raw and image_raw/compressed sends each frame twice; under
+    image_transport:=auto the node takes one input, so each frame is one step of the causal model."""
+    from gabl_ros.conversions import ns_to_stamp
+    from sensor_msgs.msg import CompressedImage
+    client.wait(lambda: "other_input_frames" in client.diag, 5)
+    other0 = int(client.diag["other_input_frames"])
+    rgbs = rf.frames(5, seed=7)
+    stamps = STAMP0 + 60_000 * DT + np.arange(5) * DT
+    n0 = len(client.poses)
+    for rgb, st in zip(rgbs, stamps):
+        client.send(rgb, int(st))
+        jpeg = CompressedImage(format="jpeg", data=cv2.imencode(".jpg", rgb[..., ::-1])[1].tobytes())
+        jpeg.header.stamp = ns_to_stamp(int(st))
+        client.pub_c.publish(jpeg)     # the same frame, at once, on the other input
+        assert client.wait(lambda: int(st) in client.stamps()[-3:], 5)
+    assert client.wait(lambda: int(client.diag["other_input_frames"]) >= other0 + 5, 3), client.diag
+    time.sleep(0.3)
+    assert client.stamps()[n0:] == stamps.tolist()     # one pose per frame, none twice
+
+
+def test_zero_stamps_are_stamped_on_receipt(node, client):
+    rgb = rf.frames(1, seed=8)[0]
+    n0 = len(client.poses)
+    t0 = time.time_ns()
+    client.send(rgb, 0)
+    assert client.wait(lambda: len(client.poses) > n0), node.output[-2000:]
+    assert t0 - 10**9 < client.stamps()[-1] < time.time_ns()
+    assert node.wait_for("zero header stamp", 5)
+    client.reset_state()
+
+
+def test_parameters_are_read_only(node, client):
+    """Read once at start-up: setting one at run time is refused, not accepted and ignored."""
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+    cli = client.node.create_client(SetParameters, "/localizer/set_parameters")
+    assert cli.wait_for_service(10.0)
+    req = SetParameters.Request(parameters=[Parameter(name="fusion_base_mm", value=ParameterValue(
+        type=ParameterType.PARAMETER_DOUBLE, double_value=5.0))])
+    res = cli.call_async(req)
+    assert client.wait(lambda: res.done(), 5)
+    assert not res.result().results[0].successful and "read-only" in res.result().results[0].reason
+
+
+def test_image_transport_raw_or_compressed_subscribes_to_that_input_alone(assets, client):
+    model, prior = assets
+    topics = {"raw": "/gabl_test/raw", "compressed": "/gabl_test/raw/compressed"}
+    for transport in ("raw", "compressed"):
+        proc = rf.NodeProcess(f"prior:={prior}", f"model:={model}", f"image_transport:={transport}",
+                              f"image_topic:={topics['raw']}", f"compressed_topic:={topics['compressed']}")
+        try:
+            assert proc.wait_for(f"localizing on {topics[transport]} with", 60), proc.output
+            other = topics["compressed" if transport == "raw" else "raw"]
+            assert client.wait(lambda: client.node.count_subscribers(topics[transport]) == 1, 10)
+            assert client.node.count_subscribers(other) == 0
+        finally:
+            assert proc.stop() == 0, proc.output
+    rc, out = _start_error(f"prior:={prior}", f"model:={model}", "image_transport:=h264")
+    assert rc == 2 and "image_transport is 'h264'" in out and "auto, raw, compressed" in out, out
 
 
 def _start_error(*params, timeout=60):
