@@ -22,8 +22,10 @@
     path_topic: "/bronchoscope/path"
     # std_msgs/String output: the airway branch the scope is in
     branch_topic: "/bronchoscope/branch"
-    # latched MarkerArray: centerline, anchors, current branch
+    # latched MarkerArray: centerline and anchors (once)
     markers_topic: "/bronchoscope/markers"
+    # latched Marker: the current branch
+    branch_marker_topic: "/bronchoscope/branch_marker"
     # diagnostic_msgs/DiagnosticArray output
     diagnostics_topic: "/diagnostics"
     # frame of the output poses (the CT / airway frame)

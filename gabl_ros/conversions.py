@@ -26,6 +26,7 @@ KNOWN_TOPIC_TYPES: dict[str, str] = {
     "/bronchoscope/path": "nav_msgs/msg/Path",
     "/bronchoscope/branch": "std_msgs/msg/String",
     "/bronchoscope/markers": "visualization_msgs/msg/MarkerArray",
+    "/bronchoscope/branch_marker": "visualization_msgs/msg/Marker",
     "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
 }
 
@@ -140,29 +141,35 @@ def _color(r, g, b, a=1.0):
     return ColorRGBA(r=float(r), g=float(g), b=float(b), a=float(a))
 
 
-def prior_markers(bundle, frame_id: str, current_branch: int | None = None):
-    """The centerline tree (lines), the anchors (spheres) and the current branch (thick line)
-    of a PriorBundle -> visualization_msgs/MarkerArray in metres."""
+def _marker(ns: str, mtype: int, scale: float, color, frame_id: str):
+    from visualization_msgs.msg import Marker
+    m = Marker(ns=ns, id=0, type=mtype, action=Marker.ADD)
+    m.header.frame_id = frame_id
+    m.pose.orientation.w = 1.0
+    m.scale.x = m.scale.y = m.scale.z = float(scale)
+    m.color = color
+    return m
+
+
+def prior_markers(bundle, frame_id: str):
+    """The centerline tree (lines) and the anchors (spheres) of a PriorBundle -> visualization_msgs/MarkerArray
+    in metres. Built and published once: rclpy takes ~0.3 s over their thousands of points."""
     from visualization_msgs.msg import Marker, MarkerArray
     tree = bundle.tree
-
-    def marker(ns, mid, mtype, scale, color):
-        m = Marker(ns=ns, id=mid, type=mtype, action=Marker.ADD)
-        m.header.frame_id = frame_id
-        m.pose.orientation.w = 1.0
-        m.scale.x = m.scale.y = m.scale.z = float(scale)
-        m.color = color
-        return m
-
-    lines = marker("centerline", 0, Marker.LINE_LIST, 0.0008, _color(0.2, 0.6, 1.0))
+    lines = _marker("centerline", Marker.LINE_LIST, 0.0008, _color(0.2, 0.6, 1.0), frame_id)
     lines.points = [_point(tree.points[i]) for e in tree.edges for i in e]
-    anchors = marker("anchors", 0, Marker.SPHERE_LIST, 0.0015, _color(1.0, 0.6, 0.1))
+    anchors = _marker("anchors", Marker.SPHERE_LIST, 0.0015, _color(1.0, 0.6, 0.1), frame_id)
     anchors.points = [_point(p) for p in bundle.anchor_positions]
-    out = [lines, anchors]
-    current = marker("current_branch", 0, Marker.LINE_STRIP, 0.0025, _color(0.1, 1.0, 0.3))
-    if current_branch is not None and 0 <= current_branch < len(tree.branches):
-        current.points = [_point(tree.points[n]) for n in tree.branches[current_branch].nodes]
+    return MarkerArray(markers=[lines, anchors])
+
+
+def branch_marker(bundle, frame_id: str, branch: int | None):
+    """The current branch's centerline (thick line; DELETE when there is none) -> visualization_msgs/Marker."""
+    from visualization_msgs.msg import Marker
+    tree = bundle.tree
+    m = _marker("current_branch", Marker.LINE_STRIP, 0.0025, _color(0.1, 1.0, 0.3), frame_id)
+    if branch is not None and 0 <= branch < len(tree.branches):
+        m.points = [_point(tree.points[n]) for n in tree.branches[branch].nodes]
     else:
-        current.action = Marker.DELETE
-    out.append(current)
-    return MarkerArray(markers=out)
+        m.action = Marker.DELETE
+    return m

@@ -43,7 +43,8 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
     "pose_covariance_topic": ("/bronchoscope/pose_with_covariance", "PoseWithCovarianceStamped output", None),
     "path_topic": ("/bronchoscope/path", "nav_msgs/Path output (the last path_length poses)", None),
     "branch_topic": ("/bronchoscope/branch", "std_msgs/String output: the airway branch the scope is in", None),
-    "markers_topic": ("/bronchoscope/markers", "latched MarkerArray: centerline, anchors, current branch", None),
+    "markers_topic": ("/bronchoscope/markers", "latched MarkerArray: centerline and anchors (once)", None),
+    "branch_marker_topic": ("/bronchoscope/branch_marker", "latched Marker: the current branch", None),
     "diagnostics_topic": ("/diagnostics", "diagnostic_msgs/DiagnosticArray output", None),
     "frame_id": ("ct", "frame of the output poses (the CT / airway frame)", None),
     "camera_frame_id": ("bronchoscope", "child frame of the published TF", None),
@@ -177,7 +178,7 @@ def _load_node_class():
             from sensor_msgs.msg import CameraInfo, CompressedImage, Image
             from std_msgs.msg import String
             from std_srvs.srv import Trigger
-            from visualization_msgs.msg import MarkerArray
+            from visualization_msgs.msg import Marker, MarkerArray
 
             image_qos = cv.qos(p["qos_reliability"], int(p["qos_depth"]))
             self._inputs = {"raw": p["image_topic"], "compressed": p["compressed_topic"]}
@@ -194,7 +195,9 @@ def _load_node_class():
             self.pub_path = self.create_publisher(PathMsg, p["path_topic"], out)
             self.pub_branch = self.create_publisher(String, p["branch_topic"], out)
             self.pub_diag = self.create_publisher(DiagnosticArray, p["diagnostics_topic"], out)
-            self.pub_markers = self.create_publisher(MarkerArray, p["markers_topic"], cv.qos("reliable", 1, "transient_local"))
+            latched = cv.qos("reliable", 1, "transient_local")
+            self.pub_markers = self.create_publisher(MarkerArray, p["markers_topic"], latched)
+            self.pub_branch_marker = self.create_publisher(Marker, p["branch_marker_topic"], latched)
             self.create_service(Trigger, "~/reset", self._on_reset)
             self.create_timer(float(p["diagnostics_period_s"]), self._publish_diagnostics)
             self.tf = None
@@ -205,7 +208,8 @@ def _load_node_class():
                 except ImportError:
                     self.get_logger().warning("publish_tf is set but tf2_ros is not importable (it comes with a "
                                               "system ROS install); not publishing TF")
-            self._publish_markers()
+            self.pub_markers.publish(cv.prior_markers(self.loc.bundle, p["frame_id"]))
+            self._publish_branch_marker()
 
         # --- callbacks: store only -----------------------------------------------------------
         def _on_image(self, msg, source: str) -> None:
@@ -321,10 +325,10 @@ def _load_node_class():
             self._mode, self._tau = res.mode, res.threshold_mm
             if res.branch != self._branch:
                 self._branch = res.branch
-                self._publish_markers()
+                self._publish_branch_marker()
 
-        def _publish_markers(self) -> None:
-            self.pub_markers.publish(cv.prior_markers(self.loc.bundle, self.p["frame_id"], self._branch))
+        def _publish_branch_marker(self) -> None:
+            self.pub_branch_marker.publish(cv.branch_marker(self.loc.bundle, self.p["frame_id"], self._branch))
 
         def _publish_diagnostics(self) -> None:
             from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue

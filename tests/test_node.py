@@ -46,7 +46,7 @@ class Client:
         from sensor_msgs.msg import CompressedImage, Image
         from std_msgs.msg import String
         from std_srvs.srv import Trigger
-        from visualization_msgs.msg import MarkerArray
+        from visualization_msgs.msg import Marker, MarkerArray
 
         from gabl_ros.conversions import qos
         from gabl_ros.entry import SpinThread
@@ -56,6 +56,7 @@ class Client:
         self.pub = self.node.create_publisher(Image, "/bronchoscope/image_raw", qos("best_effort", 5))
         self.pub_c = self.node.create_publisher(CompressedImage, "/bronchoscope/image_raw/compressed", qos("best_effort", 5))
         self.poses, self.covs, self.branches, self.diag, self.paths, self.markers = [], [], [], {}, [], []
+        self.branch_markers = []
         self.lock = threading.Lock()
         self._last_input, self._last_sent = None, 0.0
         sub = self.node.create_subscription
@@ -64,6 +65,8 @@ class Client:
         sub(String, "/bronchoscope/branch", lambda m: self.branches.append(m.data), qos("reliable", 100))
         sub(PathMsg, "/bronchoscope/path", lambda m: self.paths.append(m), qos("reliable", 10))
         sub(MarkerArray, "/bronchoscope/markers", lambda m: self.markers.append(m), qos("reliable", 1, "transient_local"))
+        sub(Marker, "/bronchoscope/branch_marker", lambda m: self.branch_markers.append(m),
+            qos("reliable", 1, "transient_local"))
         sub(DiagnosticArray, "/diagnostics", self._on_diag, qos("reliable", 10))
         self.reset = self.node.create_client(Trigger, "/localizer/reset")
         self.spin = SpinThread(self.node)
@@ -191,8 +194,11 @@ def test_outputs_match_offline_runtime(node, client, assets):
     assert client.branches[-1] in {"trachea", "right main bronchus", "left main bronchus"}
     assert client.wait(lambda: client.paths and 0 < len(client.paths[-1].poses) <= 50)
     assert client.wait(lambda: client.markers, 5), "no latched markers"
-    ns = {m.ns for m in client.markers[-1].markers}
-    assert {"centerline", "anchors", "current_branch"} <= ns
+    assert {m.ns for m in client.markers[-1].markers} == {"centerline", "anchors"}
+    assert len(client.markers) == 1, "the static markers are published once"
+    # the current branch on its own latched topic, a few points, not the whole tree again
+    assert client.wait(lambda: client.branch_markers and client.branch_markers[-1].ns == "current_branch", 5)
+    assert client.branch_markers[-1].header.frame_id == "ct" and len(client.branch_markers[-1].points) >= 2
 
 
 def test_the_path_is_published_at_its_rate_not_with_every_pose(node, client):
