@@ -73,6 +73,16 @@ def pose_from_msg_m_to_mm(pose: Any) -> np.ndarray:
     return pose_from_quat_xyzw(np.array([p.x, p.y, p.z]) * MM_PER_M, np.array([o.x, o.y, o.z, o.w]))
 
 
+def _check_replaceable(path: Path) -> None:
+    """--overwrite replaces a bag, never another folder: one holding only metadata.yaml and *.mcap."""
+    extra = ([] if not path.is_dir() else
+             [p.name for p in path.iterdir() if p.name != "metadata.yaml" and p.suffix != ".mcap"])
+    if not path.is_dir() or extra:
+        what = "is not a folder" if not path.is_dir() else f"holds {', '.join(sorted(extra)[:3])}"
+        raise BagError(f"{path} {what}: not a rosbag2 bag, so --overwrite will not delete it",
+                       "choose another output path")
+
+
 class BagWriter:
     """Write a rosbag2 MCAP atomically: the bag is built in a hidden staging folder beside `path`
     and renamed to `path` on a clean close, so a half-written bag never looks whole.
@@ -88,6 +98,8 @@ class BagWriter:
                            f"pass the folder name, e.g. {self.path.with_suffix('')}")
         if self.path.exists() and not overwrite:
             raise BagError(f"bag {self.path} exists", "pass --overwrite to replace it, or choose another path")
+        if self.path.exists() and overwrite:
+            _check_replaceable(self.path)
         self.overwrite = overwrite
         self._staging = self.path.parent / f".{self.path.name}.partial-{os.getpid()}-{id(self):x}"
         self._writer = None
@@ -121,7 +133,8 @@ class BagWriter:
             if not self.overwrite:
                 self.abort()
                 raise BagError(f"bag {self.path} appeared while writing", "choose another path")
-            shutil.rmtree(self.path) if self.path.is_dir() else self.path.unlink()
+            _check_replaceable(self.path)
+            shutil.rmtree(self.path)
         os.replace(self._staging / self.path.name, self.path)
         shutil.rmtree(self._staging, ignore_errors=True)
         return self.path

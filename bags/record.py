@@ -14,7 +14,7 @@ from pathlib import Path
 
 from gabl_core.errors import GablError
 
-from .io import BagWriter
+from .io import BagWriter, typestore
 
 
 def _adapted_qos(node, topic: str, default_rel: str):
@@ -45,6 +45,7 @@ def record(out: str | Path, topics: list[str], duration_s: float = 0.0, max_mess
     rclpy = init_rclpy()
     node = rclpy.create_node("gabl_record")
     subs = {}
+    skipped: set[str] = set()   # topics of a type this recorder cannot write: the others go on
     try:
         bag.open()
 
@@ -59,14 +60,25 @@ def record(out: str | Path, topics: list[str], duration_s: float = 0.0, max_mess
         def subscribe_new():
             graph = dict(node.get_topic_names_and_types())
             for t in topics:
-                if t in subs:
+                if t in subs or t in skipped:
                     continue
                 types = graph.get(t) or ([KNOWN_TOPIC_TYPES[t]] if t in KNOWN_TOPIC_TYPES else [])
                 if not types:
                     continue
                 msgtype = types[0]
+                try:
+                    cls = msg_class(msgtype)
+                    known = msgtype in typestore().types
+                except (ImportError, AttributeError):
+                    cls, known = None, False
+                if cls is None or not known:
+                    skipped.add(t)
+                    log(f"record: {t}: cannot record its type {msgtype} (" + ("its Python package is not "
+                        "importable here" if cls is None else "not a ROS 2 Jazzy standard message") +
+                        "); recording the other topics. Record it with `ros2 bag record -s mcap`")
+                    continue
                 default_rel = "best_effort" if msgtype in IMAGE_TYPES else "reliable"
-                subs[t] = node.create_subscription(msg_class(msgtype), t, on_msg(t, msgtype),
+                subs[t] = node.create_subscription(cls, t, on_msg(t, msgtype),
                                                    _adapted_qos(node, t, default_rel), raw=True)
 
         subscribe_new()
@@ -80,7 +92,7 @@ def record(out: str | Path, topics: list[str], duration_s: float = 0.0, max_mess
                 if t not in announced and (n := node.count_publishers(t)) > 0:
                     announced.add(t)
                     log(f"record: {t}: {n} publisher(s)")
-            if len(subs) < len(topics) and time.monotonic() - t_graph > 0.5:
+            if len(subs) + len(skipped) < len(topics) and time.monotonic() - t_graph > 0.5:
                 subscribe_new()
                 t_graph = time.monotonic()
         for _ in range(20):   # drain what already arrived

@@ -76,5 +76,16 @@ def test_exists_and_abort(tmp_path):
     assert not other.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
     with pytest.raises(BagError, match="does not exist"):
         list(read_messages(tmp_path / "missing"))
+    # --overwrite replaces a bag, never a folder of something else (or a file)
+    with BagWriter(bag, overwrite=True) as w:
+        w.write_pose("/p", 2, np.eye(4))
+    assert bag_topics(bag) == {"/p": ("geometry_msgs/msg/PoseStamped", 1)}
+    (home := tmp_path / "home").mkdir()
+    (home / "notes.txt").write_text("mine")
+    (tmp_path / "file").write_text("mine")
+    for victim, why in ((home, "holds notes.txt"), (tmp_path / "file", "is not a folder")):
+        with pytest.raises(BagError, match=f"{why}: not a rosbag2 bag, so --overwrite will not delete it"):
+            BagWriter(victim, overwrite=True)
+    assert (home / "notes.txt").read_text() == "mine" and (tmp_path / "file").read_text() == "mine"
     with pytest.raises(BagError, match="no topic"):
         list(read_messages(bag, ["/nope"]))

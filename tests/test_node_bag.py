@@ -122,3 +122,36 @@ def test_replay_missing_bag_is_a_clear_error(tmp_path):
     r = subprocess.run([sys.executable, "-m", "gabl_core.cli", "replay", str(tmp_path / "none")], cwd=rf.REPO,
                        env=rf.ros_env(), capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "does not exist" in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+PUBLISH_BOTH = """
+import time, rclpy
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Goals
+rclpy.init()
+node = rclpy.create_node("gabl_test_two_types")
+pubs = [node.create_publisher(PoseStamped, "/gabl_test/pose", 10), node.create_publisher(Goals, "/gabl_test/goals", 10)]
+t_end = time.monotonic() + 6
+while time.monotonic() < t_end:
+    pubs[0].publish(PoseStamped())
+    pubs[1].publish(Goals())
+    time.sleep(0.05)
+"""
+
+
+def test_record_skips_a_topic_it_cannot_write_and_keeps_the_others(tmp_path):
+    """nav_msgs/msg/Goals is importable here but not in rosbags' Jazzy typestore: that topic is named and
+    skipped, and the other topic's messages are kept (the whole recording used to be discarded)."""
+    env = rf.ros_env()
+    pub = py("-c", PUBLISH_BOTH, env=env)
+    try:
+        rec = subprocess.run([sys.executable, "-m", "bags.record", "/gabl_test/pose", "/gabl_test/goals",
+                              "--out", str(tmp_path / "bag"), "--duration", "4"], cwd=rf.REPO, env=env,
+                             capture_output=True, text=True, timeout=60)
+    finally:
+        pub.kill()
+        pub.communicate()
+    assert rec.returncode == 0, rec.stdout + rec.stderr
+    assert "/gabl_test/goals: cannot record its type nav_msgs/msg/Goals" in rec.stdout, rec.stdout
+    topics = bag_topics(tmp_path / "bag")
+    assert set(topics) == {"/gabl_test/pose"} and topics["/gabl_test/pose"][1] > 0

@@ -111,6 +111,27 @@ def test_non_finite_outputs_are_a_model_error_and_lose_only_that_frame(tmp_path)
     assert loc.position == 0 and loc.T_prev is None    # the state did not move on
 
 
+def test_a_frame_that_fails_after_the_model_leaves_the_state_as_it_was(model_dir):
+    """The cache, position and previous pose move on together, after the whole frame is decoded: a
+    failure past the model (here the fusion) loses that frame alone, and the next frame continues as if it
+    had never come."""
+    rgbs = frames(3)
+    ref = Localizer(model_dir, fx.make_bundle())
+    want = [ref.step(r).T_ct_cam for r in (rgbs[0], rgbs[2])]
+    loc = Localizer(model_dir, fx.make_bundle())
+    loc.step(rgbs[0])
+    update = loc.fusion.update
+    loc.fusion.update = lambda *a: (_ for _ in ()).throw(np.linalg.LinAlgError("SVD did not converge"))
+    with pytest.raises(np.linalg.LinAlgError):
+        loc.step(rgbs[1])
+    assert loc.position == 1
+    loc.fusion.update = update
+    np.testing.assert_allclose(loc.step(rgbs[2]).T_ct_cam, want[1], atol=1e-5)
+    out = loc.step(rgbs[0])
+    out.T_ct_cam[:3, 3] *= 1e-3        # a caller converting to metres in place ...
+    assert np.abs(loc.T_prev[:3, 3]).max() > np.abs(out.T_ct_cam[:3, 3]).max()   # ... leaves the state alone
+
+
 def test_wrong_frame_size_is_refused(model_dir):
     loc = Localizer(model_dir, fx.make_bundle())
     with pytest.raises(ImageError, match="prepare_image"):

@@ -55,10 +55,14 @@ def test_decode_compressed_png_exact_and_jpeg_close():
     jpg = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
     out = decode_compressed(jpg, "jpeg")
     assert out.shape == img.shape and np.abs(out.astype(int) - img).mean() < 4
+    # bytes after the end-of-image marker (some cameras pad) are not a truncated frame
+    for pad in (b"\x00" * 7, b"\x12\x34" * 8, b"\xff" * 3):
+        assert np.array_equal(decode_compressed(jpg + pad, "jpeg"), out)
 
 
 @pytest.mark.parametrize("mangle,match", [
     (lambda j: j[: len(j) // 2], "truncated or corrupt"),
+    (lambda j: j[:-2] + b"\x00" * 8, "truncated or corrupt"),   # the marker alone missing
     (lambda j: b"", "has no data"),
     (lambda j: b"GIF89a" + j[6:], "neither JPEG nor PNG"),
     (lambda j: j[:2] + b"\x00" * 100 + b"\xff\xd9", "corrupt"),

@@ -131,7 +131,6 @@ class Localizer:
         if rgb.shape != (*self.input_size, 3) or rgb.dtype != np.uint8:
             raise ImageError(f"step() takes [{self.input_size[0]}, {self.input_size[1]}, 3] uint8 RGB, "
                              f"got {rgb.dtype} {list(rgb.shape)}", "pass prepare_image(img, loc.input_size)")
-        info = self.info
         feeds = {"rgb": to_model_input(rgb), "anchor_embedding": self.embedding,
                  "past_key": self.past_key, "past_value": self.past_value,
                  "position": np.array([self.position], np.int64)}
@@ -141,10 +140,21 @@ class Localizer:
         if bad:   # before the state moves on: this frame is lost, the video is not
             raise ModelError(f"the frame step returned non-finite {', '.join(bad)}",
                              "re-export the model from a checkpoint whose training loss stayed finite")
-        self.past_key, self.past_value = out["present_key"], out["present_value"]
         position = self.position
-        self.position += 1
+        # The filter and the fusion move on inside; put them back if the frame fails before its end.
+        saved = (None if self.anchor_filter is None else self.anchor_filter.belief,
+                 self.fusion.threshold_mm, self.fusion.started)
+        try:
+            return self._decode(out, position, t0)
+        except BaseException:
+            if self.anchor_filter is not None:
+                self.anchor_filter.belief = saved[0]
+            self.fusion.threshold_mm, self.fusion.started = saved[1:]
+            raise
 
+    def _decode(self, out: dict, position: int, t0: float) -> StepResult:
+        """The frame step's outputs -> StepResult; the state moves on at the end, all of it at once."""
+        info = self.info
         k_model = int(out["anchor_index"].reshape(-1)[0])
         fine = pose_from_offset_vector(out["fine_pose"].reshape(9), info.fine_scale_mm)
         k = k_model if self.anchor_filter is None else self.anchor_filter.update(out["anchor_logits"])
@@ -161,10 +171,13 @@ class Localizer:
         T_out, mode, tau = self.fusion.update(T_detect, None if self.T_prev is None else T_track)
         # Tracking composes the previous output with an offset: their (isotropic) variances add.
         cov = cov_detect if mode == "detect" else self.cov_prev + cov_offset
-        self.T_prev, self.cov_prev = T_out, cov
         branch = int(self.bundle.tree.node_branch[self._nodes.query(T_out[:3, 3])[1]])
         b = self._branches.get(branch)
         name = (b.name if b and b.name else f"branch {branch}" + (f" (generation {b.generation})" if b else ""))
+        # The state moves on only now, all of it at once: a frame that fails above is lost whole.
+        self.past_key, self.past_value = out["present_key"], out["present_value"]
+        self.position += 1
+        self.T_prev, self.cov_prev = T_out.copy(), cov
         return StepResult(T_ct_cam=T_out, mode=mode, threshold_mm=float(tau), covariance=cov, anchor=k,
                           anchor_model=k_model, branch=branch, branch_name=name, T_detect=T_detect,
                           T_detect_model=T_detect_model, T_track=T_track, position=position,

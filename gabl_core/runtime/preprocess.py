@@ -87,6 +87,9 @@ def decode_raw(data: bytes | memoryview | np.ndarray, height: int, width: int, e
     return np.ascontiguousarray(px) if code is None else cv2.cvtColor(np.ascontiguousarray(px), code)
 
 
+EOI_SEARCH_BYTES = 64   # a JPEG's end-of-image marker is looked for in its last this many bytes
+
+
 def decode_compressed(data: bytes | memoryview | np.ndarray, fmt: str = "") -> np.ndarray:
     """A sensor_msgs/CompressedImage payload (JPEG or PNG; fmt is its `format` field, for messages)
     -> [H, W, 3] uint8 RGB."""
@@ -99,9 +102,10 @@ def decode_compressed(data: bytes | memoryview | np.ndarray, fmt: str = "") -> n
         raise ImageError(f"compressed image (format '{fmt}') is neither JPEG nor PNG",
                          "publish jpeg or png CompressedImage frames")
     if is_jpeg:
-        # libjpeg decodes a truncated file with a grey bottom and only a warning; require the EOI marker.
-        tail = np.flatnonzero(buf)[-1] if buf.any() else 0
-        if tail < 1 or buf[tail - 1] != 0xFF or buf[tail] != 0xD9:
+        # libjpeg decodes a truncated file with a grey bottom and only a warning; require the EOI marker
+        # near the end (some cameras pad after it). FF D9 cannot occur inside entropy-coded data.
+        tail = buf[-EOI_SEARCH_BYTES:]
+        if not np.any((tail[:-1] == 0xFF) & (tail[1:] == 0xD9)):
             raise ImageError(f"JPEG data ({buf.size} bytes) is truncated or corrupt (no end-of-image marker)",
                              "send whole JPEG frames")
     img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
