@@ -264,7 +264,15 @@ def read_raw(path: str | os.PathLike, topics: Iterable[str] | None = None
         if wanted is not None and (missing := wanted - {c.topic for c in conns}):
             raise BagError(f"{path} has no topic {', '.join(sorted(missing))} "
                            f"(it has {', '.join(sorted(reader.topics)) or 'none'})", "choose topics the bag has")
-        for conn, log_ns, data in reader.messages(connections=conns):
+        messages = reader.messages(connections=conns)
+        while True:
+            try:
+                conn, log_ns, data = next(messages)
+            except StopIteration:
+                return
+            except Exception as e:  # noqa: BLE001 - a damaged chunk, CRC or record: name the bag
+                raise BagError(f"{path} is damaged: reading stopped at a bad record ({type(e).__name__}: {e})",
+                               "re-record or re-copy the bag; the messages before the damage were read") from None
             yield conn.topic, conn.msgtype, int(log_ns), data
     finally:
         reader.close()
@@ -275,6 +283,9 @@ def read_messages(path: str | os.PathLike, topics: Iterable[str] | None = None
     """Yield (topic, msgtype, log_time_ns, msg) in log-time order; msg is a rosbags dataclass."""
     ts = typestore()
     for topic, msgtype, log_ns, data in read_raw(path, topics):
+        if msgtype not in ts.types:
+            raise BagError(f"{path}: topic {topic} is {msgtype}, not a ROS 2 Jazzy standard message",
+                           "read its raw CDR bytes with bags.io.read_raw, or choose other topics")
         yield topic, msgtype, log_ns, ts.deserialize_cdr(data, msgtype)
 
 

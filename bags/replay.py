@@ -65,7 +65,12 @@ def replay(bag: str | Path, conf: ReplayConfig, stop=None, log=None) -> dict:
             msgtype = topics[t][0]
             profile = (qos(conf.image_qos, conf.image_depth) if msgtype in IMAGE_TYPES
                        else qos("reliable", conf.other_depth))
-            pubs[t] = node.create_publisher(msg_class(msgtype), conf.remap.get(t, t), profile)
+            try:
+                cls = msg_class(msgtype)
+            except (ImportError, AttributeError):
+                raise GablError(f"{bag}: topic {t} is {msgtype}, whose Python package is not importable here",
+                                f"source the workspace that builds it, or replay other topics (--topics)") from None
+            pubs[t] = node.create_publisher(cls, conf.remap.get(t, t), profile)
         deadline = time.monotonic() + conf.wait_subscribers_s
         while conf.wait_subscribers_s > 0 and time.monotonic() < deadline and not stop:
             if all(p.get_subscription_count() > 0 for p in pubs.values()):

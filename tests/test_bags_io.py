@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bags.io import BagError, BagWriter, bag_topics, mcap_files, read_messages, read_poses
+from bags.io import BagError, BagWriter, bag_topics, mcap_files, read_messages, read_poses, read_raw
 from gabl_core.camera import Intrinsics
 from gabl_core.geometry import look_at
 
@@ -89,3 +89,15 @@ def test_exists_and_abort(tmp_path):
     assert (home / "notes.txt").read_text() == "mine" and (tmp_path / "file").read_text() == "mine"
     with pytest.raises(BagError, match="no topic"):
         list(read_messages(bag, ["/nope"]))
+
+
+def test_a_damaged_bag_is_a_bag_error_naming_it(tmp_path):
+    bag = tmp_path / "bag"
+    _write(bag, n=8)
+    f = mcap_files(bag)[0]
+    data = bytearray(f.read_bytes())
+    data[100:116] = b"\xff" * 16       # inside the first records
+    f.write_bytes(bytes(data))
+    with pytest.raises(BagError, match=f"{bag} (is damaged|is not a readable)"):
+        list(read_raw(bag))
+
