@@ -51,6 +51,8 @@ def record(out: str | Path, topics: list[str], duration_s: float = 0.0, max_mess
 
         def on_msg(topic, msgtype):
             def cb(data: bytes):
+                if max_messages and sum(counts.values()) >= max_messages:
+                    return   # arrived after the limit (the drain below): --max-messages is exact
                 bag.write_raw(topic, msgtype, data, time.time_ns())
                 counts[topic] += 1
                 if max_messages and sum(counts.values()) >= max_messages:
@@ -78,8 +80,9 @@ def record(out: str | Path, topics: list[str], duration_s: float = 0.0, max_mess
                         "); recording the other topics. Record it with `ros2 bag record -s mcap`")
                     continue
                 default_rel = "best_effort" if msgtype in IMAGE_TYPES else "reliable"
-                subs[t] = node.create_subscription(cls, t, on_msg(t, msgtype),
-                                                   _adapted_qos(node, t, default_rel), raw=True)
+                profile = _adapted_qos(node, t, default_rel)
+                subs[t] = (node.create_subscription(cls, t, on_msg(t, msgtype), profile, raw=True),
+                           cls, msgtype, default_rel, profile)
 
         subscribe_new()
         log(f"record: recording {', '.join(topics)} -> {out}")
@@ -88,10 +91,18 @@ def record(out: str | Path, topics: list[str], duration_s: float = 0.0, max_mess
         announced: set[str] = set()
         while not stop and (t_end is None or time.monotonic() < t_end):
             rclpy.spin_once(node, timeout_sec=0.05)
-            for t in subs:   # say when a topic has a source: messages sent before that are not recorded
+            for t in list(subs):   # say when a topic has a source: messages sent before that are not recorded
                 if t not in announced and (n := node.count_publishers(t)) > 0:
                     announced.add(t)
                     log(f"record: {t}: {n} publisher(s)")
+                    # Subscribed before it had a publisher (a known topic): match what the publishers offer
+                    # (a best-effort camera, a latched topic), or nothing, or not the latched message, arrives.
+                    sub, cls, msgtype, default_rel, profile = subs[t]
+                    offered = _adapted_qos(node, t, default_rel)
+                    if (offered.reliability, offered.durability) != (profile.reliability, profile.durability):
+                        node.destroy_subscription(sub)
+                        subs[t] = (node.create_subscription(cls, t, on_msg(t, msgtype), offered, raw=True),
+                                   cls, msgtype, default_rel, offered)
             if len(subs) + len(skipped) < len(topics) and time.monotonic() - t_graph > 0.5:
                 subscribe_new()
                 t_graph = time.monotonic()

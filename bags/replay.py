@@ -83,6 +83,7 @@ def replay(bag: str | Path, conf: ReplayConfig, stop=None, log=None) -> dict:
             for topic, _, log_ns, data in read_raw(bag, wanted):
                 if first_ns is None:
                     first_ns = log_ns + int(conf.start_offset_s * 1e9)
+                last_ns = log_ns
                 if log_ns < first_ns:
                     continue
                 if wall0 is None:
@@ -96,6 +97,10 @@ def replay(bag: str | Path, conf: ReplayConfig, stop=None, log=None) -> dict:
                     stop.event.set()
                     break
             loops += 1
+            if first_ns is not None and wall0 is None and not stop:   # every message before the offset
+                length_s = (last_ns - first_ns) / 1e9 + conf.start_offset_s
+                raise GablError(f"--start-offset {conf.start_offset_s:g} s is past the end of {bag} "
+                                f"({length_s:.1f} s long)", "pass a smaller offset")
             if not conf.loop or first_ns is None:
                 break
         seconds = time.monotonic() - t_start

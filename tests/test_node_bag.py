@@ -141,17 +141,69 @@ while time.monotonic() < t_end:
 
 def test_record_skips_a_topic_it_cannot_write_and_keeps_the_others(tmp_path):
     """nav_msgs/msg/Goals is importable here but not in rosbags' Jazzy typestore: that topic is named and
-    skipped, and the other topic's messages are kept (the whole recording used to be discarded)."""
+    skipped, and the other topic's messages are kept (the whole recording used to be discarded). Beside it,
+    a recorder with --max-messages 5 writes exactly 5 (what arrives after the limit is not written)."""
     env = rf.ros_env()
     pub = py("-c", PUBLISH_BOTH, env=env)
+    five = py("-m", "bags.record", "/gabl_test/pose", "--out", str(tmp_path / "five"), "--max-messages", "5",
+              "--duration", "5", env=env)
     try:
         rec = subprocess.run([sys.executable, "-m", "bags.record", "/gabl_test/pose", "/gabl_test/goals",
                               "--out", str(tmp_path / "bag"), "--duration", "4"], cwd=rf.REPO, env=env,
+                             capture_output=True, text=True, timeout=60)
+        five_out = five.communicate(timeout=30)[0]
+    finally:
+        for proc in (pub, five):
+            proc.kill()
+            proc.communicate()
+    assert rec.returncode == 0, rec.stdout + rec.stderr
+    assert "/gabl_test/goals: cannot record its type nav_msgs/msg/Goals" in rec.stdout, rec.stdout
+    topics = bag_topics(tmp_path / "bag")
+    assert set(topics) == {"/gabl_test/pose"} and topics["/gabl_test/pose"][1] > 0
+    assert five.returncode == 0, five_out
+    assert bag_topics(tmp_path / "five")["/gabl_test/pose"][1] == 5, five_out
+
+
+PUBLISH_LATE = """
+import time, rclpy
+from geometry_msgs.msg import PoseStamped
+from gabl_ros.conversions import qos
+time.sleep(1.5)                  # after the recorder has subscribed
+rclpy.init()
+node = rclpy.create_node("gabl_test_late_camera")
+pub = node.create_publisher(PoseStamped, "/bronchoscope/pose_gt", qos("best_effort", 10))
+latched = node.create_publisher(PoseStamped, "/bronchoscope/pose", qos("reliable", 1, "transient_local"))
+latched.publish(PoseStamped())   # once, before the recorder can have matched it
+t_end = time.monotonic() + 4
+while time.monotonic() < t_end:
+    pub.publish(PoseStamped())
+    time.sleep(0.05)
+"""
+
+
+def test_record_matches_what_a_late_publisher_offers(tmp_path):
+    """Known topics are subscribed before they have publishers; once they do, the recorder takes the QoS
+    they offer: a best-effort publisher is recorded (a reliable subscription never matches it) and a
+    latched message sent once is recorded too."""
+    env = rf.ros_env()
+    pub = py("-c", PUBLISH_LATE, env=env)
+    try:
+        rec = subprocess.run([sys.executable, "-m", "bags.record", "/bronchoscope/pose_gt", "/bronchoscope/pose",
+                              "--out", str(tmp_path / "bag"), "--duration", "5"], cwd=rf.REPO, env=env,
                              capture_output=True, text=True, timeout=60)
     finally:
         pub.kill()
         pub.communicate()
     assert rec.returncode == 0, rec.stdout + rec.stderr
-    assert "/gabl_test/goals: cannot record its type nav_msgs/msg/Goals" in rec.stdout, rec.stdout
     topics = bag_topics(tmp_path / "bag")
-    assert set(topics) == {"/gabl_test/pose"} and topics["/gabl_test/pose"][1] > 0
+    assert topics["/bronchoscope/pose_gt"][1] > 10, (topics, rec.stdout)
+    assert topics["/bronchoscope/pose"][1] == 1, (topics, rec.stdout)
+
+
+def test_replay_start_offset_past_the_end_is_a_clear_error(case):
+    """It used to publish nothing, and with --loop re-read the bag for ever."""
+    r = subprocess.run([sys.executable, "-m", "gabl_core.cli", "replay", str(case[0] / "in"), "--loop",
+                        "--start-offset", "1000"], cwd=rf.REPO, env=rf.ros_env(), capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and "--start-offset 1000 s is past the end of" in r.stderr, r.stderr
+    assert "s long)" in r.stderr and "Traceback" not in r.stderr
