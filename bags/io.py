@@ -173,13 +173,16 @@ class BagWriter:
         self._writer.write(conn, int(stamp_ns), ts.serialize_cdr(msg, msgtype))
         self.count += 1
 
-    def write_raw(self, topic: str, msgtype: str, data: bytes, stamp_ns: int) -> None:
-        """Write an already CDR-serialised message (what rclpy hands a raw subscription)."""
+    def write_raw(self, topic: str, msgtype: str, data: bytes, stamp_ns: int, latched: bool = False) -> None:
+        """Write an already CDR-serialised message (what rclpy hands a raw subscription). latched: its
+        publishers offer transient_local durability, kept in the bag's metadata for replay (at the topic's
+        first message)."""
         if self._writer is None:
             raise BagError("BagWriter is not open", "use it as a context manager")
         conn = self._connections.get(topic)
         if conn is None:
-            conn = self._connections[topic] = self._writer.add_connection(topic, msgtype, typestore=typestore())
+            conn = self._connections[topic] = self._writer.add_connection(
+                topic, msgtype, typestore=typestore(), offered_qos_profiles=[_offered_qos(latched)])
         self._writer.write(conn, int(stamp_ns), bytes(data))
         self.count += 1
 
@@ -243,6 +246,28 @@ def _open_reader(path: Path):
         raise BagError(f"{path} is not a readable rosbag2 bag ({type(e).__name__}: {e})",
                        "pass a rosbag2 folder (with metadata.yaml) or an .mcap file") from None
     return reader
+
+
+def _offered_qos(latched: bool):
+    """A rosbag2 offered-QoS entry: reliable, keep last 1 when latched (as a latched topic is), else 100."""
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+    never = QosTime(sec=0, nsec=0)
+    return Qos(history=QosHistory.KEEP_LAST, depth=1 if latched else 100, reliability=QosReliability.RELIABLE,
+               durability=QosDurability.TRANSIENT_LOCAL if latched else QosDurability.VOLATILE,
+               deadline=never, lifespan=never, liveliness=QosLiveliness.AUTOMATIC,
+               liveliness_lease_duration=never, avoid_ros_namespace_conventions=False)
+
+
+def latched_topics(path: str | os.PathLike) -> set[str]:
+    """The bag's topics whose recorded publishers all offered transient_local (latched) durability."""
+    from rosbags.interfaces import QosDurability
+    reader = _open_reader(Path(path))
+    try:
+        return {c.topic for c in reader.connections
+                if (qs := getattr(c.ext, "offered_qos_profiles", None))
+                and all(q.durability == QosDurability.TRANSIENT_LOCAL for q in qs)}
+    finally:
+        reader.close()
 
 
 def bag_topics(path: str | os.PathLike) -> dict[str, tuple[str, int]]:

@@ -30,6 +30,11 @@ def _adapted_qos(node, topic: str, default_rel: str):
     return qos(rel, 100, dur)
 
 
+def _latched(profile) -> bool:
+    from rclpy.qos import DurabilityPolicy
+    return profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
+
+
 def record(out: str | Path, topics: list[str], duration_s: float = 0.0, max_messages: int = 0,
            overwrite: bool = False, stop=None, log=None) -> dict:
     """Record `topics` into the bag `out` until stopped. -> {"messages": {topic: n}, "path"}."""
@@ -49,11 +54,11 @@ def record(out: str | Path, topics: list[str], duration_s: float = 0.0, max_mess
     try:
         bag.open()
 
-        def on_msg(topic, msgtype):
+        def on_msg(topic, msgtype, latched=False):
             def cb(data: bytes):
                 if max_messages and sum(counts.values()) >= max_messages:
                     return   # arrived after the limit (the drain below): --max-messages is exact
-                bag.write_raw(topic, msgtype, data, time.time_ns())
+                bag.write_raw(topic, msgtype, data, time.time_ns(), latched=latched)
                 counts[topic] += 1
                 if max_messages and sum(counts.values()) >= max_messages:
                     stop.event.set()
@@ -81,7 +86,7 @@ def record(out: str | Path, topics: list[str], duration_s: float = 0.0, max_mess
                     continue
                 default_rel = "best_effort" if msgtype in IMAGE_TYPES else "reliable"
                 profile = _adapted_qos(node, t, default_rel)
-                subs[t] = (node.create_subscription(cls, t, on_msg(t, msgtype), profile, raw=True),
+                subs[t] = (node.create_subscription(cls, t, on_msg(t, msgtype, _latched(profile)), profile, raw=True),
                            cls, msgtype, default_rel, profile)
 
         subscribe_new()
@@ -101,7 +106,8 @@ def record(out: str | Path, topics: list[str], duration_s: float = 0.0, max_mess
                     offered = _adapted_qos(node, t, default_rel)
                     if (offered.reliability, offered.durability) != (profile.reliability, profile.durability):
                         node.destroy_subscription(sub)
-                        subs[t] = (node.create_subscription(cls, t, on_msg(t, msgtype), offered, raw=True),
+                        subs[t] = (node.create_subscription(cls, t, on_msg(t, msgtype, _latched(offered)), offered,
+                                                            raw=True),
                                    cls, msgtype, default_rel, offered)
             if len(subs) + len(skipped) < len(topics) and time.monotonic() - t_graph > 0.5:
                 subscribe_new()

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from gabl_core.errors import GablError
 
-from .io import bag_topics, read_raw
+from .io import bag_topics, latched_topics, read_raw
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 
@@ -51,6 +51,7 @@ def replay(bag: str | Path, conf: ReplayConfig, stop=None, log=None) -> dict:
     if conf.rate <= 0:
         raise GablError(f"--rate must be > 0, got {conf.rate}", "pass e.g. --rate 1.0")
     topics = bag_topics(bag)
+    latched = latched_topics(bag)   # recorded from transient_local publishers: replayed latched too
     wanted = list(topics) if conf.topics is None else conf.topics
     if missing := [t for t in wanted if t not in topics]:
         raise GablError(f"{bag} has no topic {', '.join(missing)} (it has {', '.join(topics)})",
@@ -64,6 +65,7 @@ def replay(bag: str | Path, conf: ReplayConfig, stop=None, log=None) -> dict:
         for t in wanted:
             msgtype = topics[t][0]
             profile = (qos(conf.image_qos, conf.image_depth) if msgtype in IMAGE_TYPES
+                       else qos("reliable", 1, "transient_local") if t in latched
                        else qos("reliable", conf.other_depth))
             try:
                 cls = msg_class(msgtype)

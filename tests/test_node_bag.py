@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import ros_fixtures as rf
-from bags.io import BagWriter, bag_topics, read_messages, read_poses
+from bags.io import BagWriter, bag_topics, latched_topics, read_messages, read_poses
 from gabl_core.geometry import look_at
 from gabl_core.prior.bundle import PriorBundle
 from gabl_core.runtime import Localizer, prepare_image
@@ -181,6 +181,21 @@ while time.monotonic() < t_end:
 """
 
 
+SUBSCRIBE_LATCHED = """
+import time, rclpy
+from geometry_msgs.msg import PoseStamped
+from gabl_ros.conversions import qos
+rclpy.init()
+node = rclpy.create_node("gabl_test_latched_subscriber")
+got = []
+node.create_subscription(PoseStamped, "/bronchoscope/pose", got.append, qos("reliable", 1, "transient_local"))
+t_end = time.monotonic() + 12
+while time.monotonic() < t_end and not got:
+    rclpy.spin_once(node, timeout_sec=0.1)
+print(f"latched messages: {len(got)}", flush=True)
+"""
+
+
 def test_record_matches_what_a_late_publisher_offers(tmp_path):
     """Known topics are subscribed before they have publishers; once they do, the recorder takes the QoS
     they offer: a best-effort publisher is recorded (a reliable subscription never matches it) and a
@@ -198,6 +213,19 @@ def test_record_matches_what_a_late_publisher_offers(tmp_path):
     topics = bag_topics(tmp_path / "bag")
     assert topics["/bronchoscope/pose_gt"][1] > 10, (topics, rec.stdout)
     assert topics["/bronchoscope/pose"][1] == 1, (topics, rec.stdout)
+    # ... kept as latched in the bag, and replayed latched: a transient_local subscriber (which a volatile
+    # publisher never matches) gets it
+    assert latched_topics(tmp_path / "bag") == {"/bronchoscope/pose"}
+    sub = py("-c", SUBSCRIBE_LATCHED, env=env)
+    try:
+        rep = subprocess.run([sys.executable, "-m", "bags.replay", str(tmp_path / "bag"), "--topics",
+                              "/bronchoscope/pose", "--wait-subscribers", "15"], cwd=rf.REPO, env=env,
+                             capture_output=True, text=True, timeout=60)
+        got = sub.communicate(timeout=30)[0]
+    finally:
+        sub.kill()
+    assert rep.returncode == 0, rep.stdout + rep.stderr
+    assert "latched messages: 1" in got, got
 
 
 def test_replay_start_offset_past_the_end_is_a_clear_error(case):
