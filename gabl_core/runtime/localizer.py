@@ -64,6 +64,9 @@ def covariance_from_logvar(logvar, scale_mm: float) -> np.ndarray:
 
 
 class Localizer:
+    """One patient's causal localizer: step() per frame, reset() for a new procedure. Not thread-safe:
+    call both from one thread (the node's inference worker; its ~/reset only sets a flag for it)."""
+
     def __init__(self, model_dir: str | Path | None, bundle: PriorBundle, threads: int = 2,
                  fusion: FusionConfig = FusionConfig(), anchor_filter: AnchorFilterConfig = AnchorFilterConfig()):
         """model_dir: folder with anchor_encoder.onnx + frame_step.onnx (None: the shipped model);
