@@ -17,6 +17,10 @@ class Intrinsics:
 
     @classmethod
     def from_fov(cls, size: int, fov_deg: float = 80.0) -> "Intrinsics":
+        if not 10.0 <= fov_deg <= 170.0:   # a pinhole camera: 0 is infinite focal length, 180 none
+            from .errors import GablError
+            raise GablError(f"--fov {fov_deg:g} degrees is out of range",
+                            "pass a pinhole field of view between 10 and 170 degrees")
         f = 0.5 * size / np.tan(np.radians(fov_deg) / 2.0)
         return cls(size, size, f, f, (size - 1) / 2.0, (size - 1) / 2.0)
 

@@ -84,6 +84,29 @@ def test_soft_mask_threshold_and_components(tmp_path):
     raises(path, "empty", threshold=0.9)
 
 
+def test_multi_label_masks_need_the_airways_label(tmp_path, capsys):
+    """A segmentation with the airway as 1 and, say, vessels as 2: thresholding would merge them, so it is
+    refused without --label; with it, the airway alone is read."""
+    from gabl_core.cli import main
+    mask, affine = tube_mask()
+    labelled = mask.astype(np.int16)
+    labelled[:6, :6, :6] = 2                      # a "vessel" in a corner
+    path = save_nifti(tmp_path / "labels.nii.gz", labelled, affine)
+    err = raises(path, r"multi-label segmentation \(labels 1 \(\d+ voxels\), 2 \(216 voxels\)\)")
+    assert "--label N" in err.fix
+    a = load_airway(path, label=1)
+    assert np.allclose(a.mesh.bounds, load_airway(save_nifti(tmp_path / "y.nii.gz", mask, affine)).mesh.bounds)
+    err = raises(path, "has no voxel of label 7", label=7)
+    assert "holds 1, 2" in err.fix
+    assert main(["airway", "check", str(path)]) == 2
+    assert "pass --label N" in capsys.readouterr().err
+    assert main(["airway", "check", str(path), "--label", "1"]) == 0
+    # a binary mask stored as 0/255 and a soft one are not label maps
+    load_airway(save_nifti(tmp_path / "b255.nii.gz", mask * 255, affine))
+    assert main(["airway", "info", str(path), "--label", "1", "--pitch", "0"]) == 2
+    assert "--pitch 0 mm is out of range" in capsys.readouterr().err
+
+
 def y_mesh(tmp_path) -> trimesh.Trimesh:
     mask, affine = tube_mask()
     return load_airway(save_nifti(tmp_path / "y.nii.gz", mask, affine)).mesh

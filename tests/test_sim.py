@@ -239,6 +239,26 @@ def test_cli_errors_are_clear(tmp_path, y_case, capsys):
     assert "not a point" in capsys.readouterr().err
     assert _cli([*args, "--out", str(tmp_path / "t3"), "--start-s", "5,1"]) == 2
     assert "--start-s" in capsys.readouterr().err
+    assert _cli([*args, "--out", str(tmp_path / "t4"), "--fov", "0"]) == 2
+    assert "--fov 0 degrees is out of range" in capsys.readouterr().err
+
+
+def test_a_mesh_in_metres_simulates_with_units_m(tmp_path, y_case, capsys):
+    """simulate reads airway files with the options prior build and airway use (--units, --threshold,
+    --label): a mesh in metres is refused with the advice to pass --units m, and then simulated."""
+    _, mesh, _ = y_case
+    metres = mesh.copy()
+    metres.apply_scale(0.001)
+    metres.export(tmp_path / "y_m.ply")
+    from gabl_core.cli import main
+    assert main(["prior", "build", str(tmp_path / "y_m.ply"), "--units", "m", "--anchors", "32", "--size", "32",
+                 "--out", str(tmp_path / "p.npz"), "--quiet"]) == 0
+    base = ["--airway", str(tmp_path / "y_m.ply"), "--prior", str(tmp_path / "p.npz"), "--frames", "3",
+            "--size", "32", "--quiet", "--workers", "1"]
+    assert _cli([*base, "--out", str(tmp_path / "a")]) == 2
+    assert "--units m" in capsys.readouterr().err
+    assert _cli([*base, "--out", str(tmp_path / "b"), "--units", "m"]) == 0
+    assert (tmp_path / "b" / "case_0000" / "meta.json").is_file()
 
 
 def test_parallel_cases_match_the_serial_ones(tmp_path, y_case):

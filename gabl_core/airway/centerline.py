@@ -32,6 +32,11 @@ class CenterlineConf:
     smooth_iters: int = 3         # passes of [1/4, 1/2, 1/4] smoothing along each branch (fixed ends)
     min_tips: int = 2             # fewer distal tips than this: no tree
 
+    def __post_init__(self):
+        if not 0.05 <= self.pitch <= 5.0:   # finer: a grid of billions of voxels; coarser: no bronchi left
+            raise AirwayError(f"--pitch {self.pitch:g} mm is out of range",
+                              "use a centerline voxel size between 0.05 and 5 mm (default 0.5)")
+
 
 default_conf = CenterlineConf()
 

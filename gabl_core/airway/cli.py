@@ -13,11 +13,11 @@ import warnings
 
 
 def _load(args):
-    from .io import AirwayWarning, load_airway
+    from .io import AirwayWarning, load_airway, read_args
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", AirwayWarning)  # printed below, once, without a source line
-        airway = load_airway(args.airway, units=args.units, threshold=args.threshold)
+        airway = load_airway(args.airway, **read_args(args))
     for msg in airway.warnings:
         print(f"warning: {msg}", file=sys.stderr)
     return airway
@@ -83,9 +83,8 @@ def cmd_centerline(args) -> int:
 def _add_airway_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("airway", help="NIfTI mask (.nii, .nii.gz), mesh (.stl, .obj, .ply, .vtk) or a "
                                   "`gabl airway generate` folder")
-    p.add_argument("--units", choices=("mm", "m", "auto"), default="mm",
-                   help="units of a mesh's coordinates (default mm; auto: metres if under 1 unit across)")
-    p.add_argument("--threshold", type=float, default=0.5, help="mask threshold for soft masks (default 0.5)")
+    from .io import add_read_args
+    add_read_args(p)
     p.add_argument("--pitch", type=float, default=0.5, help="centerline voxel size in mm (default 0.5)")
 
 

@@ -62,8 +62,24 @@ def suffix_of(path: Path) -> str:
     return ".nii.gz" if name.endswith(".nii.gz") else path.suffix.lower()
 
 
-def load_airway(path: str | Path, units: str = "mm", threshold: float = 0.5, conf: dict | None = None) -> Airway:
-    """Load a mask or mesh. units: "mm" | "m" | "auto" (of a mesh; masks carry mm in their affine)."""
+def add_read_args(p) -> None:
+    """How to read an airway file: the options of every command that takes one (airway, prior, simulate)."""
+    p.add_argument("--units", choices=("mm", "m", "auto"), default="mm",
+                   help="units of a mesh's coordinates (default mm; auto: metres if under 1 unit across)")
+    p.add_argument("--threshold", type=float, default=0.5, help="mask threshold for soft masks (default 0.5)")
+    p.add_argument("--label", type=int, default=None,
+                   help="the airway's value in a multi-label mask (refused without it; default: a binary mask)")
+
+
+def read_args(args) -> dict:
+    """add_read_args' values -> load_airway keywords."""
+    return {"units": args.units, "threshold": args.threshold, "label": args.label}
+
+
+def load_airway(path: str | Path, units: str = "mm", threshold: float = 0.5, conf: dict | None = None,
+                label: int | None = None) -> Airway:
+    """Load a mask or mesh. units: "mm" | "m" | "auto" (of a mesh; masks carry mm in their affine);
+    label: the airway's value in a multi-label mask (None: a binary or soft mask, cut at threshold)."""
     conf = {**default_conf, **(conf or {})}
     path = Path(path)
     if path.is_dir() and (path / "airway.ply").is_file():  # a `gabl airway generate` folder
@@ -78,7 +94,7 @@ def load_airway(path: str | Path, units: str = "mm", threshold: float = 0.5, con
     mask = affine = None
     parts = 1
     if suffix in MASK_SUFFIXES:
-        mask, affine, parts = read_mask(path, threshold, msgs)
+        mask, affine, parts = read_mask(path, threshold, msgs, label)
         vertices, faces = mask_surface(mask, affine, conf["mc_step"])
         if len(faces) > conf["max_faces"]:  # a fine mask: marching cubes on coarser voxels
             zoom = 0.95 * np.sqrt(conf["max_faces"] / len(faces))  # faces scale with voxel area
@@ -108,7 +124,22 @@ def load_airway(path: str | Path, units: str = "mm", threshold: float = 0.5, con
 
 
 # --- masks -----------------------------------------------------------------------------
-def read_mask(path: Path, threshold: float, msgs: list[str]) -> tuple[np.ndarray, np.ndarray, int]:
+def _label_counts(data: np.ndarray, most: int = 64) -> dict[int, int] | None:
+    """Voxels per non-zero value of an integer-valued image with 2..most such values (a multi-label
+    segmentation), else None (a binary mask, or a soft one whose values are not whole numbers)."""
+    nz = data[data != 0]   # the labelled voxels: a small share of a CT volume
+    if not np.issubdtype(nz.dtype, np.integer):
+        nz = nz[np.isfinite(nz)]
+        if not np.array_equal(nz, np.round(nz)):
+            return None
+    values, counts = np.unique(nz, return_counts=True)
+    if not 2 <= len(values) <= most:
+        return None
+    return {int(v): int(c) for v, c in zip(values, counts)}
+
+
+def read_mask(path: Path, threshold: float, msgs: list[str], label: int | None = None
+              ) -> tuple[np.ndarray, np.ndarray, int]:
     """-> mask: [X, Y, Z] bool (largest 26-connected component), affine: [4, 4] voxel -> RAS mm,
     number of components found."""
     import nibabel as nib
@@ -124,8 +155,21 @@ def read_mask(path: Path, threshold: float, msgs: list[str]) -> tuple[np.ndarray
         data = data[..., 0]
     if data.ndim != 3:
         raise AirwayError(f"{path.name} is a {data.ndim}-D image, not a 3-D mask", "give a 3-D airway mask")
-    with np.errstate(invalid="ignore"):
-        mask = data > threshold  # NaN compares False
+    if label is not None:
+        mask = data == label
+        if not mask.any():
+            present = np.unique(data[data != 0])[:10]
+            raise AirwayError(f"{path.name} has no voxel of label {label}",
+                              "pass the airway's label; the file holds "
+                              + (", ".join(f"{v:g}" for v in present) or "no non-zero voxel"))
+    elif (labels := _label_counts(data)) is not None:
+        # Thresholding would merge the airway with whatever else is labelled (vessels, lobes).
+        listed = ", ".join(f"{v} ({c} voxels)" for v, c in list(labels.items())[:8])
+        raise AirwayError(f"{path.name} is a multi-label segmentation (labels {listed})",
+                          "pass --label N, the airway's label")
+    else:
+        with np.errstate(invalid="ignore"):
+            mask = data > threshold  # NaN compares False
     if not mask.any():
         raise AirwayError(f"{path.name}: the mask is empty (no voxel above {threshold}, max "
                           f"{float(np.nanmax(data)) if data.size else 0:g})",

@@ -45,7 +45,8 @@ def farthest_point_sampling(points: np.ndarray, k: int, seed: int = 0, start: in
     n = len(points)
     if not 0 < k <= n:
         raise AirwayError(f"cannot sample {k} anchors from a centerline of {n} nodes",
-                          f"ask for at most {n} anchors (--anchors {n})")
+                          f"ask for at most {n} anchors (`gabl prior build --anchors {n}`; for "
+                          "`gabl simulate`, build the prior so and pass it with --prior)")
     first = int(np.random.default_rng(seed).integers(n)) if start is None else int(start)
     idx = np.empty(k, dtype=np.int64)
     idx[0] = first

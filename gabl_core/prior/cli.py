@@ -11,7 +11,7 @@ import numpy as np
 from ..errors import GablError
 
 
-def load_source(path: str | Path, units: str = "mm"):
+def load_source(path: str | Path, read: dict | None = None):
     """AIRWAY argument -> (Airway or mesh, exact CenterlineTree or None, source overrides).
 
     A folder is a procedural airway (as `gabl airway generate --out DIR` writes it), with its exact
@@ -24,7 +24,7 @@ def load_source(path: str | Path, units: str = "mm"):
         return mesh, tree, {"name": path.name, "kind": "procedural", "frame": meta.get("frame", "unknown"),
                             "seed": meta.get("seed")}
     from ..airway.io import load_airway
-    return load_airway(path, units=units), None, {"kind": "file", "path": str(path)}
+    return load_airway(path, **(read or {})), None, {"kind": "file", "path": str(path)}
 
 
 def parse_views(text: str) -> tuple[tuple[float, int], ...]:
@@ -68,7 +68,8 @@ def _build(args: argparse.Namespace) -> int:
     conf = PriorConf(anchors=AnchorConf(num_anchors=args.anchors, seed=args.seed,
                                         max_spacing_mm=args.max_spacing_mm or None, views=parse_views(args.views)),
                      depth_size=size, intrinsics=intr, progress=not args.quiet)
-    airway, tree, source = load_source(args.airway, args.units)
+    from ..airway.io import read_args
+    airway, tree, source = load_source(args.airway, read_args(args))
     timings: dict[str, float] = {}
     bundle = build_prior(airway, conf, tree=tree, timings=timings, source=source)
     bundle.save(out, overwrite=args.overwrite)
@@ -145,7 +146,8 @@ def main(argv: list[str], prog: str = "gabl prior") -> int:
     b.add_argument("--size", type=int, default=None, help="depth map size in pixels (default 64, or the model's)")
     b.add_argument("--seed", type=int, default=0, help="seed of the anchor roll angles (default 0)")
     b.add_argument("--model", help="a model folder: take depth size and intrinsics from its anchor_encoder.onnx")
-    b.add_argument("--units", choices=("mm", "m", "auto"), default="mm", help="units of a mesh file (default mm)")
+    from ..airway.io import add_read_args
+    add_read_args(b)
     b.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     b.add_argument("--quiet", action="store_true", help="no progress bars")
     i = sub.add_parser("info", help="describe a prior bundle")

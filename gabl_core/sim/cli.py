@@ -18,6 +18,8 @@ def parser(prog: str) -> argparse.ArgumentParser:
     src.add_argument("--airways", help="a text file with one airway path per line, relative ones relative to the file (or a comma-separated list)")
     src.add_argument("--cases", type=int, help="N procedural airways with seeds SEED..SEED+N-1")
     p.add_argument("--prior", help="the airway's prior bundle (built when not given; one --airway only)")
+    from ..airway.io import add_read_args
+    add_read_args(p)
     p.add_argument("--target", help="drive to this point: X,Y,Z in mm (CT frame) or a file of 3 numbers")
     p.add_argument("--frames", type=int, default=300, help="frames per case at 30 fps (default 300)")
     p.add_argument("--seed", type=int, default=0, help="trajectory/appearance seed of the first case")
@@ -139,8 +141,10 @@ def main(argv: list[str], prog: str = "gabl simulate") -> int:
 
     from .dataset import CaseSpec, SimConf, simulate_dataset
 
+    from ..airway.io import read_args
+    read = tuple(read_args(args).items())
     specs = [CaseSpec(index=i, seed=args.seed + i, frames=args.frames, airway=a,
-                      airway_seed=args.seed + i if a is None else None, prior=args.prior, target=target)
+                      airway_seed=args.seed + i if a is None else None, prior=args.prior, target=target, read=read)
              for i, a in enumerate(airways)]
     from dataclasses import replace
 

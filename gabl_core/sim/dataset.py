@@ -37,6 +37,7 @@ class CaseSpec:
     airway_seed: int | None = None
     prior: str | None = None
     target: tuple[float, float, float] | None = None
+    read: tuple[tuple[str, object], ...] = ()   # load_airway keywords for a file (units, threshold, label)
 
 
 @dataclass(frozen=True)
@@ -80,7 +81,7 @@ def load_case_airway(spec: CaseSpec):
         return mesh, tree, {"name": path.name, "sha256": sha, "kind": "procedural", "path": str(path),
                             "seed": meta.get("seed")}, mesh
     from ..airway.io import load_airway
-    a = load_airway(path)
+    a = load_airway(path, **dict(spec.read))
     return a.mesh, None, {"name": a.name, "sha256": a.sha256, "kind": "file", "path": str(path)}, a
 
 
