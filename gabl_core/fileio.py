@@ -32,9 +32,20 @@ def atomic_path(path: str | os.PathLike, overwrite: bool = True) -> Iterator[Pat
         shutil.rmtree(tmp) if tmp.is_dir() else tmp.unlink()
     try:
         yield tmp
-        if path.is_dir() and tmp.is_dir():
-            shutil.rmtree(path)
-        os.replace(tmp, path)
+        if path.exists() and path.is_dir() != tmp.is_dir():
+            raise GablError(f"{path} is a {'folder' if path.is_dir() else 'file'}, and what was written is not",
+                            "choose another --out")
+        if path.is_dir():   # a folder cannot be renamed over another: move the old one aside first
+            old = path.parent / f".{path.name}.old-{os.getpid()}"
+            os.replace(path, old)
+            try:
+                os.replace(tmp, path)
+            except BaseException:
+                os.replace(old, path)
+                raise
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, path)
     except BaseException:
         if tmp.exists():
             shutil.rmtree(tmp) if tmp.is_dir() else tmp.unlink()
