@@ -11,6 +11,19 @@ from typing import Iterator
 from .errors import GablError
 
 
+def check_writable(path: str | os.PathLike) -> None:
+    """GablError unless a file can be created beside `path` (its folder made if missing): checked before
+    minutes of work, not after."""
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        probe = tempfile.NamedTemporaryFile(dir=path.parent, prefix=".probe-", delete=True)
+        probe.close()
+    except OSError as e:
+        raise GablError(f"cannot write to {path.parent} ({e.strerror})",
+                        "choose a writable output location") from None
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, overwrite: bool = True) -> Iterator[Path]:
     """Yield a temporary sibling of `path` (file or folder) to write; rename it over `path` on success.
@@ -20,13 +33,7 @@ def atomic_path(path: str | os.PathLike, overwrite: bool = True) -> Iterator[Pat
     path = Path(path)
     if path.exists() and not overwrite:
         raise GablError(f"{path} exists", "pass --overwrite to replace it, or choose another --out")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        probe = tempfile.NamedTemporaryFile(dir=path.parent, prefix=".probe-", delete=True)
-        probe.close()
-    except OSError as e:
-        raise GablError(f"cannot write to {path.parent} ({e.strerror})",
-                        "choose a writable output location") from None
+    check_writable(path)
     tmp = path.parent / f".{path.name}.partial-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp) if tmp.is_dir() else tmp.unlink()

@@ -159,3 +159,14 @@ def test_prior_cli_bad_input(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "none.npz does not exist" in err and "gabl prior build" in err, err
     assert not (tmp_path / "o.npz").exists()
+
+
+def test_prior_build_refuses_an_unusable_out_before_the_work(tmp_path, capsys):
+    """Checked before the airway is even read (the centerline and rendering take minutes on a real CT
+    airway), not at the save: the airway here does not exist, and the error is about --out."""
+    (tmp_path / "folder").mkdir()
+    (tmp_path / "file").write_text("x")
+    for out, msg in ((tmp_path / "folder", "is a folder"), (tmp_path / "file" / "p.npz", "cannot write to")):
+        assert gabl(["prior", "build", str(tmp_path / "none.stl"), "--out", str(out), "--overwrite"]) == 2
+        err = capsys.readouterr().err
+        assert msg in err and "does not exist" not in err and "Traceback" not in err, err

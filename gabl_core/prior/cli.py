@@ -51,6 +51,10 @@ def _build(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not args.overwrite:  # before minutes of work, not after
         raise GablError(f"{out} exists", "pass --overwrite to replace it, or choose another --out")
+    if out.is_dir():
+        raise GablError(f"{out} is a folder", "pass a file name for the prior bundle, e.g. patient.npz")
+    from ..fileio import check_writable
+    check_writable(out)
     if args.model:
         size, intr = depth_camera_from_model(args.model)
         if args.size is not None and (args.size, args.size) != size:
