@@ -199,6 +199,13 @@ def test_interrupted_run_resumes_without_a_corrupt_case(tmp_path, y_case, monkey
     meta = json.loads((tmp_path / "ds" / "case_0001" / "meta.json").read_text())
     assert meta["num_frames"] == FRAMES and np.load(tmp_path / "ds" / "case_0001" / "poses.npy").shape == (FRAMES, 4, 4)
     assert np.load(tmp_path / "ds" / "case_0001" / "branch.npy").dtype == np.int64
+    # --resume with other settings would mix datasets: refused, naming what differs
+    with pytest.raises(GablError, match=r"case_0000 was made with other settings: seed 1 \(now 7\), frames"):
+        simulate_dataset([replace(s, seed=7, frames=FRAMES + 1) for s in specs], tmp_path / "ds", _conf(),
+                         workers=1, resume=True, progress=False)
+    # --overwrite replaces the dataset: a case the new one does not have is not left beside it
+    simulate_dataset(specs[:1], tmp_path / "ds", _conf(), workers=1, overwrite=True, progress=False)
+    assert sorted(p.name for p in (tmp_path / "ds").iterdir()) == ["case_0000"]
 
 
 def _cli(argv):

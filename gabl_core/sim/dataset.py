@@ -63,6 +63,18 @@ def is_complete(case_dir: Path) -> bool:
     return (case_dir / "meta.json").is_file()
 
 
+def kept_case_differs(case_dir: Path, spec: CaseSpec, conf: SimConf) -> str:
+    """What a complete case on disk has other than spec and conf would make ('' if nothing): --resume
+    finishes an interrupted run of the same command, it does not mix datasets."""
+    meta = json.loads((case_dir / "meta.json").read_text())
+    src = meta.get("airway", {})
+    diffs = {"seed": (meta.get("seed"), spec.seed), "frames": (meta.get("num_frames"), spec.frames),
+             "size": (meta.get("intrinsics", {}).get("width"), conf.camera().width),
+             "airway": ((src.get("path"), src.get("seed")) if spec.airway is None else src.get("path"),
+                        (None, spec.airway_seed) if spec.airway is None else spec.airway)}
+    return ", ".join(f"{k} {have} (now {want})" for k, (have, want) in diffs.items() if have != want)
+
+
 def load_case_airway(spec: CaseSpec):
     """-> (mesh, tree or None, airway source dict, airway object for the prior builder)."""
     from ..prior.bundle import mesh_sha256
@@ -211,6 +223,18 @@ def simulate_dataset(specs: list[CaseSpec], out: str | Path, conf: SimConf, work
     except OSError as e:
         raise GablError(f"cannot write to {out} ({e.strerror})", "choose a writable --out") from None
     _clean_partials(out)
+    if overwrite:   # replace it: no case of the old dataset stays beside the new ones
+        wanted = {case_name(s.index) for s in specs}
+        for old in out.glob("case_*"):
+            if old.is_dir() and old.name not in wanted:
+                shutil.rmtree(old)
+    else:
+        for s in specs:
+            case_dir = out / case_name(s.index)
+            if is_complete(case_dir) and (why := kept_case_differs(case_dir, s, conf)):
+                raise GablError(f"{case_dir} was made with other settings: {why}",
+                                "--resume finishes the same command; pass --overwrite to remake the dataset, "
+                                "or choose another --out")
     todo = [s for s in specs if overwrite or not is_complete(out / case_name(s.index))]
     done = [out / case_name(s.index) for s in specs if s not in todo]
     if len(todo) <= 1 or workers <= 1:
