@@ -122,6 +122,10 @@ def test_mesh_in_metres(tmp_path):
     assert np.ptp(a.mesh.bounds, axis=0).max() > 50
     with pytest.warns(AirwayWarning, match="taken as metres"):
         load_airway(tmp_path / "y_m.stl", units="auto")
+    mesh.apply_scale(1e6)                    # now in micrometres
+    mesh.export(tmp_path / "y_um.stl")
+    err = raises(tmp_path / "y_um.stl", "larger than a thorax: its units are not mm")
+    assert "re-export it in mm" in err.fix
 
 
 def test_nan_vertices(tmp_path):

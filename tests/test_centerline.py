@@ -155,3 +155,10 @@ def test_cli_info_and_centerline(tmp_path, capsys):
         arrays = {k: z[k] for k in z.files}
     tree = CenterlineTree.from_arrays(arrays, json.loads(str(arrays.pop("tree_meta"))))
     assert len(tree.branches) == 3 and tree.root == 0
+
+
+def test_a_grid_too_large_for_memory_is_a_clear_error():
+    """A fine --pitch on a large airway: named before numpy tries to allocate billions of voxels."""
+    from gabl_core.airway.centerline import voxelize
+    with pytest.raises(AirwayError, match=r"at --pitch 0.05 mm the airway's 6005x4005x6005 voxel grid"):
+        voxelize(trimesh.creation.box(extents=(300, 200, 300)), 0.05)

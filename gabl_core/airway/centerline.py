@@ -39,6 +39,7 @@ class CenterlineConf:
 
 
 default_conf = CenterlineConf()
+MAX_VOXELS = 1e9   # the skeleton's grid (about 1 byte per voxel, several copies): a 300 mm airway at 0.3 mm
 
 
 # --- voxelisation ------------------------------------------------------------------------
@@ -51,6 +52,9 @@ def voxelize(mesh: trimesh.Trimesh, pitch: float, pad: int = 2) -> tuple[np.ndar
     # an irrational sub-voxel shift keeps rays off mesh edges and vertices (no double counts)
     origin = mesh.bounds[0] - pad * pitch + pitch * np.array([0.1234567, 0.2345671, 0.0])
     shape = np.ceil((mesh.bounds[1] - origin) / pitch).astype(int) + pad + 1
+    if np.prod(shape.astype(float)) > MAX_VOXELS:   # a clear error, not a MemoryError (or the OOM killer)
+        raise AirwayError(f"at --pitch {pitch:g} mm the airway's {'x'.join(map(str, shape))} voxel grid is "
+                          f"larger than {MAX_VOXELS:.0e} voxels", "pass a larger --pitch (default 0.5 mm)")
     tri = (mesh.triangles - origin) / pitch                       # [F, 3, 3] in voxel units
     lo = np.ceil(tri[:, :, :2].min(axis=1)).astype(np.int64)       # [F, 2] first column inside the box
     hi = np.floor(tri[:, :, :2].max(axis=1)).astype(np.int64)

@@ -23,6 +23,7 @@ MESH_SUFFIXES = (".stl", ".obj", ".ply", ".vtk")
 
 default_conf = {
     "min_extent_mm": 20.0,      # an airway narrower than this in every direction is not in mm
+    "max_extent_mm": 1000.0,    # ... and one longer than this is not either (a whole adult thorax is ~400)
     "auto_metres_below": 1.0,   # --units auto: an extent below this (in file units) means metres
     "max_solidity": 0.6,        # volume / convex-hull volume above this: a blob, not a tree
     "mc_step": 1,               # marching-cubes step in voxels (1 keeps 2-3 mm bronchi)
@@ -342,6 +343,10 @@ def _to_mm(vertices: np.ndarray, units: str, name: str, conf: dict, msgs: list[s
     elif extent < conf["min_extent_mm"]:
         raise AirwayError(f"{name} is only {extent:.3g} mm across: a trachea alone is ~100 mm long, so "
                           "the mesh is probably in metres", "pass --units m (or --units auto)")
+    extent = float(np.ptp(vertices, axis=0).max())
+    if extent > conf["max_extent_mm"]:   # else the centerline's voxel grid alone would fill the memory
+        raise AirwayError(f"{name} is {extent:.3g} mm across, larger than a thorax: its units are not mm",
+                          "re-export it in mm (a mask: check its voxel spacing; a mesh in metres: --units m)")
     return vertices
 
 
