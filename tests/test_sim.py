@@ -248,6 +248,8 @@ def test_cli_errors_are_clear(tmp_path, y_case, capsys):
     assert "--start-s" in capsys.readouterr().err
     assert _cli([*args, "--out", str(tmp_path / "t4"), "--fov", "0"]) == 2
     assert "--fov 0 degrees is out of range" in capsys.readouterr().err
+    assert _cli([*args, "--out", str(tmp_path / "out" / "x")]) == 2     # a file
+    assert "is a file" in capsys.readouterr().err and (tmp_path / "out" / "x").read_text() == "x"
 
 
 def test_a_mesh_in_metres_simulates_with_units_m(tmp_path, y_case, capsys):

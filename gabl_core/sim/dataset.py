@@ -211,6 +211,8 @@ def simulate_dataset(specs: list[CaseSpec], out: str | Path, conf: SimConf, work
     """Write every case of specs under out; complete cases are skipped with resume.
     workers > 1: a spawn-context process pool (one renderer per worker process)."""
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise GablError(f"--out {out} is a file", "pass a folder for the dataset (it is created if missing)")
     if out.exists() and any(out.iterdir()) and not (resume or overwrite):
         raise GablError(f"output {out} exists and is not empty",
                         "pass --resume to finish it (complete cases are kept), --overwrite to replace it, "
