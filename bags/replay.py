@@ -71,7 +71,7 @@ def replay(bag: str | Path, conf: ReplayConfig, stop=None, log=None) -> dict:
                 cls = msg_class(msgtype)
             except (ImportError, AttributeError):
                 raise GablError(f"{bag}: topic {t} is {msgtype}, whose Python package is not importable here",
-                                f"source the workspace that builds it, or replay other topics (--topics)") from None
+                                "source the workspace that builds it, or replay other topics (--topics)") from None
             pubs[t] = node.create_publisher(cls, conf.remap.get(t, t), profile)
         deadline = time.monotonic() + conf.wait_subscribers_s
         while conf.wait_subscribers_s > 0 and time.monotonic() < deadline and not stop:

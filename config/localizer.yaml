@@ -52,7 +52,7 @@
     frame_queue: 1
     # poses kept in the published path [1, 100000]
     path_length: 1000
-    # how often the path is published, by image stamps (Hz; the camera's rate or more = with every pose); rclpy takes ~10 ms to convert a path of 1000 poses [0.01, 1000.0]
+    # how often the path is published, by image stamps (Hz; the camera's rate or more = with every pose); rclpy converts a long path pose by pose, slower than a model step [0.01, 1000.0]
     path_rate_hz: 2.0
     # also broadcast frame_id -> camera_frame_id on /tf (needs tf2_ros)
     publish_tf: false

@@ -153,7 +153,7 @@ def _marker(ns: str, mtype: int, scale: float, color, frame_id: str):
 
 def prior_markers(bundle, frame_id: str):
     """The centerline tree (lines) and the anchors (spheres) of a PriorBundle -> visualization_msgs/MarkerArray
-    in metres. Built and published once: rclpy takes ~0.3 s over their thousands of points."""
+    in metres. Built and published once: rclpy converts their thousands of points one by one."""
     from visualization_msgs.msg import Marker, MarkerArray
     tree = bundle.tree
     lines = _marker("centerline", Marker.LINE_LIST, 0.0008, _color(0.2, 0.6, 1.0), frame_id)

@@ -64,7 +64,7 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
                        "each waiting frame holds its image in memory)", (1, 1000)),
     "path_length": (1000, "poses kept in the published path", (1, 100000)),
     "path_rate_hz": (2.0, "how often the path is published, by image stamps (Hz; the camera's rate or more = "
-                          "with every pose); rclpy takes ~10 ms to convert a path of 1000 poses", (0.01, 1000.0)),
+                          "with every pose); rclpy converts a long path pose by pose, slower than a model step", (0.01, 1000.0)),
     "publish_tf": (False, "also broadcast frame_id -> camera_frame_id on /tf (needs tf2_ros)", None),
     "diagnostics_period_s": (1.0, "how often /diagnostics is published (s)", (0.05, 60.0)),
 }

@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from ..camera import Intrinsics
 from ..errors import BundleError, GablError
-from ..fileio import atomic_path
+from ..fileio import atomic_path, check_writable
 from .appearance import sample_appearance
 from .scope import ScopeConf
 from .trajectory import TrajectoryConf
@@ -217,13 +217,7 @@ def simulate_dataset(specs: list[CaseSpec], out: str | Path, conf: SimConf, work
         raise GablError(f"output {out} exists and is not empty",
                         "pass --resume to finish it (complete cases are kept), --overwrite to replace it, "
                         "or choose another --out")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write-probe"
-        probe.touch()
-        probe.unlink()
-    except OSError as e:
-        raise GablError(f"cannot write to {out} ({e.strerror})", "choose a writable --out") from None
+    check_writable(out / "case")   # makes out, or names why it cannot
     _clean_partials(out)
     if overwrite:   # replace it: no case of the old dataset stays beside the new ones
         wanted = {case_name(s.index) for s in specs}
