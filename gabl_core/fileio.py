@@ -11,10 +11,26 @@ from typing import Iterator
 from .errors import GablError
 
 
+def _existing_ancestor(path: Path) -> Path:
+    """The nearest of `path` and its parents that exists (a relative path ends at '.')."""
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    return path
+
+
+def _refuse_file_ancestor(folder: Path) -> None:
+    """GablError when what would be `folder`, or one of the folders above it, is a file."""
+    base = _existing_ancestor(folder)
+    if base.exists() and not base.is_dir():
+        raise GablError(f"cannot write under {folder}: {base} is a file, not a folder",
+                        "choose an output location inside a folder")
+
+
 def check_writable(path: str | os.PathLike) -> None:
     """GablError unless a file can be created beside `path` (its folder made if missing): checked before
     minutes of work, not after."""
     path = Path(path)
+    _refuse_file_ancestor(path.parent)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         probe = tempfile.NamedTemporaryFile(dir=path.parent, prefix=".probe-", delete=True)
@@ -22,6 +38,21 @@ def check_writable(path: str | os.PathLike) -> None:
     except OSError as e:
         raise GablError(f"cannot write to {path.parent} ({e.strerror})",
                         "choose a writable output location") from None
+
+
+def check_folder_writable(path: str | os.PathLike, what: str = "--out") -> None:
+    """GablError unless `path` is a folder, or could be made one, that files can be written in. Unlike
+    check_writable it makes nothing: a command refused later leaves no empty folder behind."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise GablError(f"{what} {path} is a file", f"pass a folder (it is created if missing), or choose another {what}")
+    _refuse_file_ancestor(path)
+    base = _existing_ancestor(path)
+    try:
+        tempfile.NamedTemporaryFile(dir=base, prefix=".probe-", delete=True).close()
+    except OSError as e:
+        raise GablError(f"cannot write to {path} ({base}: {e.strerror})",
+                        f"choose a writable {what} location") from None
 
 
 @contextlib.contextmanager

@@ -121,3 +121,32 @@ def test_ablation_exports_keep_the_contract(tmp_path, switch):
     assert set(ANCHOR_INPUTS) <= set(anchor)
     assert set(STEP_INPUTS) <= {i.name for i in step.get_inputs()}
     assert set(STEP_OUTPUTS) <= {o.name for o in step.get_outputs()}
+
+
+def test_export_replaces_only_a_model_folder(tmp_path, capsys):
+    """--out: a new folder, or one holding only what export writes, is (re)written; a run folder, a
+    dataset or a file is refused before the export, and left as it was."""
+    from gabl_core.cli import main
+    args = ["export", "--preset", "tiny", "--untrained", "--out"]
+    model = tmp_path / "m"
+    assert main(args + [str(model)]) == 0
+    before = sorted(p.name for p in model.iterdir())
+    assert "model.json" in before
+    assert main(args + [str(model), "--seed", "1"]) == 0          # a model folder is replaced
+    assert sorted(p.name for p in model.iterdir()) == before
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "checkpoint.pt").write_bytes(b"weights")
+    (run / "a.onnx").write_bytes(b"x")
+    assert main(args + [str(run)]) == 2
+    err = capsys.readouterr().err
+    assert "not a model folder" in err and "checkpoint.pt" in err
+    assert sorted(p.name for p in run.iterdir()) == ["a.onnx", "checkpoint.pt"]
+    (tmp_path / "file").write_text("keep")
+    for bad, msg in ((tmp_path / "file", "is a file"), (tmp_path / "file" / "sub", "is a file, not a folder")):
+        assert main(args + [str(bad)]) == 2
+        assert msg in capsys.readouterr().err
+    assert (tmp_path / "file").read_text() == "keep"
+    # refused before the checkpoint is even read
+    assert main(["export", str(tmp_path / "nope.pt"), "--out", str(run)]) == 2
+    assert "not a model folder" in capsys.readouterr().err

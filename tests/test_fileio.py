@@ -32,3 +32,16 @@ def test_a_folder_replaces_a_folder_and_never_a_file_a_folder(tmp_path):
         with atomic_path(out) as tmp:
             tmp.write_text("a file")
     assert (out / "new").read_text() == "new" and [p.name for p in tmp_path.iterdir()] == ["d"]
+
+
+def test_checks_name_a_file_in_the_way_and_make_nothing(tmp_path):
+    from gabl_core.fileio import check_folder_writable, check_writable
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(GablError, match="afile is a file, not a folder"):
+        check_writable(tmp_path / "afile" / "sub" / "x.pt")
+    with pytest.raises(GablError, match="--out .*afile is a file"):
+        check_folder_writable(tmp_path / "afile")
+    with pytest.raises(GablError, match="afile is a file, not a folder"):
+        check_folder_writable(tmp_path / "afile" / "run")
+    check_folder_writable(tmp_path / "new" / "run")          # writable, and nothing is made
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]

@@ -111,3 +111,19 @@ def test_a_folder_without_graphs_is_a_clear_error(tmp_path, capsys):
         (tmp_path / f).write_bytes(b"not a graph")
     with pytest.raises(GablError, match="anchor_encoder.onnx is not a readable ONNX graph"):
         import_model(tmp_path)
+
+
+def test_import_out_is_checked_before_the_import(tmp_path, capsys):
+    """An existing --out checkpoint is kept unless --overwrite; a folder or a path under a file is refused
+    (before the graphs are read: here there are none, and the --out error comes first)."""
+    (tmp_path / "old.pt").write_bytes(b"old")
+    (tmp_path / "afile").write_text("x")
+    for out, msg in (("old.pt", "exists. Fix: pass --overwrite"), (".", "is a folder"),
+                     ("afile/x.pt", "afile is a file, not a folder")):
+        assert main(["import", str(tmp_path / "nowhere"), "--out", str(tmp_path / out)]) == 2
+        assert msg in capsys.readouterr().err
+    assert (tmp_path / "old.pt").read_bytes() == b"old"
+    # with --overwrite the --out check passes and the missing graphs are the error
+    assert main(["import", str(tmp_path / "nowhere"), "--out", str(tmp_path / "old.pt"), "--overwrite"]) == 2
+    assert "holds no anchor_encoder.onnx" in capsys.readouterr().err
+    assert (tmp_path / "old.pt").read_bytes() == b"old"

@@ -21,6 +21,25 @@ STEP_OUTPUTS = ["anchor_logits", "anchor_index", "fine_pose", "fine_logvar", "tr
                 "present_key", "present_value"]
 
 
+def is_model_file(path: Path) -> bool:
+    """A file that export writes into MODEL_DIR (the graphs, model.json)."""
+    return path.is_file() and (path.suffix == ".onnx" or path.name == "model.json")
+
+
+def check_model_out(out: Path) -> None:
+    """GablError unless `out` is new, empty, or a model folder (only files export writes): the export
+    replaces the whole folder, so a run folder or a dataset named by mistake is refused before the work."""
+    from gabl_core.fileio import check_folder_writable
+    out = Path(out)
+    check_folder_writable(out)
+    if out.is_dir():
+        other = sorted(p.name for p in out.iterdir() if not is_model_file(p))
+        if other:
+            raise GablError(f"--out {out} is a folder that is not a model folder (it holds "
+                            f"{', '.join(other[:4])}{' …' if len(other) > 4 else ''}), and the export replaces "
+                            "the whole folder", "choose a new folder, or one written by `gabl export`, for --out")
+
+
 def model_hash(model) -> str:
     """sha256 of the configuration and weights (16 hex): ties cached anchor embeddings to a model."""
     h = hashlib.sha256(json.dumps(model.conf.to_dict(), sort_keys=True).encode())
@@ -51,6 +70,7 @@ def export_model(model, out_dir: Path, opset: int = 17, num_anchors: int = 8) ->
 
     from gabl_core.fileio import atomic_path
 
+    check_model_out(out_dir)
     was_training = model.training
     model = model.eval().cpu()
     c = model.conf
@@ -108,7 +128,7 @@ def export_model(model, out_dir: Path, opset: int = 17, num_anchors: int = 8) ->
 def main(argv: list[str], prog: str = "gabl export") -> int:
     p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoint", nargs="?", type=Path, help="RUN_DIR/checkpoint.pt from `gabl train`")
-    p.add_argument("--out", required=True, type=Path, help="MODEL_DIR to write (replaced atomically)")
+    p.add_argument("--out", required=True, type=Path, help="MODEL_DIR to write (new, empty, or a model folder: replaced atomically)")
     p.add_argument("--preset", default="realtime", help="with --untrained: the preset to export")
     p.add_argument("--untrained", action="store_true", help="export randomly initialised weights (seeded)")
     p.add_argument("--seed", type=int, default=0)
@@ -124,6 +144,7 @@ def main(argv: list[str], prog: str = "gabl export") -> int:
         raise GablError(f"opset {args.opset} is too old", "pass --opset 17 or newer")
     if args.untrained == (args.checkpoint is not None):
         raise GablError("pass either a CHECKPOINT or --untrained", "e.g. `gabl export RUN_DIR/checkpoint.pt --out MODEL_DIR`")
+    check_model_out(args.out)
     if args.untrained:
         torch.manual_seed(args.seed)
         model = GABL(get_preset(args.preset))

@@ -263,14 +263,20 @@ def main(argv: list[str], prog: str = "gabl import") -> int:
     p.add_argument("--norm-scale", choices=("identity", "init"), default="identity",
                    help="where a folded BatchNorm's scale goes: all in the convolution ('identity'), or the "
                         "convolution back at its initialisation's size and the rest in the BatchNorm ('init')")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out checkpoint")
     args = p.parse_args(argv)
     import torch
 
-    from gabl_core.fileio import atomic_path
+    from gabl_core.fileio import atomic_path, check_writable
+    # Before the import's work (minutes for a large model), not at the save.
+    if args.out.is_dir():
+        raise GablError(f"--out {args.out} is a folder", "pass a file name for the checkpoint, e.g. data/runs/shipped.pt")
+    if args.out.exists() and not args.overwrite:
+        raise GablError(f"--out {args.out} exists", "pass --overwrite to replace it, or choose another --out")
+    check_writable(args.out)
     model, info = import_model(args.model_dir, args.seed, norm_scale=args.norm_scale)
     state = {"model": model.state_dict(), "optim": None, "step": 0, "model_conf": model.conf.to_dict(),
              "train_conf": None, "clip_conf": None, "imported": info}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(args.out) as tmp:
         torch.save(state, tmp)
     fresh = sorted({k.split(".")[0] for k in info["fresh"]})
