@@ -166,7 +166,30 @@ def test_prior_build_refuses_an_unusable_out_before_the_work(tmp_path, capsys):
     airway), not at the save: the airway here does not exist, and the error is about --out."""
     (tmp_path / "folder").mkdir()
     (tmp_path / "file").write_text("x")
-    for out, msg in ((tmp_path / "folder", "is a folder"), (tmp_path / "file" / "p.npz", "cannot write to")):
+    for out, msg in ((tmp_path / "folder", "is a folder"), (tmp_path / "file" / "p.npz", "cannot write")):
         assert gabl(["prior", "build", str(tmp_path / "none.stl"), "--out", str(out), "--overwrite"]) == 2
         err = capsys.readouterr().err
         assert msg in err and "does not exist" not in err and "Traceback" not in err, err
+
+
+def test_prior_show_depths_format_seed_and_folder_errors_are_clear(tmp_path, y_bundle, capsys):
+    """--depths out of range and an --out suffix that is no image format are refused before the bundle is
+    read; .jpg is written as JPEG (not PNG data under a .jpg name); a negative --seed is refused by the
+    argument parser; a folder passed as a bundle is named a folder."""
+    bundle = y_bundle.save(tmp_path / "b.npz")
+    show = ["prior", "show", str(bundle), "--depths"]
+    for depths in ("0", "-3", "257"):
+        assert gabl([*show, depths, "--out", str(tmp_path / "s.png")]) == 2
+        err = capsys.readouterr().err
+        assert f"--depths {depths} is out of range" in err and "Traceback" not in err, err
+    assert gabl([*show, "4", "--out", str(tmp_path / "s.bmp")]) == 2
+    assert "'.bmp' is not an image format" in capsys.readouterr().err and not (tmp_path / "s.bmp").exists()
+    assert gabl([*show, "4", "--out", str(tmp_path / "s.jpg")]) == 0
+    assert (tmp_path / "s.jpg").read_bytes()[:3] == b"\xff\xd8\xff"    # JPEG's magic, not PNG's
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        gabl(["prior", "build", str(tmp_path / "none.stl"), "--out", str(tmp_path / "o.npz"), "--seed", "-1"])
+    assert e.value.code == 2 and "argument --seed: -1 is negative" in capsys.readouterr().err
+    assert gabl(["prior", "info", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "is a folder; a prior bundle is an .npz file" in err and f"pass {bundle}" in err, err

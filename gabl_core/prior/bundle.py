@@ -111,6 +111,11 @@ class PriorBundle:
     @classmethod
     def load(cls, path: str | Path) -> "PriorBundle":
         path = Path(path)
+        if path.is_dir():   # a case folder or `gabl simulate --demo`'s: the bundle is a file inside it
+            inside = sorted(path.glob("*.npz"))
+            raise BundleError(f"prior bundle {path} is a folder; a prior bundle is an .npz file",
+                              f"pass {inside[0]}" if len(inside) == 1 else
+                              "pass the .npz file `gabl prior build AIRWAY --out FILE.npz` wrote")
         if not path.is_file():
             raise BundleError(f"prior bundle {path} does not exist",
                               "build one with `gabl prior build AIRWAY --out FILE`")

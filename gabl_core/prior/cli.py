@@ -126,14 +126,17 @@ def _info(args: argparse.Namespace) -> int:
 
 def _show(args: argparse.Namespace) -> int:
     from .bundle import PriorBundle
-    from .show import save_figure
+    from .show import check_num_depths, figure_format, save_figure
 
+    check_num_depths(args.depths)   # before the bundle is read
+    figure_format(args.out)
     save_figure(PriorBundle.load(args.file), args.out, num_depths=args.depths, overwrite=args.overwrite)
     print(f"wrote {args.out}")
     return 0
 
 
 def main(argv: list[str], prog: str = "gabl prior") -> int:
+    from ..airway.cli import seed_arg
     from .anchors import AnchorConf
     p = argparse.ArgumentParser(prog=prog, description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -148,7 +151,7 @@ def main(argv: list[str], prog: str = "gabl prior") -> int:
                    help="extra view sets, rings TILTxCOUNT (e.g. 12x4,24x6: 10 more sets; default none, the "
                         "paper's look-at anchors; docs/model.md, 'View sets')")
     b.add_argument("--size", type=int, default=None, help="depth map size in pixels (default 64, or the model's)")
-    b.add_argument("--seed", type=int, default=0, help="seed of the anchor roll angles (default 0)")
+    b.add_argument("--seed", type=seed_arg, default=0, help="seed of the anchor roll angles (an integer >= 0; default 0)")
     b.add_argument("--model", help="a model folder: take depth size and intrinsics from its anchor_encoder.onnx")
     from ..airway.io import add_read_args
     add_read_args(b)
@@ -157,10 +160,11 @@ def main(argv: list[str], prog: str = "gabl prior") -> int:
     i = sub.add_parser("info", help="describe a prior bundle")
     i.add_argument("file")
     i.add_argument("--json", action="store_true", help="one JSON object instead of text")
-    s = sub.add_parser("show", help="draw the tree, branch names, anchors and anchor depth maps to a PNG")
+    s = sub.add_parser("show", help="draw the tree, branch names, anchors and anchor depth maps to an image")
     s.add_argument("file")
-    s.add_argument("--out", required=True, help="the PNG to write")
-    s.add_argument("--depths", type=int, default=32, help="anchor depth maps in the grid (default 32)")
+    s.add_argument("--out", required=True, help="the image to write, in the format its suffix names (.png; also "
+                                                 ".jpg, .pdf, .svg, ...)")
+    s.add_argument("--depths", type=int, default=32, help="anchor depth maps in the grid (1 to 256; default 32)")
     s.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     args = p.parse_args(argv)
     return {"build": _build, "info": _info, "show": _show}[args.cmd](args)

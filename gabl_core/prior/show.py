@@ -6,15 +6,36 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import GablError
 from ..fileio import atomic_path
 from .bundle import PriorBundle
 
 VIEWS = (("x", "y", 0, 1), ("x", "z", 0, 2), ("y", "z", 1, 2))  # (h label, v label, h axis, v axis)
+MAX_DEPTHS = 256   # 32 rows of depth maps: a figure 70 inches tall already
+FORMATS = ("png", "jpg", "jpeg", "pdf", "svg", "tif", "tiff", "webp")   # matplotlib's Agg writes each
+
+
+def figure_format(out: str | Path) -> str:
+    """The image format `out`'s suffix names ('png' for x.png), or GablError: the file is written in that
+    format, never PNG data under another name."""
+    fmt = Path(out).suffix.lower().lstrip(".")
+    if fmt not in FORMATS:
+        raise GablError(f"--out {out}: '{Path(out).suffix or '(no suffix)'}' is not an image format this writes",
+                        f"name the file .png (or {', '.join('.' + f for f in FORMATS[1:])})")
+    return fmt
+
+
+def check_num_depths(num_depths: int) -> None:
+    if not 1 <= num_depths <= MAX_DEPTHS:
+        raise GablError(f"--depths {num_depths} is out of range", f"show 1 to {MAX_DEPTHS} anchor depth maps")
 
 
 def save_figure(bundle: PriorBundle, out: str | Path, num_depths: int = 32, cols: int = 8,
                 overwrite: bool = True) -> Path:
-    """Draw `bundle` to the PNG `out`. The anchors whose depth maps are shown are numbered in the views."""
+    """Draw `bundle` to `out`, in the format its suffix names (.png, .jpg, .pdf, .svg, ...). The anchors
+    whose depth maps are shown are numbered in the views."""
+    check_num_depths(num_depths)
+    fmt = figure_format(out)
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -71,6 +92,6 @@ def save_figure(bundle: PriorBundle, out: str | Path, num_depths: int = 32, cols
                  f"{tree.max_generation()} generations, {K} anchors, depth {w}x{h}")
     out = Path(out)
     with atomic_path(out, overwrite=overwrite) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
+        fig.savefig(tmp, dpi=110, format=fmt)
     plt.close(fig)
     return out

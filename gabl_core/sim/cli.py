@@ -12,6 +12,7 @@ DEMO = {"airway_seed": 9001, "seed": 9001, "frames": 750, "size": 256}  # 25 s a
 
 
 def parser(prog: str) -> argparse.ArgumentParser:
+    from ..airway.cli import seed_arg
     p = argparse.ArgumentParser(prog=prog, description=__doc__)
     src = p.add_mutually_exclusive_group()
     src.add_argument("--airway", help="airway mask/mesh file, or a folder from `gabl airway generate`")
@@ -22,7 +23,8 @@ def parser(prog: str) -> argparse.ArgumentParser:
     add_read_args(p)
     p.add_argument("--target", help="drive to this point: X,Y,Z in mm (CT frame) or a file of 3 numbers")
     p.add_argument("--frames", type=int, default=300, help="frames per case at 30 fps (default 300)")
-    p.add_argument("--seed", type=int, default=0, help="trajectory/appearance seed of the first case")
+    p.add_argument("--seed", type=seed_arg, default=0,
+                   help="trajectory/appearance seed of the first case (an integer >= 0; default 0)")
     p.add_argument("--out", help="output folder (cases are OUT/case_XXXX)")
     p.add_argument("--size", type=int, default=256, help="rendered image size (default 256)")
     p.add_argument("--fov", type=float, help="horizontal field of view in degrees (default: SNRLab's scope, "
