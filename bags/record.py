@@ -17,13 +17,15 @@ from gabl_core.errors import GablError
 from .io import BagWriter, typestore
 
 
-def _adapted_qos(node, topic: str, default_rel: str):
+def _adapted_qos(node, topic: str, msgtype: str):
+    """The QoS the topic's publishers offer (rosbag2's rule), or, with none yet, the type's usual one:
+    best effort for images (sensor data), reliable otherwise."""
     from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 
-    from gabl_ros.conversions import qos
+    from gabl_ros.conversions import IMAGE_TYPES, qos
     infos = node.get_publishers_info_by_topic(topic)
     if not infos:
-        return qos(default_rel, 100)
+        return qos("best_effort" if msgtype in IMAGE_TYPES else "reliable", 100)
     rel = "best_effort" if any(i.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT for i in infos) else "reliable"
     dur = ("transient_local" if all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos)
            else "volatile")
@@ -38,7 +40,7 @@ def _latched(profile) -> bool:
 def record(out: str | Path, topics: list[str], duration_s: float = 0.0, max_messages: int = 0,
            overwrite: bool = False, stop=None, log=None) -> dict:
     """Record `topics` into the bag `out` until stopped. -> {"messages": {topic: n}, "path"}."""
-    from gabl_ros.conversions import IMAGE_TYPES, KNOWN_TOPIC_TYPES, msg_class
+    from gabl_ros.conversions import KNOWN_TOPIC_TYPES, msg_class
     from gabl_ros.entry import StopFlag, init_rclpy
 
     if not topics:
@@ -64,6 +66,11 @@ def record(out: str | Path, topics: list[str], duration_s: float = 0.0, max_mess
                     stop.event.set()
             return cb
 
+        def subscribe(t: str, cls, msgtype: str) -> None:
+            profile = _adapted_qos(node, t, msgtype)
+            subs[t] = (node.create_subscription(cls, t, on_msg(t, msgtype, _latched(profile)), profile, raw=True),
+                       cls, msgtype, profile)
+
         def subscribe_new():
             graph = dict(node.get_topic_names_and_types())
             for t in topics:
@@ -84,10 +91,7 @@ def record(out: str | Path, topics: list[str], duration_s: float = 0.0, max_mess
                         "importable here" if cls is None else "not a ROS 2 Jazzy standard message") +
                         "); recording the other topics. Record it with `ros2 bag record -s mcap`")
                     continue
-                default_rel = "best_effort" if msgtype in IMAGE_TYPES else "reliable"
-                profile = _adapted_qos(node, t, default_rel)
-                subs[t] = (node.create_subscription(cls, t, on_msg(t, msgtype, _latched(profile)), profile, raw=True),
-                           cls, msgtype, default_rel, profile)
+                subscribe(t, cls, msgtype)
 
         subscribe_new()
         log(f"record: recording {', '.join(topics)} -> {out}")
@@ -102,13 +106,11 @@ def record(out: str | Path, topics: list[str], duration_s: float = 0.0, max_mess
                     log(f"record: {t}: {n} publisher(s)")
                     # Subscribed before it had a publisher (a known topic): match what the publishers offer
                     # (a best-effort camera, a latched topic), or nothing, or not the latched message, arrives.
-                    sub, cls, msgtype, default_rel, profile = subs[t]
-                    offered = _adapted_qos(node, t, default_rel)
+                    sub, cls, msgtype, profile = subs[t]
+                    offered = _adapted_qos(node, t, msgtype)
                     if (offered.reliability, offered.durability) != (profile.reliability, profile.durability):
                         node.destroy_subscription(sub)
-                        subs[t] = (node.create_subscription(cls, t, on_msg(t, msgtype, _latched(offered)), offered,
-                                                            raw=True),
-                                   cls, msgtype, default_rel, offered)
+                        subscribe(t, cls, msgtype)
             if len(subs) + len(skipped) < len(topics) and time.monotonic() - t_graph > 0.5:
                 subscribe_new()
                 t_graph = time.monotonic()
