@@ -69,3 +69,14 @@ def test_ablate_refuses_bad_arguments_with_the_fix(sets, tmp_path):
     with pytest.raises(GablError, match="is not a folder"):
         main(base + ["--eval", str(tmp_path / "missing")])
     assert not (tmp_path / "abl").exists()
+
+
+def test_only_selects_a_variant_whose_name_holds_a_comma():
+    """--only: a name with its own comma, or the short keys; the tables keep the names."""
+    from training.ablate import VARIANTS, parse_only
+    assert parse_only("w/o GCN (linear, no tree)") == ["w/o GCN (linear, no tree)"]
+    assert parse_only("full, w/o GCN (linear, no tree),w/o tracker") == ["full", "w/o GCN (linear, no tree)", "w/o tracker"]
+    assert parse_only("no-gcn,no-matcher,full") == ["w/o GCN (linear, no tree)", "w/o matcher", "full"]
+    assert all(n in VARIANTS for n in parse_only("no-gcn,no-regressor,no-tracker,no-matcher"))
+    with pytest.raises(GablError, match="unknown variant 'w/o GCN' in --only"):
+        parse_only("w/o GCN, full")

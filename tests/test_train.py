@@ -185,7 +185,7 @@ def test_several_data_folders_train_together(data, tmp_path, capsys):
     recorded = json.loads((tmp_path / "run" / "config.json").read_text())["data"]
     assert recorded == [str(data), str(other), str(tmp_path / "links")]
     # a missing folder among them is named
-    assert main(args[:5] + ["--data", str(tmp_path / "nowhere")] + args[9:]) == 2
+    assert main(args[:5] + ["--data", str(tmp_path / "nowhere")] + args[9:] + ["--overwrite"]) == 2
     assert "nowhere does not exist" in capsys.readouterr().err
 
 

@@ -33,6 +33,9 @@ VARIANTS: dict[str, list[str]] = {
     "w/o tracker": ["--no-tracker"],
     "w/o matcher": ["--no-matcher"],
 }
+# Short keys for --only (a name may hold a comma: "w/o GCN (linear, no tree)"); the tables keep the names.
+KEYS = {"full": "full", "no-gcn": "w/o GCN (linear, no tree)", "no-regressor": "w/o regressor",
+        "no-tracker": "w/o tracker", "no-matcher": "w/o matcher"}
 METRICS = ("ATE_trans", "ATE_rot", "axis_err", "SR-5", "SR-10", "branch_acc")
 
 
@@ -48,7 +51,22 @@ def _slug(text: str) -> str:
 
 
 # `gabl train` options this command sets itself: they may not follow `--`.
-OWN_TRAIN_OPTIONS = ("preset", "data", "out", "steps", "seed", "checkpoint_every", "resume", "no_progress")
+OWN_TRAIN_OPTIONS = ("preset", "data", "out", "steps", "seed", "checkpoint_every", "resume", "overwrite",
+                     "no_progress")
+
+
+def parse_only(text: str) -> list[str]:
+    """--only: comma-separated keys (KEYS) or names, a name's own commas included -> variant names."""
+    words = sorted([*KEYS, *VARIANTS], key=len, reverse=True)   # the longest first: a name before its prefix
+    names, rest = [], text.strip()
+    while rest:
+        word = next((w for w in words if rest.startswith(w) and rest[len(w):].lstrip()[:1] in ("", ",")), None)
+        if word is None:
+            raise GablError(f"unknown variant '{rest.split(',')[0].strip()}' in --only",
+                            f"--only takes keys {', '.join(KEYS)} (or the names {list(VARIANTS)}), comma-separated")
+        names.append(KEYS.get(word, word))
+        rest = rest[len(word):].lstrip().removeprefix(",").lstrip()
+    return list(dict.fromkeys(names))
 
 
 def check_train_args(train_args: list[str]) -> None:
@@ -80,8 +98,9 @@ def run_variant(name: str, flags: list[str], a: argparse.Namespace) -> list[dict
     exported = False
     if a.retrain or not manifest.is_file() or not (model / "frame_step.onnx").is_file():
         if a.retrain or not manifest.is_file() or not (run / "checkpoint.pt").is_file():
+            # --overwrite: a run there is one made otherwise (--retrain) or not recorded in ablate.json
             _gabl("train", "--preset", a.preset, "--data", str(a.data), "--out", str(run), "--steps", str(a.steps),
-                  "--seed", str(a.seed), "--no-progress", "--checkpoint-every", str(a.steps), *a.train_args, *flags)
+                  "--seed", str(a.seed), "--no-progress", "--overwrite", "--checkpoint-every", str(a.steps), *a.train_args, *flags)
             with atomic_path(manifest) as tmp:
                 tmp.write_text(json.dumps(how, indent=1))
         _gabl("export", str(run / "checkpoint.pt"), "--out", str(model))
@@ -116,7 +135,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--preset", default="realtime")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--only", default=None, help="comma-separated variant names (default: all)")
+    p.add_argument("--only", default=None,
+                   help=f"comma-separated variants, by key ({', '.join(KEYS)}) or name (default: all)")
     p.add_argument("--retrain", action="store_true", help="train, export and evaluate again even where results exist")
     p.add_argument("--reevaluate", action="store_true",
                    help="evaluate the exports again (e.g. after a runtime change) even where results exist")
@@ -125,10 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     split = argv.index("--") if "--" in argv else len(argv)
     a = p.parse_args(argv[:split])
     a.train_args = argv[split + 1:]
-    names = list(VARIANTS) if a.only is None else [n.strip() for n in a.only.split(",")]
-    unknown = [n for n in names if n not in VARIANTS]
-    if unknown:
-        raise GablError(f"unknown variant(s) {unknown}", f"--only takes names from {list(VARIANTS)}")
+    names = list(VARIANTS) if a.only is None else parse_only(a.only)
     check_train_args(a.train_args)
     for ev in a.eval:
         if not ev.is_dir():

@@ -12,6 +12,7 @@ import csv
 import json
 import math
 import os
+import shutil
 import sys
 import time
 from dataclasses import asdict, dataclass, replace
@@ -113,33 +114,69 @@ def save_checkpoint(path: Path, model, optim, step: int, model_conf, train_conf:
     import torch
 
     from gabl_core.fileio import atomic_path
+    # The loop stops before a non-finite step reaches the weights; this is the last guard of the file.
+    bad = [k for k, v in model.state_dict().items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise GablError(f"the weights at step {step} are not finite ({', '.join(bad[:3])}), so {path} was not "
+                        "written", f"resume from the last checkpoint with a lower --lr")
     state = {"model": model.state_dict(), "optim": optim.state_dict(), "step": step,
              "model_conf": model_conf.to_dict(), "train_conf": asdict(train_conf), "clip_conf": asdict(clip_conf)}
     with atomic_path(path) as tmp:
         torch.save(state, tmp)
 
 
-def load_checkpoint(path: Path) -> dict:
+CHECKPOINT_KEYS = ("model", "model_conf", "step")   # what every checkpoint holds (`gabl train`, `gabl import`)
+
+
+def load_checkpoint(path: Path, alternative: str = "") -> dict:
+    """path -> the checkpoint dict, its keys checked. alternative: the command's other way, appended to the
+    fix of a missing file (e.g. ", or pass --untrained")."""
     import torch
-    if not Path(path).is_file():
-        raise GablError(f"checkpoint {path} does not exist", "train one with `gabl train`, or pass --untrained")
+    path = Path(path)
+    if path.is_dir():
+        if (path / "frame_step.onnx").is_file():
+            raise GablError(f"{path} is an exported model folder, not a checkpoint",
+                            f"make a checkpoint of it with `gabl import {path} --out {path.name}.pt`, and pass that")
+        raise GablError(f"{path} is a folder, not a checkpoint", "pass RUN_DIR/checkpoint.pt of `gabl train`")
+    if not path.is_file():
+        raise GablError(f"checkpoint {path} does not exist", f"train one with `gabl train`{alternative}")
     try:
-        return torch.load(path, map_location="cpu", weights_only=False)
+        state = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as e:  # noqa: BLE001
         raise GablError(f"{path} is not a readable checkpoint ({type(e).__name__})", "pass a RUN_DIR/checkpoint.pt") from None
+    missing = [k for k in CHECKPOINT_KEYS if not isinstance(state, dict) or k not in state]
+    if missing or not isinstance(state["model"], dict) or not isinstance(state["model_conf"], dict):
+        raise GablError(f"{path} is a torch file but not a checkpoint of `gabl train` or `gabl import` "
+                        f"({'it lacks ' + ', '.join(missing) if missing else 'its model or model_conf is not a dict'})",
+                        "pass a RUN_DIR/checkpoint.pt written by `gabl train` (or a file of `gabl import`)")
+    return state
 
 
-def load_trained(path: Path):
-    """-> (GABL with the checkpoint's configuration and weights, the checkpoint dict)."""
-    from gabl_core.model.gabl import GABL
+def model_conf_of(state: dict, path: Path):
+    """The checkpoint's ModelConf, or a GablError if it cannot be read."""
     from gabl_core.model.presets import ModelConf
-    state = load_checkpoint(path)
-    model = GABL(ModelConf.from_dict(state["model_conf"]))
     try:
-        model.load_state_dict(state["model"])
-    except RuntimeError as e:
+        return ModelConf.from_dict(state["model_conf"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise GablError(f"{path}: its model_conf cannot be read ({type(e).__name__}: {e})",
+                        "pass a checkpoint written by this version of `gabl train`") from None
+
+
+def load_weights(module, weights: dict, path: Path) -> None:
+    """module.load_state_dict, a mismatch a GablError naming the checkpoint."""
+    try:
+        module.load_state_dict(weights)
+    except (RuntimeError, ValueError, KeyError) as e:
         raise GablError(f"{path}: its weights do not fit its configuration ({str(e).splitlines()[0]})",
                         "pass a checkpoint written by this version of `gabl train`") from None
+
+
+def load_trained(path: Path, alternative: str = ""):
+    """-> (GABL with the checkpoint's configuration and weights, the checkpoint dict)."""
+    from gabl_core.model.gabl import GABL
+    state = load_checkpoint(path, alternative)
+    model = GABL(model_conf_of(state, path))
+    load_weights(model, state["model"], path)
     return model, state
 
 
@@ -172,6 +209,7 @@ def load_init_weights(model, state: dict, model_conf, path: Path) -> list[str]:
 
     The configurations must match but for TRAINING_ONLY fields and components switched off here
     (the fine-tuning ablations of `python -m training.ablate --init`)."""
+    model_conf_of(state, path)   # a clear error for an unreadable model_conf
     diff = _conf_diff(state["model_conf"], model_conf, ignore=TRAINING_ONLY)
     other = {k: v for k, v in diff.items() if k not in SWITCHES and (k, v) != ("logvar_parts", (1, 2))}
     if "logvar_parts" in other:
@@ -192,11 +230,7 @@ def load_init_weights(model, state: dict, model_conf, path: Path) -> list[str]:
     weights = {k: v for k, v in state["model"].items() if not k.startswith(dropped)}
     if "logvar_parts" in diff:
         weights = _split_logvar(weights)
-    try:
-        model.load_state_dict(weights)
-    except RuntimeError as e:
-        raise GablError(f"{path}: its weights do not fit its configuration ({str(e).splitlines()[0]})",
-                        "pass a checkpoint written by this version of `gabl train`") from None
+    load_weights(model, weights, path)
     return off
 
 
@@ -225,25 +259,134 @@ def set_batchnorm_training(model, training: bool) -> None:
             m.train(training)
 
 
+# TrainConf fields a resumed run may change: the length of the schedule, the bookkeeping, and the lr (the
+# remedy for a divergence). Any other difference would make the resumed run another one than it continues.
+RESUME_MAY_CHANGE = ("steps", "checkpoint_every", "log_every", "lr")
+RUN_FILES = ("checkpoint.pt", "log.csv", "config.json", "tb")   # what a run writes into RUN_DIR
+LOG_FIELDS = ["step", "total", "coarse", "fine", "track", "match", "coarse_frame", "anchor_acc", "lr", "frames_per_s",
+              "elapsed_s"]
+
+
+# The options of the TrainConf and ClipConf fields not named as their option (others have none: max_skip, betas, ...).
+OPTION_OF = {"clips_per_batch": "--batch", "label_sigma_mm": "--label-sigma", "label_view_mm": "--label-view-mm"}
+HAS_OPTION = ("seed", "warmup", "fine_anchor", "frame_coarse_weight", "loss_weights", "freeze_bn", "precision",
+              "clip_len", "cases_per_batch", "view_sets_per_batch")
+
+
+def _option(field: str) -> str:
+    return OPTION_OF.get(field) or ("--" + field.replace("_", "-") if field in HAS_OPTION else field)
+
+
+def _plain(v):
+    """Lists (a checkpoint's tuples after a round trip) as tuples, so saved and new settings compare."""
+    return tuple(_plain(x) for x in v) if isinstance(v, (list, tuple)) else v
+
+
+def resume_diff(state: dict, train_conf: TrainConf, clip_conf) -> dict:
+    """{option: (checkpoint's, this run's)} of the training settings a resume may not change (a setting
+    saved before it existed reads with its default)."""
+    from .data import ClipConf
+    out = {}
+    for saved, new, default in ((state.get("train_conf"), asdict(train_conf), asdict(TrainConf())),
+                                (state.get("clip_conf"), asdict(clip_conf), asdict(ClipConf()))):
+        old = {**default, **(saved or {})}
+        out.update({k: (old[k], v) for k, v in new.items()
+                    if k not in RESUME_MAY_CHANGE and _plain(old.get(k)) != _plain(v)})
+    return out
+
+
+def check_resume(state: dict, path: Path, model_conf, train_conf: TrainConf, clip_conf) -> int:
+    """The checkpoint to resume -> its step; GablError when it cannot continue into this run."""
+    if state.get("optim") is None:
+        how = "written by `gabl import`" if "imported" in state else "saved without it"
+        raise GablError(f"{path} holds weights without an optimiser state ({how}), so it cannot be resumed",
+                        "train from it with --init instead of --resume")
+    if not _same_conf(state["model_conf"], model_conf):
+        raise GablError(f"{path} was trained with another model configuration",
+                        "resume with the same --preset and switches, or choose another --out")
+    try:
+        step = int(state["step"])
+    except (TypeError, ValueError):
+        raise GablError(f"{path} has no readable step ({state['step']!r})", "pass a checkpoint of `gabl train`") from None
+    if train_conf.steps < step:
+        raise GablError(f"{path} is at step {step}, past --steps {train_conf.steps}: resuming would do nothing",
+                        f"pass --steps above {step} to train on, or export the checkpoint as it is")
+    if diff := resume_diff(state, train_conf, clip_conf):
+        raise GablError(f"{path} was trained with other settings ({', '.join(f'{_option(k)}: {a} there, {b} here' for k, (a, b) in diff.items())})",
+                        "resume with the options it was trained with (only --steps, --lr, --checkpoint-every and "
+                        "--log-every may change), or start a new run from it with --init")
+    return step
+
+
+def check_run_folder(out: Path, resume: bool, overwrite: bool) -> None:
+    """Before any work: --out must be a writable folder, and a run in it is continued (--resume) or
+    replaced (--overwrite), never overwritten by accident."""
+    from gabl_core.fileio import check_folder_writable
+    check_folder_writable(out)
+    if resume and overwrite:
+        raise GablError("--resume and --overwrite contradict each other", "pass one of them")
+    held = [n for n in ("checkpoint.pt", "log.csv") if (out / n).exists()]
+    if held and not (resume or overwrite):
+        raise GablError(f"--out {out} holds a run ({', '.join(held)})",
+                        "pass --resume to continue it, --overwrite to replace it, or choose another --out")
+
+
+def trim_log(path: Path, step: int) -> None:
+    """Keep the rows of log.csv up to `step` (a resumed run logs the steps after its checkpoint again)."""
+    from gabl_core.fileio import atomic_path
+    with open(path, newline="") as f:
+        rows = [r for r in csv.DictReader(f) if _log_step(r) <= step]
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=LOG_FIELDS, extrasaction="ignore")
+            w.writeheader()
+            w.writerows(rows)
+
+
+def _log_step(row: dict) -> float:
+    try:
+        return float(row.get("step") or "inf")
+    except ValueError:
+        return math.inf   # an unreadable row (a write cut off) goes
+
+
 def train(data: Path | list[Path], out: Path, model_conf, train_conf: TrainConf, clip_conf, resume: bool = False,
-          progress: bool = True, init: Path | None = None) -> dict:
+          progress: bool = True, init: Path | None = None, overwrite: bool = False) -> dict:
     """Train on the cases of one or several dataset folders; returns {"step", "frames_per_s", "losses"} of
     the last logged window (rank 0).
 
     init: a checkpoint whose weights start this run (fine-tuning or continuing across sessions with a
-    new schedule: fresh optimiser, step 0); `resume` continues this run's own checkpoint instead.
+    new schedule: fresh optimiser, step 0); `resume` continues this run's own checkpoint instead;
+    `overwrite` replaces a run in `out` (without either, a run there is refused).
     """
     import numpy as np
     import torch
     import torch.distributed as dist
     from tqdm import tqdm
 
+    from gabl_core.fileio import atomic_path
     from gabl_core.model.gabl import GABL, parameter_counts
 
     from .data import Case, find_cases, make_batch
 
+    out = Path(out)
+    ckpt_path = out / "checkpoint.pt"
+    log_path = out / "log.csv"
+    # Checked before the cases load (minutes for a large dataset): the output, and the checkpoints read.
+    check_run_folder(out, resume, overwrite)
+    resuming = resume and ckpt_path.is_file()
+    start, saved_step = 0, None
+    if resuming:
+        resume_state = load_checkpoint(ckpt_path)
+        start = saved_step = check_resume(resume_state, ckpt_path, model_conf, train_conf, clip_conf)
+    init_state = load_checkpoint(init) if init is not None and not resuming else None
+
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
+    if resuming and start == train_conf.steps:
+        if rank == 0:
+            print(f"{ckpt_path} is at step {start} = --steps: nothing to train")
+        return {}
     if world > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
@@ -256,30 +399,22 @@ def train(data: Path | list[Path], out: Path, model_conf, train_conf: TrainConf,
     Ks = {c.prior.anchors_per_view * min(c.prior.view_sets, clip_conf.view_sets_per_batch) for c in cases}
     if len(Ks) > 1 and clip_conf.cases_per_batch > 1:
         raise GablError(f"cases have different anchor counts per batch {sorted(Ks)}", "use --cases-per-batch 1")
-    out = Path(out)
-    ckpt_path = out / "checkpoint.pt"
     torch.manual_seed(train_conf.seed)
     model = GABL(model_conf).to(device)
     optim = torch.optim.AdamW(model.parameters(), lr=train_conf.lr, betas=tuple(train_conf.betas),
                               weight_decay=train_conf.weight_decay)
-    start = 0
-    if init is not None and not (resume and ckpt_path.is_file()):
-        state = load_checkpoint(init)
-        off = load_init_weights(model, state, model_conf, init)
+    if init_state is not None:
+        off = load_init_weights(model, init_state, model_conf, init)
         if rank == 0:
-            print(f"weights from {init} (step {state['step']}); new optimiser and schedule"
+            print(f"weights from {init} (step {init_state['step']}); new optimiser and schedule"
                   + (f"; switched off: {', '.join(k.removeprefix('use_') for k in off)}" if off else ""))
-    if resume and ckpt_path.is_file():
-        state = load_checkpoint(ckpt_path)
-        if state.get("optim") is None:
-            raise GablError(f"{ckpt_path} holds weights without an optimiser state (written by `gabl import`), "
-                            "so it cannot be resumed", "train from it with --init instead of --resume")
-        if not _same_conf(state["model_conf"], model_conf):
-            raise GablError(f"{ckpt_path} was trained with another model configuration",
-                            "resume with the same --preset and switches, or choose another --out")
-        model.load_state_dict(state["model"])
-        optim.load_state_dict(state["optim"])
-        start = int(state["step"])
+    if resuming:
+        load_weights(model, resume_state["model"], ckpt_path)
+        load_weights(optim, resume_state["optim"], ckpt_path)
+        old_lr = (resume_state.get("train_conf") or {}).get("lr", train_conf.lr)
+        if rank == 0 and old_lr != train_conf.lr:
+            print(f"note: lr {old_lr:g} -> {train_conf.lr:g} from step {start}", file=sys.stderr)
+        del resume_state
     elif resume and rank == 0:
         print(f"no checkpoint in {out}: starting from step 0", file=sys.stderr)
     step_module = train_step_module(model, train_conf.precision)
@@ -289,18 +424,24 @@ def train(data: Path | list[Path], out: Path, model_conf, train_conf: TrainConf,
         step_module = torch.nn.parallel.DistributedDataParallel(step_module, device_ids=[device.index] if device.type == "cuda" else None)
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
+        if overwrite:   # --overwrite: the old run goes (its other files, e.g. notes, stay)
+            for name in RUN_FILES:
+                old = out / name
+                shutil.rmtree(old) if old.is_dir() else old.unlink(missing_ok=True)
         counts = parameter_counts(model)
         print(f"model '{model_conf.preset}': " + ", ".join(f"{k} {v / 1e6:.2f}M" for k, v in counts.items()))
         print(f"{len(cases)} cases, {world} process(es), {clip_conf.clips_per_batch} clips x {clip_conf.clip_len} "
               f"frames per process per step, steps {start} -> {train_conf.steps}")
-        (out / "config.json").write_text(json.dumps({"model": model_conf.to_dict(), "train": asdict(train_conf),
-                                                      "clip": asdict(clip_conf), "world_size": world,
-                                                      "data": [str(d) for d in folders]}, indent=1))
-    log_path = out / "log.csv"
-    fields = ["step", "total", "coarse", "fine", "track", "match", "coarse_frame", "anchor_acc", "lr", "frames_per_s", "elapsed_s"]
+        with atomic_path(out / "config.json") as tmp:
+            tmp.write_text(json.dumps({"model": model_conf.to_dict(), "train": asdict(train_conf),
+                                       "clip": asdict(clip_conf), "world_size": world,
+                                       "data": [str(d) for d in folders]}, indent=1))
+    fields = LOG_FIELDS
     log_file = None
     if rank == 0:
         new = not (resume and log_path.is_file())
+        if not new:
+            trim_log(log_path, start)
         log_file = open(log_path, "w" if new else "a", newline="")
         writer = csv.DictWriter(log_file, fieldnames=fields)
         if new:
@@ -334,11 +475,19 @@ def train(data: Path | list[Path], out: Path, model_conf, train_conf: TrainConf,
                              train_conf.loss_weights)
         optim.zero_grad(set_to_none=True)
         losses["total"].backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), train_conf.grad_clip)
+        # The total norm before clipping: a NaN or inf gradient must stop the run before optim.step() puts
+        # it into the weights (clipping would not remove it). DDP all-reduces first: every rank agrees.
+        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), train_conf.grad_clip)
+        if not (torch.isfinite(losses["total"]) and torch.isfinite(grad_norm)):
+            if log_file is not None:
+                log_file.close()
+            last_ckpt = (f"the last checkpoint is {ckpt_path} (step {saved_step})" if saved_step is not None
+                         else "no checkpoint was saved yet")
+            raise GablError(f"training diverged at step {step} (loss {losses['total'].item():g}, gradient norm "
+                            f"{grad_norm.item():g}); the weights were not updated, and {last_ckpt}",
+                            (f"resume it with --resume and a lower --lr" if saved_step is not None
+                             else "train again with a lower --lr"))
         optim.step()
-        if not torch.isfinite(losses["total"]):
-            raise GablError(f"training diverged at step {step} (loss {losses['total'].item()})",
-                            "lower --lr or resume from the last checkpoint")
         win_frames += frames_per_step
         for k, v in losses.items():
             acc[k] = acc.get(k, 0.0) + float(v.detach())
@@ -360,6 +509,7 @@ def train(data: Path | list[Path], out: Path, model_conf, train_conf: TrainConf,
             win_t, win_frames, acc = time.perf_counter(), 0, {}
         if rank == 0 and (done % train_conf.checkpoint_every == 0 or done == train_conf.steps):
             save_checkpoint(ckpt_path, model, optim, done, model_conf, train_conf, clip_conf)
+            saved_step = done
     bar.close()
     if log_file is not None:
         log_file.close()
@@ -396,7 +546,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                         "the start and clips --start-s 0,60 in: docs/model_card.md)")
     p.add_argument("--out", required=True, type=Path, help="RUN_DIR: checkpoint.pt, log.csv, config.json")
     p.add_argument("--steps", type=int, default=TrainConf.steps)
-    p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
+    p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt (the same options; "
+                   "--steps, --lr, --checkpoint-every and --log-every may change)")
+    p.add_argument("--overwrite", action="store_true", help="replace a run already in RUN_DIR")
     p.add_argument("--init", type=Path, default=None,
                    help="start from this checkpoint's weights (same preset; --no-... may switch a component off), "
                         "with a new optimiser and lr schedule")
@@ -442,6 +594,30 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     return p
 
 
+def check_options(args: argparse.Namespace) -> None:
+    """The numeric options' ranges, before anything is read or written."""
+    for name, v in (("--steps", args.steps), ("--batch", args.batch), ("--clip-len", args.clip_len),
+                    ("--cases-per-batch", args.cases_per_batch), ("--checkpoint-every", args.checkpoint_every),
+                    ("--log-every", args.log_every)):
+        if v < 1:
+            raise GablError(f"{name} must be at least 1 (got {v})", f"pass a positive {name}")
+    for name, v in (("--warmup", args.warmup), ("--seed", args.seed), ("--threads", args.threads)):
+        if v < 0:
+            raise GablError(f"{name} must be >= 0 (got {v})", f"pass 0 or a positive {name}")
+    if not (math.isfinite(args.lr) and args.lr >= 0):
+        raise GablError(f"--lr must be a finite number >= 0 (got {args.lr})", "pass e.g. --lr 1e-3")
+    if not (math.isfinite(args.frame_coarse_weight) and args.frame_coarse_weight >= 0):
+        raise GablError(f"--frame-coarse-weight must be >= 0 and finite (got {args.frame_coarse_weight})",
+                        "pass 0 to switch it off, or a weight such as 1")
+    if not (math.isfinite(args.label_sigma) and args.label_sigma >= 0):
+        raise GablError(f"--label-sigma must be >= 0 mm (got {args.label_sigma})", "pass 0 for one-hot labels or a width in mm")
+    if not (math.isfinite(args.label_view_mm) and args.label_view_mm >= 0):
+        raise GablError(f"--label-view-mm must be >= 0 (got {args.label_view_mm})", "pass a cost in mm, e.g. 5")
+    if args.view_sets_per_batch < 1:
+        raise GablError(f"--view-sets-per-batch must be at least 1 (got {args.view_sets_per_batch})",
+                        "pass 1 for the look-at anchors only, or more")
+
+
 def main(argv: list[str], prog: str = "gabl train") -> int:
     args = build_parser(prog).parse_args(argv)
     import torch
@@ -449,12 +625,9 @@ def main(argv: list[str], prog: str = "gabl train") -> int:
     from gabl_core.model.presets import get_preset
 
     from .data import ClipConf
+    check_options(args)
     if args.threads:
         torch.set_num_threads(args.threads)
-    for name, v in (("--steps", args.steps), ("--batch", args.batch), ("--clip-len", args.clip_len),
-                    ("--cases-per-batch", args.cases_per_batch)):
-        if v < 1:
-            raise GablError(f"{name} must be at least 1 (got {v})", f"pass a positive {name}")
     overrides = {} if args.fine_frame is None else {"fine_frame": args.fine_frame}
     if args.pose_keep_prob is not None:
         if not 0.0 <= args.pose_keep_prob <= 1.0:
@@ -472,24 +645,16 @@ def main(argv: list[str], prog: str = "gabl train") -> int:
                          checkpoint_every=args.checkpoint_every, log_every=args.log_every, fine_anchor=args.fine_anchor,
                          frame_coarse_weight=args.frame_coarse_weight, freeze_bn=args.freeze_bn, precision=args.precision,
                          loss_weights=_loss_weights(args.loss_weights))
-    if args.freeze_bn and args.init is None and not args.resume:
+    # What counts is whether weights come from somewhere: --resume into a run without a checkpoint starts from scratch.
+    if args.freeze_bn and args.init is None and not (args.resume and (args.out / "checkpoint.pt").is_file()):
         raise GablError("--freeze-bn keeps the running statistics of the weights it starts from; from scratch "
                         "they are 0 and 1, so BatchNorm would not normalise at all",
                         "pass --init a trained checkpoint (or --resume a run) with --freeze-bn")
-    if not args.frame_coarse_weight >= 0:
-        raise GablError(f"--frame-coarse-weight must be >= 0 (got {args.frame_coarse_weight})", "pass 0 to switch it off")
-    if not args.label_sigma >= 0:
-        raise GablError(f"--label-sigma must be >= 0 mm (got {args.label_sigma})", "pass 0 for one-hot labels or a width in mm")
-    if not args.label_view_mm >= 0:
-        raise GablError(f"--label-view-mm must be >= 0 (got {args.label_view_mm})", "pass a cost in mm, e.g. 5")
-    if args.view_sets_per_batch < 1:
-        raise GablError(f"--view-sets-per-batch must be at least 1 (got {args.view_sets_per_batch})",
-                        "pass 1 for the look-at anchors only, or more")
     clip_conf = ClipConf(clip_len=args.clip_len, clips_per_batch=args.batch, cases_per_batch=args.cases_per_batch,
                          label_sigma_mm=args.label_sigma, label_view_mm=args.label_view_mm,
                          view_sets_per_batch=args.view_sets_per_batch)
     train(args.data, args.out, model_conf, train_conf, clip_conf, resume=args.resume, progress=not args.no_progress,
-          init=args.init)
+          init=args.init, overwrite=args.overwrite)
     return 0
 
 
