@@ -209,15 +209,21 @@ class BagWriter:
                          data=np.frombuffer(bytes(data), dtype=np.uint8))
         self.write(topic, COMPRESSED, msg, stamp_ns)
 
-    def write_camera_info(self, topic: str, stamp_ns: int, intrinsics: Intrinsics, frame_id: str = "camera") -> None:
-        """Pinhole camera without distortion (plumb_bob with zeros)."""
+    def write_camera_info(self, topic: str, stamp_ns: int, intrinsics: Intrinsics, frame_id: str = "camera",
+                          distortion: Iterable[float] = ()) -> None:
+        """A plumb_bob camera: D = `distortion` (k1, k2, p1, p2, k3; missing ones 0, so () is a pinhole)."""
+        d = np.zeros(5)
+        given = np.asarray(list(distortion), dtype=np.float64)
+        if len(given) > 5:
+            raise BagError(f"write_camera_info: {len(given)} distortion coefficients", "plumb_bob takes at most 5")
+        d[:len(given)] = given
         ts = typestore()
         K = intrinsics.matrix()
         P = np.zeros((3, 4))
         P[:, :3] = K
         msg = ts.types[CAMERA_INFO](
             header=_header(stamp_ns, frame_id), height=intrinsics.height, width=intrinsics.width,
-            distortion_model="plumb_bob", d=np.zeros(5), k=K.reshape(-1), r=np.eye(3).reshape(-1),
+            distortion_model="plumb_bob", d=d, k=K.reshape(-1), r=np.eye(3).reshape(-1),
             p=P.reshape(-1), binning_x=0, binning_y=0,
             roi=ts.types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0,
                                                              do_rectify=False))

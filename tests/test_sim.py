@@ -357,3 +357,124 @@ def test_positions_outside_the_wall_are_brought_back_inside():
     np.testing.assert_allclose(d, clear.exact(moved))
     ok = before >= 1.0 + 1e-3
     np.testing.assert_array_equal(moved[ok], eye[ok])     # what was clear does not move
+
+
+def _fake_dataset(root: Path, n: int) -> None:
+    """n complete-looking cases (a meta.json each) of an older run."""
+    for i in range(n):
+        (root / f"case_{i:04d}").mkdir(parents=True)
+        (root / f"case_{i:04d}" / "meta.json").write_text("{}")
+
+
+def test_overwrite_keeps_the_old_dataset_until_the_new_one_is_written(tmp_path, y_case, monkeypatch, capsys):
+    """Bad input is refused before the old dataset is touched; a run that fails later leaves the old cases
+    it did not replace; the old dataset's extra cases go only once the new cases are written."""
+    from gabl_core.sim import dataset
+
+    spec, _, _ = y_case
+    ow = tmp_path / "OW"
+    _fake_dataset(ow, 3)
+    assert _cli(["--airway", str(tmp_path / "nonexist.stl"), "--frames", "8", "--size", "64", "--out", str(ow),
+                 "--overwrite", "--quiet"]) == 2
+    assert "nonexist.stl does not exist" in capsys.readouterr().err
+    assert sorted(p.name for p in ow.iterdir()) == ["case_0000", "case_0001", "case_0002"]
+    assert _cli(["--airway", spec.airway, "--prior", str(tmp_path / "none.npz"), "--frames", "8", "--size", "64",
+                 "--out", str(ow), "--overwrite", "--quiet"]) == 2
+    assert "none.npz does not exist" in capsys.readouterr().err and len(list(ow.iterdir())) == 3
+
+    def dying(*a, **kw):
+        raise RuntimeError("killed mid-case")
+    monkeypatch.setattr(dataset, "render_case", dying)
+    with pytest.raises(RuntimeError):
+        dataset.simulate_dataset([spec], ow, _conf(), workers=1, overwrite=True, progress=False)
+    assert sorted(p.name for p in ow.iterdir()) == ["case_0000", "case_0001", "case_0002"]
+    monkeypatch.undo()
+    dataset.simulate_dataset([replace(spec, frames=2)], ow, _conf(), workers=1, overwrite=True, progress=False)
+    assert sorted(p.name for p in ow.iterdir()) == ["case_0000"]
+    assert json.loads((ow / "case_0000" / "meta.json").read_text())["num_frames"] == 2
+
+
+def test_resume_refuses_every_other_recorded_setting(tmp_path, y_case, monkeypatch, capsys):
+    """kept_case_differs compares what meta.json records (intrinsics, distortion, trajectory, target,
+    fps), the bag on disk, and the airway by resolved path."""
+    from gabl_core.camera import Intrinsics
+    from gabl_core.sim.dataset import kept_case_differs, simulate_dataset
+    from gabl_core.sim.trajectory import TrajectoryConf
+
+    spec, _, _ = y_case
+    spec = replace(spec, frames=2)
+    conf = _conf(bag=True)
+    (case,) = simulate_dataset([spec], tmp_path / "ds", conf, workers=1, progress=False)
+    assert kept_case_differs(case, spec, conf) == ""
+    airway = Path(spec.airway)
+    monkeypatch.chdir(airway.parent)
+    assert kept_case_differs(case, replace(spec, airway=airway.name), conf) == ""   # relative, the same airway
+    assert kept_case_differs(case, replace(spec, airway=f"../{airway.parent.name}/{airway.name}"), conf) == ""
+    effects = replace(conf.scope.effects, distortion_k1=-0.2)
+    other = {
+        "intrinsics.fx": replace(conf, intrinsics=Intrinsics.from_fov(SIZE, 60)),
+        "size 64 (now 32)": replace(conf, size=32),
+        "bag raw (now none)": replace(conf, bag=False),
+        "bag raw (now compressed)": replace(conf, compressed=True),
+        "distortion [0.0, 0.0] (now [-0.2, 0.0])": replace(conf, scope=replace(conf.scope, effects=effects)),
+        "trajectory.start_s [0.0, 0.0] (now [0.0, 60.0])": replace(conf, trajectory=TrajectoryConf(start_s=(0.0, 60.0))),
+        "fps 30.0 (now 25.0)": replace(conf, fps=25.0),
+    }
+    for want, c in other.items():
+        assert want in kept_case_differs(case, spec, c), want
+    assert "target None (now [1.0, 2.0, 3.0])" in kept_case_differs(case, replace(spec, target=(1, 2, 3)), conf)
+    assert "airway" in kept_case_differs(case, replace(spec, airway=str(tmp_path / "other")), conf)
+    # Through the CLI: refused before any rendering, naming the setting.
+    base = ["--airway", spec.airway, "--prior", spec.prior, "--frames", "2", "--size", str(SIZE), "--quiet",
+            "--workers", "1", "--out", str(tmp_path / "ds"), "--resume", "--bag"]
+    assert _cli([*base, "--start-s", "0,60"]) == 2
+    assert "trajectory.start_s [0.0, 0.0] (now [0.0, 60.0])" in capsys.readouterr().err
+    assert _cli([*base, "--distortion=-0.2"]) == 2
+    assert "distortion" in capsys.readouterr().err
+
+
+def test_bad_input_leaves_no_out_folder_and_memory_is_checked_up_front(tmp_path, y_case, monkeypatch, capsys):
+    from gabl_core.sim import dataset
+
+    spec, _, _ = y_case
+    args = ["--airway", spec.airway, "--prior", spec.prior, "--frames", "8", "--size", "64", "--quiet", "--workers", "1"]
+    assert _cli(["--airway", str(tmp_path / "nonexist.stl"), *args[2:], "--out", str(tmp_path / "s1")]) == 2
+    assert _cli([*args, "--out", str(tmp_path / "s2"), "--size", "17000"]) == 2
+    assert "--size 17000 is out of range" in capsys.readouterr().err
+    # a target outside the airway fails in the render: the folder this run made goes again
+    assert _cli([*args, "--out", str(tmp_path / "s3"), "--target", "300,0,0"]) == 2
+    monkeypatch.setattr(dataset, "available_memory_bytes", lambda: 2 ** 20)   # 1 MiB available
+    assert _cli([*args, "--out", str(tmp_path / "s4"), "--frames", "100"]) == 2   # 1.8 MB of video
+    err = capsys.readouterr().err
+    assert "would hold" in err and "pass fewer --frames per case (at most 28 here), a smaller --size" in err, err
+    assert dataset.case_memory_bytes(8, _conf(), (32, 32)) == 8 * (64 * 64 * 3 + 32 * 32 * 6)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_contact_sheet_format_and_overwrite(tmp_path, y_case, capsys):
+    spec, _, _ = y_case
+    args = ["--airway", spec.airway, "--prior", spec.prior, "--frames", "2", "--size", "32", "--quiet", "--workers", "1"]
+    assert _cli([*args, "--out", str(tmp_path / "a"), "--contact-sheet", str(tmp_path / "sheet.bmp")]) == 2
+    assert "'.bmp' is not an image format" in capsys.readouterr().err and not (tmp_path / "a").exists()
+    assert _cli([*args, "--out", str(tmp_path / "a"), "--contact-sheet", str(tmp_path / "sheet.jpg")]) == 0
+    assert (tmp_path / "sheet.jpg").read_bytes()[:3] == b"\xff\xd8\xff"   # JPEG, not PNG data
+    before = (tmp_path / "sheet.jpg").read_bytes()
+    capsys.readouterr()
+    assert _cli([*args, "--out", str(tmp_path / "b"), "--contact-sheet", str(tmp_path / "sheet.jpg")]) == 2
+    assert "sheet.jpg exists" in capsys.readouterr().err and not (tmp_path / "b").exists()
+    assert (tmp_path / "sheet.jpg").read_bytes() == before
+    assert _cli([*args, "--out", str(tmp_path / "b"), "--contact-sheet", str(tmp_path / "sheet.png"), "--overwrite"]) == 0
+    assert (tmp_path / "sheet.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_simulated_bags_carry_the_distortion(tmp_path):
+    from bags.io import read_messages
+    from gabl_core.camera import Intrinsics
+    from gabl_core.sim.dataset import write_bag
+
+    rgb = np.zeros((2, 16, 16, 3), np.uint8)
+    poses = np.stack([np.eye(4)] * 2)
+    path = write_bag(tmp_path / "bag", rgb, poses, Intrinsics.snrlab().scaled(16), 30.0, False, distortion=(-0.2, 0.05))
+    infos = [m for _, _, _, m in read_messages(path, ["/bronchoscope/camera_info"])]
+    assert infos[0].distortion_model == "plumb_bob"
+    np.testing.assert_allclose(infos[0].d, [-0.2, 0.05, 0, 0, 0])

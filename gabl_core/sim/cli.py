@@ -26,20 +26,24 @@ def parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=seed_arg, default=0,
                    help="trajectory/appearance seed of the first case (an integer >= 0; default 0)")
     p.add_argument("--out", help="output folder (cases are OUT/case_XXXX)")
-    p.add_argument("--size", type=int, default=256, help="rendered image size (default 256)")
+    p.add_argument("--size", type=int, default=256, help="rendered image size, 16 to 1024 (default 256); each case's "
+                   "video is held in memory until written, FRAMES x SIZE x SIZE x 3 bytes")
     p.add_argument("--fov", type=float, help="horizontal field of view in degrees (default: SNRLab's scope, "
                    "Intrinsics.snrlab() scaled to --size, about 76 degrees)")
     p.add_argument("--start-s", metavar="MIN[,MAX]",
                    help="each clip starts this many seconds into the procedure (uniform; default 0: in the upper "
                         "trachea). Training data: 0,60, so the clips cover the bronchi, not only the trachea")
     p.add_argument("--distortion", metavar="K1[,K2]", help="radial distortion of the RGB frames (normalised "
-                   "coordinates; depth stays pinhole; write negative values as --distortion=-0.2,0.05); recorded in meta.json")
+                   "coordinates, r_d = r (1 + K1 r^2 + K2 r^4); depth stays pinhole; write negative values as "
+                   "--distortion=-0.2,0.05); recorded in meta.json, and in the bag's camera_info as plumb_bob "
+                   "D = [K1, K2, 0, 0, 0]")
     p.add_argument("--bag", action="store_true", help="also write OUT/case_XXXX/bag (rosbag2 MCAP)")
     p.add_argument("--compressed", action="store_true", help="bag images as jpeg CompressedImage")
     p.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
     p.add_argument("--overwrite", action="store_true", help="replace existing output")
     p.add_argument("--resume", action="store_true", help="finish an interrupted run (complete cases are kept)")
-    p.add_argument("--contact-sheet", metavar="PNG", help="write a grid of frames of the first case")
+    p.add_argument("--contact-sheet", metavar="IMAGE", help="write a grid of frames of the first case (.png, or "
+                   ".jpg/.jpeg; an existing file is replaced only with --overwrite)")
     p.add_argument("--demo", action="store_true",
                    help="write the bundled demo (procedural airway, prior, 25 s compressed bag) to --out "
                         "(default bags/demo)")
@@ -77,8 +81,26 @@ def _airway_list(text: str) -> list[str]:
     return items
 
 
-def contact_sheet(rgb, path: str | Path, n: int = 16) -> Path:
-    """rgb: [N, H, W, 3] uint8 -> a PNG grid of n frames spread over the video."""
+SHEET_FORMATS = (".png", ".jpg", ".jpeg")
+
+
+def check_sheet_path(path: str | Path, overwrite: bool) -> None:
+    """--contact-sheet, checked before the simulation: an image suffix it is written as, not in the way."""
+    from ..fileio import check_folder_writable
+
+    path = Path(path)
+    if path.suffix.lower() not in SHEET_FORMATS:
+        raise GablError(f"--contact-sheet {path}: '{path.suffix or '(no suffix)'}' is not an image format it writes",
+                        f"name it {' or '.join(SHEET_FORMATS)}")
+    if path.is_dir():
+        raise GablError(f"--contact-sheet {path} is a folder", "pass an image file name, e.g. sheet.png")
+    if path.exists() and not overwrite:
+        raise GablError(f"--contact-sheet {path} exists", "pass --overwrite to replace it, or choose another name")
+    check_folder_writable(path.parent, "--contact-sheet")
+
+
+def contact_sheet(rgb, path: str | Path, n: int = 16, overwrite: bool = True) -> Path:
+    """rgb: [N, H, W, 3] uint8 -> a grid of n frames spread over the video, as PNG or JPEG (the suffix's)."""
     import cv2
     import numpy as np
 
@@ -92,8 +114,9 @@ def contact_sheet(rgb, path: str | Path, n: int = 16) -> Path:
     for k, i in enumerate(idx):
         grid[(k // cols) * H:(k // cols + 1) * H, (k % cols) * W:(k % cols + 1) * W] = rgb[i]
     path = Path(path)
-    with atomic_path(path) as tmp:
-        ok, buf = cv2.imencode(".png", grid[..., ::-1])
+    check_sheet_path(path, overwrite)
+    with atomic_path(path, overwrite=overwrite) as tmp:
+        ok, buf = cv2.imencode(path.suffix.lower(), grid[..., ::-1])
         tmp.write_bytes(buf.tobytes())
     return path
 
@@ -125,8 +148,12 @@ def main(argv: list[str], prog: str = "gabl simulate") -> int:
         return 0
     if args.out is None:
         raise GablError("no --out given", "pass --out DIR for the simulated cases")
-    if args.frames < 1 or args.size < 16:
-        raise GablError("--frames must be >= 1 and --size >= 16", "pass sensible values")
+    from .dataset import check_size
+    if args.frames < 1:
+        raise GablError(f"--frames {args.frames}: a case needs at least one frame", "pass --frames 1 or more")
+    check_size(args.size)
+    if args.contact_sheet:
+        check_sheet_path(args.contact_sheet, args.overwrite)
     target = parse_target(args.target)
     if args.cases is not None:
         if args.cases < 1:
@@ -174,5 +201,6 @@ def main(argv: list[str], prog: str = "gabl simulate") -> int:
     print(f"{len(done)} case(s) in {args.out}")
     if args.contact_sheet:
         import numpy as np
-        print(f"contact sheet: {contact_sheet(np.load(done[0] / 'rgb.npy', mmap_mode='r'), args.contact_sheet)}")
+        sheet = contact_sheet(np.load(done[0] / "rgb.npy", mmap_mode="r"), args.contact_sheet, overwrite=args.overwrite)
+        print(f"contact sheet: {sheet}")
     return 0

@@ -7,23 +7,33 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
-import threading
+import os
 import shutil
+import threading
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
 
 from ..camera import Intrinsics
-from ..errors import BundleError, GablError
-from ..fileio import atomic_path, check_writable
+from ..errors import AirwayError, BundleError, GablError
+from ..fileio import atomic_path, check_folder_writable
 from .appearance import sample_appearance
 from .scope import ScopeConf
 from .trajectory import TrajectoryConf
 
+if TYPE_CHECKING:
+    from ..prior.bundle import PriorBundle
+
 DATASET_VERSION = 1
 FIRST_STAMP_NS = 1_000_000_000  # stamps start at 1 s (0 reads as "unset" in ROS tools)
+# Rendered image size. Above 1024 the pixels are only cost: the models take 128 (shipped) or 256 (paper)
+# and the runtime resizes every frame to that; llvmpipe's render time and the video held in memory grow
+# with the pixels (3 MiB a frame at 1024, so 300 frames are 0.9 GiB).
+MIN_SIZE, MAX_SIZE = 16, 1024
+MEMORY_SHARE = 0.5   # of the available memory, for the videos rendered at once
 
 
 @dataclass(frozen=True)
@@ -63,16 +73,66 @@ def is_complete(case_dir: Path) -> bool:
     return (case_dir / "meta.json").is_file()
 
 
+def _as_json(value):
+    """`value` as meta.json holds it (tuples are lists), so that recorded and wanted settings compare."""
+    return json.loads(json.dumps(value))
+
+
+def _differences(name: str, have, want) -> list[str]:
+    """'name have (now want)' for each difference; dicts name the keys that differ (trajectory.start_s)."""
+    if isinstance(have, dict) and isinstance(want, dict):
+        return [d for k in sorted(set(have) | set(want)) for d in _differences(f"{name}.{k}", have.get(k), want.get(k))]
+    return [] if have == want else [f"{name} {have} (now {want})"]
+
+
+def _same_path(a: str | None, b: str | None) -> bool:
+    return a == b or (a is not None and b is not None and Path(a).resolve() == Path(b).resolve())
+
+
 def kept_case_differs(case_dir: Path, spec: CaseSpec, conf: SimConf) -> str:
     """What a complete case on disk has other than spec and conf would make ('' if nothing): --resume
-    finishes an interrupted run of the same command, it does not mix datasets."""
+    finishes an interrupted run of the same command, it does not mix datasets. Every setting meta.json
+    records is compared (a key an older meta.json lacks is not), the airway by its resolved path, and the
+    outputs beside meta.json (the bag, its image kind, the arrays) by what is on disk."""
     meta = json.loads((case_dir / "meta.json").read_text())
+    K = conf.camera()
+    effects = conf.scope.effects
+    want = {"seed": spec.seed, "num_frames": spec.frames, "fps": conf.fps, "intrinsics": K.to_dict(),
+            "distortion": [effects.distortion_k1, effects.distortion_k2],
+            "target": None if spec.target is None else list(map(float, spec.target)),
+            "trajectory": asdict(conf.trajectory)}
+    names = {"num_frames": "frames"}
+    diffs: list[str] = []
+    for key, value in _as_json(want).items():
+        if key not in meta:
+            continue
+        if key == "intrinsics" and (meta[key].get("width"), meta[key].get("height")) != (K.width, K.height):
+            diffs.append(f"size {meta[key].get('width')} (now {K.width})")
+        else:
+            diffs += _differences(names.get(key, key), meta[key], value)
     src = meta.get("airway", {})
-    diffs = {"seed": (meta.get("seed"), spec.seed), "frames": (meta.get("num_frames"), spec.frames),
-             "size": (meta.get("intrinsics", {}).get("width"), conf.camera().width),
-             "airway": ((src.get("path"), src.get("seed")) if spec.airway is None else src.get("path"),
-                        (None, spec.airway_seed) if spec.airway is None else spec.airway)}
-    return ", ".join(f"{k} {have} (now {want})" for k, (have, want) in diffs.items() if have != want)
+    if spec.airway is None:
+        if (src.get("path"), src.get("seed")) != (None, spec.airway_seed):
+            diffs.append(f"airway {src.get('path') or 'procedural seed ' + str(src.get('seed'))} "
+                         f"(now procedural seed {spec.airway_seed})")
+    elif not _same_path(src.get("path"), spec.airway):
+        diffs.append(f"airway {src.get('path') or 'procedural seed ' + str(src.get('seed'))} (now {spec.airway})")
+    bag = case_dir / "bag"
+    have_bag = None if not bag.is_dir() else (
+        "compressed" if "/bronchoscope/image_raw/compressed" in _read_text(bag / "metadata.yaml") else "raw")
+    want_bag = None if not conf.bag else "compressed" if conf.compressed else "raw"
+    if have_bag != want_bag:
+        diffs.append(f"bag {have_bag or 'none'} (now {want_bag or 'none'})")
+    if (case_dir / "rgb.npy").is_file() != conf.arrays:
+        diffs.append("no rgb/depth arrays (now written)" if conf.arrays else "rgb/depth arrays (now none)")
+    return ", ".join(diffs)
+
+
+def _read_text(path: Path) -> str:
+    try:
+        return path.read_text()
+    except OSError:
+        return ""
 
 
 def load_case_airway(spec: CaseSpec):
@@ -90,11 +150,11 @@ def load_case_airway(spec: CaseSpec):
         from ..airway.procedural import load_generated
         mesh, tree, meta = load_generated(path)
         sha = mesh_sha256(mesh.vertices, mesh.faces)
-        return mesh, tree, {"name": path.name, "sha256": sha, "kind": "procedural", "path": str(path),
+        return mesh, tree, {"name": path.name, "sha256": sha, "kind": "procedural", "path": str(path.absolute()),
                             "seed": meta.get("seed")}, mesh
     from ..airway.io import load_airway
     a = load_airway(path, **dict(spec.read))
-    return a.mesh, None, {"name": a.name, "sha256": a.sha256, "kind": "file", "path": str(path)}, a
+    return a.mesh, None, {"name": a.name, "sha256": a.sha256, "kind": "file", "path": str(path.absolute())}, a
 
 
 def case_prior(spec: CaseSpec, mesh, tree, source: dict, airway_obj, depth_size: tuple[int, int] | None = None):
@@ -148,8 +208,11 @@ def stamps_ns(num_frames: int, fps: float, first: int = FIRST_STAMP_NS) -> np.nd
 
 
 def write_bag(path: Path, rgb: np.ndarray, poses: np.ndarray, intrinsics: Intrinsics, fps: float,
-              compressed: bool, jpeg_quality: int = 90, overwrite: bool = False) -> Path:
-    """rgb: [N, H, W, 3] uint8, poses: [N, 4, 4] mm -> rosbag2 MCAP at `path` (topics of docs/architecture.md)."""
+              compressed: bool, jpeg_quality: int = 90, overwrite: bool = False,
+              distortion: tuple[float, float] = (0.0, 0.0)) -> Path:
+    """rgb: [N, H, W, 3] uint8, poses: [N, 4, 4] mm -> rosbag2 MCAP at `path` (topics of docs/architecture.md).
+    distortion: the frames' radial (k1, k2); camera_effects' r_d = r (1 + k1 r^2 + k2 r^4) on the undistorted
+    normalised radius is plumb_bob's radial part, so camera_info carries D = [k1, k2, 0, 0, 0]."""
     import cv2
 
     from bags.io import BagWriter
@@ -162,7 +225,7 @@ def write_bag(path: Path, rgb: np.ndarray, poses: np.ndarray, intrinsics: Intrin
                 bag.write_compressed("/bronchoscope/image_raw/compressed", int(t), buf.tobytes(), "camera")
             else:
                 bag.write_image("/bronchoscope/image_raw", int(t), rgb[i], "camera")
-            bag.write_camera_info("/bronchoscope/camera_info", int(t), intrinsics, "camera")
+            bag.write_camera_info("/bronchoscope/camera_info", int(t), intrinsics, "camera", distortion)
             bag.write_pose("/bronchoscope/pose_gt", int(t), poses[i], "ct")
     return Path(path)
 
@@ -181,7 +244,7 @@ def write_case(case: dict, case_dir: Path, conf: SimConf, overwrite: bool = Fals
         if conf.bag:
             m = case["meta"]
             write_bag(tmp / "bag", case["rgb"], case["poses"], conf.camera(), conf.fps, conf.compressed,
-                      max(int(m["appearance"]["jpeg_quality"]), 80))
+                      max(int(m["appearance"]["jpeg_quality"]), 80), distortion=tuple(m["distortion"]))
         (tmp / "meta.json").write_text(json.dumps(case["meta"], indent=1))  # last: marks the case whole
     return case_dir
 
@@ -206,31 +269,130 @@ def _clean_partials(out: Path) -> None:
         shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
 
 
+def validate(specs: list[CaseSpec], conf: SimConf) -> dict[str, PriorBundle]:
+    """Refuse bad input before anything on disk is touched: seeds, frames, size, that each airway is
+    there, that each --prior loads. -> the loaded priors by path."""
+    from ..prior.bundle import PriorBundle
+
+    check_size(conf.size)
+    priors: dict[str, PriorBundle] = {}
+    for s in specs:
+        if s.seed < 0 or (s.airway_seed is not None and s.airway_seed < 0):
+            raise GablError(f"case {s.index}: seed {min(s.seed, s.airway_seed or 0)} is negative", "use seeds >= 0")
+        if s.frames < 1:
+            raise GablError(f"--frames {s.frames}: a case needs at least one frame", "pass --frames 1 or more")
+        if s.airway is None and s.airway_seed is None:
+            raise GablError(f"case {s.index} has no airway", "give it an airway path or a procedural airway seed")
+        if s.airway is not None and not Path(s.airway).exists():
+            raise AirwayError(f"airway {s.airway} does not exist",
+                              "check the path: a mask (.nii, .nii.gz), a mesh (.stl, .obj, .ply, .vtk) or a "
+                              "`gabl airway generate` folder")
+        if s.prior is not None and s.prior not in priors:
+            priors[s.prior] = PriorBundle.load(s.prior)   # missing, corrupt, of another version: said now
+    return priors
+
+
+def check_size(size: int) -> None:
+    if not MIN_SIZE <= size <= MAX_SIZE:
+        raise GablError(f"--size {size} is out of range",
+                        f"use {MIN_SIZE} to {MAX_SIZE} pixels (the models take 128 or 256; the runtime resizes any "
+                        "frame to the model's input)")
+
+
+def case_memory_bytes(frames: int, conf: SimConf, depth_hw: tuple[int, int]) -> int:
+    """What render_case holds at once for a case: the whole RGB video [N, H, W, 3] uint8 and the depth
+    video as float32 and its float16 copy (scope.py renders the video before anything is written)."""
+    K = conf.camera()
+    return frames * (K.width * K.height * 3 + depth_hw[0] * depth_hw[1] * (4 + 2))
+
+
+def available_memory_bytes() -> int | None:
+    """MemAvailable of /proc/meminfo (Linux), else free physical pages; None when neither is known."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(specs: list[CaseSpec], conf: SimConf, workers: int, depth_hw: tuple[int, int]) -> None:
+    """GablError when the cases rendered at once (one per worker) would hold more than MEMORY_SHARE of the
+    available memory: refused up front, not as an allocation error or the OOM killer minutes in."""
+    if not specs:
+        return
+    at_once = min(max(workers, 1), len(specs))
+    frames = max(s.frames for s in specs)
+    need = at_once * case_memory_bytes(frames, conf, depth_hw)
+    avail = available_memory_bytes()
+    if avail is None or need <= MEMORY_SHARE * avail:
+        return
+    per_frame = case_memory_bytes(1, conf, depth_hw)
+    fit = int(MEMORY_SHARE * avail // (at_once * per_frame))
+    gib = 2 ** 30
+    raise GablError(f"{at_once} case(s) of {frames} frames at {conf.size}x{conf.size} would hold "
+                    f"{need / gib:.1f} GiB in memory (each video is kept whole until its case is written), more "
+                    f"than {MEMORY_SHARE:.0%} of the {avail / gib:.1f} GiB available",
+                    f"pass fewer --frames per case (at most {fit} here), a smaller --size"
+                    + (", or fewer --workers" if at_once > 1 else ""))
+
+
+def _remove_stale_cases(out: Path, specs: list[CaseSpec]) -> None:
+    """--overwrite replaces the dataset: no case of the old one stays beside the new ones. Called once
+    the new cases are written, so a failed run leaves the old dataset's other cases as they were."""
+    wanted = {case_name(s.index) for s in specs}
+    for old in out.glob("case_*"):
+        if old.is_dir() and old.name not in wanted:
+            shutil.rmtree(old)
+
+
 def simulate_dataset(specs: list[CaseSpec], out: str | Path, conf: SimConf, workers: int = 2,
                      resume: bool = False, overwrite: bool = False, progress: bool = True) -> list[Path]:
     """Write every case of specs under out; complete cases are skipped with resume.
-    workers > 1: a spawn-context process pool (one renderer per worker process)."""
+    workers > 1: a spawn-context process pool (one renderer per worker process).
+    Bad input is refused before out is made or touched; an out this call made is removed again when
+    the run fails before its first case."""
+    from ..prior.build import DEFAULT_DEPTH_SIZE
+
     out = Path(out)
+    priors = validate(specs, conf)
     if out.exists() and not out.is_dir():
         raise GablError(f"--out {out} is a file", "pass a folder for the dataset (it is created if missing)")
     if out.exists() and any(out.iterdir()) and not (resume or overwrite):
         raise GablError(f"output {out} exists and is not empty",
                         "pass --resume to finish it (complete cases are kept), --overwrite to replace it, "
                         "or choose another --out")
-    check_writable(out / "case")   # makes out, or names why it cannot
-    _clean_partials(out)
-    if overwrite:   # replace it: no case of the old dataset stays beside the new ones
-        wanted = {case_name(s.index) for s in specs}
-        for old in out.glob("case_*"):
-            if old.is_dir() and old.name not in wanted:
-                shutil.rmtree(old)
-    else:
+    check_folder_writable(out)   # makes nothing
+    depth_hw = max((tuple(b.anchor_depths.shape[1:]) for b in priors.values()),
+                   default=(DEFAULT_DEPTH_SIZE, DEFAULT_DEPTH_SIZE), key=lambda hw: hw[0] * hw[1])
+    check_memory(specs, conf, workers, depth_hw)
+    if not overwrite and out.is_dir():
         for s in specs:
             case_dir = out / case_name(s.index)
             if is_complete(case_dir) and (why := kept_case_differs(case_dir, s, conf)):
                 raise GablError(f"{case_dir} was made with other settings: {why}",
                                 "--resume finishes the same command; pass --overwrite to remake the dataset, "
                                 "or choose another --out")
+    made = not out.exists()
+    try:
+        done = _simulate_cases(specs, out, conf, workers, overwrite, progress)
+    except BaseException:
+        if made and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()   # nothing was written: no empty folder is left behind
+        raise
+    if overwrite:
+        _remove_stale_cases(out, specs)
+    return done
+
+
+def _simulate_cases(specs: list[CaseSpec], out: Path, conf: SimConf, workers: int, overwrite: bool,
+                    progress: bool) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    _clean_partials(out)
     todo = [s for s in specs if overwrite or not is_complete(out / case_name(s.index))]
     done = [out / case_name(s.index) for s in specs if s not in todo]
     if len(todo) <= 1 or workers <= 1:
@@ -245,5 +407,3 @@ def simulate_dataset(specs: list[CaseSpec], out: str | Path, conf: SimConf, work
                       disable=not progress):
             done.append(Path(p))
     return sorted(done)
-
-
