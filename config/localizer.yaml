@@ -30,8 +30,8 @@
     diagnostics_topic: "/diagnostics"
     # frame of the output poses (the CT / airway frame)
     frame_id: "ct"
-    # child frame of the published TF
-    camera_frame_id: "bronchoscope"
+    # child frame of the published TF ('' = each image's header.frame_id, or 'bronchoscope' when that is empty)
+    camera_frame_id: ""
     # fusion threshold tau after a detection (mm) [0.0, 1000.0]
     fusion_base_mm: 8.0
     # tau grows by this per consecutive tracking step (mm) [0.0, 100.0]
@@ -54,7 +54,7 @@
     path_length: 1000
     # how often the path is published, by image stamps (Hz; the camera's rate or more = with every pose); rclpy converts a long path pose by pose, slower than a model step [0.01, 1000.0]
     path_rate_hz: 2.0
-    # also broadcast frame_id -> camera_frame_id on /tf (needs tf2_ros)
+    # also broadcast frame_id -> the camera frame (camera_frame_id) on /tf (needs tf2_ros)
     publish_tf: false
     # how often /diagnostics is published (s) [0.05, 60.0]
     diagnostics_period_s: 1.0

@@ -161,8 +161,9 @@ def main(argv: list[str], prog: str = "gabl bench ros") -> int:
 
     from .entry import init_rclpy
     from .procs import isolated_ros_env
-    model = a.model or default_model_dir()
-    prior = a.prior or Path(__file__).resolve().parents[1] / "bags" / "demo" / "prior.npz"
+    # absolute: the node runs in the repository root (procs.Child), where a relative path means another file
+    model = (a.model or default_model_dir()).absolute()
+    prior = (a.prior or Path(__file__).resolve().parents[1] / "bags" / "demo" / "prior.npz").absolute()
     if not (model / FRAME_STEP).is_file():
         raise GablError(f"no model at {model}", "pass --model MODEL_DIR (an export of `gabl export`)")
     if not prior.is_file():

@@ -24,7 +24,7 @@ def find_demo_bag(folder: Path) -> Path:
     bags = sorted(p.parent for p in folder.glob("*/metadata.yaml")) + sorted(folder.glob("*.mcap"))
     if not bags:
         raise GablError(f"no demo bag in {folder}",
-                        "create it with the simulator (`gabl simulate` writes bags/demo/), or pass --bag BAG")
+                        "create it with the simulator (`gabl simulate --demo` writes bags/demo/), or pass --bag BAG")
     return bags[0]
 
 
@@ -85,9 +85,15 @@ def run_demo(bag: Path, prior: Path, model: Path | None, rate: float = 1.0, keep
     from .entry import StopFlag
     from .procs import Child, isolated_ros_env
 
-    if not Path(prior).is_file():
-        raise GablError(f"the demo prior {prior} is not there", "create it with the simulator, or pass --prior FILE")
-    model_dir = Path(model) if model else default_model_dir()
+    # The child processes run in the repository root (procs.Child): a relative path would be read there.
+    bag, prior = Path(bag).absolute(), Path(prior).absolute()
+    keep = None if keep is None else Path(keep).absolute()
+    if not bag.exists():
+        raise GablError(f"bag {bag} does not exist", "pass --bag with a rosbag2 folder or an .mcap file")
+    if not prior.is_file():
+        raise GablError(f"the demo prior {prior} is not there",
+                        "create it with the simulator (`gabl simulate --demo`), or pass --prior FILE")
+    model_dir = Path(model).absolute() if model else default_model_dir()
     if not (model_dir / FRAME_STEP).is_file():
         raise GablError(f"the model {model_dir} is not there yet (the trained real-time model is shipped in "
                         f"gabl_core/models/realtime/)", "pass --model MODEL_DIR with an export (`gabl export`)")

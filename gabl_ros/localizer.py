@@ -28,6 +28,8 @@ TRANSPORTS = ("auto", "raw", "compressed")
 # image_transport:=auto takes frames from one input at a time; it switches to the other input once the one
 # it takes has been silent this long (a replay of another bag, a driver restarted with another transport).
 AUTO_SWITCH_S = 1.0
+# The TF child frame when camera_frame_id is '' and an image comes without a frame_id.
+FALLBACK_CAMERA_FRAME = "bronchoscope"
 
 # name -> (default, description, (min, max) or None). Defaults match config/localizer.yaml.
 PARAMS: dict[str, tuple[object, str, tuple | None]] = {
@@ -47,7 +49,8 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
     "branch_marker_topic": ("/bronchoscope/branch_marker", "latched Marker: the current branch", None),
     "diagnostics_topic": ("/diagnostics", "diagnostic_msgs/DiagnosticArray output", None),
     "frame_id": ("ct", "frame of the output poses (the CT / airway frame)", None),
-    "camera_frame_id": ("bronchoscope", "child frame of the published TF", None),
+    "camera_frame_id": ("", "child frame of the published TF ('' = each image's header.frame_id, or "
+                            "'bronchoscope' when that is empty)", None),
     "fusion_base_mm": (FusionConfig.base_mm, "fusion threshold tau after a detection (mm)", (0.0, 1000.0)),
     "fusion_slope_mm": (FusionConfig.slope_mm, "tau grows by this per consecutive tracking step (mm)", (0.0, 100.0)),
     "anchor_filter": (True, "Bayes filter over the anchor tree (false: the model's argmax anchor per frame, "
@@ -65,9 +68,15 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
     "path_length": (1000, "poses kept in the published path", (1, 100000)),
     "path_rate_hz": (2.0, "how often the path is published, by image stamps (Hz; the camera's rate or more = "
                           "with every pose); rclpy converts a long path pose by pose, slower than a model step", (0.01, 1000.0)),
-    "publish_tf": (False, "also broadcast frame_id -> camera_frame_id on /tf (needs tf2_ros)", None),
+    "publish_tf": (False, "also broadcast frame_id -> the camera frame (camera_frame_id) on /tf (needs tf2_ros)", None),
     "diagnostics_period_s": (1.0, "how often /diagnostics is published (s)", (0.05, 60.0)),
 }
+
+
+def camera_frame(camera_frame_id: str, image_frame_id: str) -> str:
+    """The frame the pose is of (TF child): the parameter when set, else the image's own frame, so that the
+    camera's frame in the TF tree is the one its images (and camera_info) are stamped with."""
+    return camera_frame_id or image_frame_id or FALLBACK_CAMERA_FRAME
 
 
 def _descriptor(name: str, default, description: str, rng):
@@ -153,8 +162,9 @@ def _load_node_class():
                                 f"pass e.g. -p {name}:={str(default).lower() if isinstance(default, bool) else default!r}") from None
 
         def _load_localizer(self, p):
+            from gabl_core.errors import ModelError
             from gabl_core.prior.bundle import PriorBundle
-            from gabl_core.runtime import Localizer
+            from gabl_core.runtime.onnx_model import EXPORT_FIX
             if not p["prior"]:
                 raise GablError("the parameter 'prior' is required (the patient's prior bundle)",
                                 "run `ros2 run gabl_ros localizer --ros-args -p prior:=PRIOR.npz` "
@@ -164,6 +174,17 @@ def _load_node_class():
             if p["image_transport"] not in TRANSPORTS:
                 raise GablError(f"image_transport is {p['image_transport']!r}", f"set it to {', '.join(TRANSPORTS)}")
             bundle = PriorBundle.load(p["prior"])
+            try:
+                return self._localizer(p, bundle)
+            except ModelError as e:   # its fix names `gabl`'s --model; a node takes -p model:=
+                if e.fix != EXPORT_FIX:
+                    raise
+                raise ModelError(e.problem, "export one with `gabl export CHECKPOINT --out MODEL_DIR` and pass "
+                                            "-p model:=MODEL_DIR (the folder of both graphs; '' = the shipped "
+                                            "model)") from None
+
+        def _localizer(self, p, bundle):
+            from gabl_core.runtime import Localizer
             return Localizer(p["model"] or None, bundle, threads=int(p["threads"]),
                              fusion=FusionConfig(base_mm=float(p["fusion_base_mm"]),
                                                  slope_mm=float(p["fusion_slope_mm"])),
@@ -287,7 +308,7 @@ def _load_node_class():
                     continue
                 self._last_stamp = stamp
                 try:
-                    self._publish(res, stamp)
+                    self._publish(res, stamp, msg.header.frame_id)
                 except Exception as e:  # noqa: BLE001 - at shutdown the context goes first; else log and go on
                     if not self.context.ok():
                         return
@@ -304,7 +325,7 @@ def _load_node_class():
             self.stats.resets += 1
             self.get_logger().info(f"state reset ({why})")
 
-        def _publish(self, res, stamp: int) -> None:
+        def _publish(self, res, stamp: int, image_frame_id: str) -> None:
             from nav_msgs.msg import Path as PathMsg
             from std_msgs.msg import String
             fid = self.p["frame_id"]
@@ -321,7 +342,8 @@ def _load_node_class():
                     self.pub_path.publish(path)
             self.pub_branch.publish(String(data=res.branch_name))
             if self.tf is not None:
-                self.tf.sendTransform(cv.transform_stamped(res.T_ct_cam, stamp, fid, self.p["camera_frame_id"]))
+                child = camera_frame(self.p["camera_frame_id"], image_frame_id)
+                self.tf.sendTransform(cv.transform_stamped(res.T_ct_cam, stamp, fid, child))
             self._mode, self._tau = res.mode, res.threshold_mm
             if res.branch != self._branch:
                 self._branch = res.branch
@@ -374,22 +396,71 @@ def default_params_file() -> Path | None:
 
 
 def with_default_params(args: list[str]) -> list[str]:
-    """Put the default params file first, so that the user's --params-file / -p override it."""
+    """Put the default params file first, so that the user's --params-file / -p override it (rcl applies
+    parameter files and -p overrides in order, later ones winning)."""
     f = default_params_file()
     if f is None:
         return args
     return [args[0], "--ros-args", "--params-file", str(f), *args[1:]]
 
 
+def non_ros_args(args: list[str]) -> list[str]:
+    """The arguments outside `--ros-args ... [--]` (args without argv[0]): rcl refuses none of them, but
+    with_default_params would put them inside its --ros-args, where rclpy raises UnknownROSArgsError."""
+    out, in_ros = [], False
+    for a in args:
+        if a == "--ros-args":
+            in_ros = True
+        elif a == "--" and in_ros:
+            in_ros = False
+        elif not in_ros:
+            out.append(a)
+    return out
+
+
+def usage() -> str:
+    """`localizer --help`: what the node does, how to set its parameters, each one with its default."""
+    import textwrap
+    f = default_params_file()
+    lines = [
+        "usage: localizer [-h] [--ros-args -p NAME:=VALUE ... [--params-file FILE]]",
+        "       ros2 run gabl_ros localizer --ros-args -p prior:=PRIOR.npz [-p model:=MODEL_DIR]",
+        "",
+        "Bronchoscope video in (sensor_msgs/Image or CompressedImage), the camera's 6-DoF pose in the CT frame",
+        "out (PoseStamped in metres, with covariance, path, branch, diagnostics), in real time.",
+        "",
+        f"Parameters are read at start-up from {f or 'config/localizer.yaml'}; set one with",
+        "`--ros-args -p NAME:=VALUE` (it overrides that file) or a whole file with `--ros-args --params-file FILE`.",
+        "They are read-only while the node runs. The node's service: ~/reset (std_srvs/Trigger).",
+        "",
+        "parameters (default, range):",
+    ]
+    for name, (default, desc, rng) in PARAMS.items():
+        shown = str(default).lower() if isinstance(default, bool) else repr(default) if isinstance(default, str) else default
+        head = f"  {name} = {shown}" + (f"  [{rng[0]}, {rng[1]}]" if rng else "")
+        lines.append(head)
+        lines += textwrap.wrap(desc, 96, initial_indent="      ", subsequent_indent="      ")
+    lines += ["", "options:", "  -h, --help   show this help and exit"]
+    return "\n".join(lines)
+
+
 def main(args: list[str] | None = None) -> int:
     import faulthandler
 
+    args = list(sys.argv if args is None else args)
+    own = non_ros_args(args[1:])
+    if any(a in ("-h", "--help") for a in own):
+        print(usage())
+        return 0
+    if own:
+        print(f"localizer: error: unrecognized arguments: {' '.join(own)}. Fix: the node takes ROS arguments "
+              "only: --ros-args -p NAME:=VALUE (localizer --help lists the parameters)", file=sys.stderr)
+        return 2
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
     # A crash inside a native library (DDS, onnxruntime) then prints every thread's Python stack.
     faulthandler.enable()
-    args = list(sys.argv if args is None else args)
     rclpy.init(args=with_default_params(args))
     # Our own executor, not rclpy's global one, so that it is shut down here, in order, before the
     # node is destroyed (CI once saw a SIGSEGV on exit after Ctrl-C with the global executor).

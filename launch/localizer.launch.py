@@ -16,7 +16,7 @@ def generate_launch_description():
     args = [
         DeclareLaunchArgument("prior", description="the patient's prior bundle (.npz), required"),
         DeclareLaunchArgument("model", default_value="", description="model folder ('' = the shipped one)"),
-        DeclareLaunchArgument("publish_tf", default_value="false", description="broadcast ct -> bronchoscope"),
+        DeclareLaunchArgument("publish_tf", default_value="false", description="broadcast ct -> the camera frame (the images' frame_id)"),
         DeclareLaunchArgument("qos_reliability", default_value="best_effort",
                               description="image QoS: best_effort (sensor data) or reliable"),
     ]

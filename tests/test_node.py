@@ -394,6 +394,9 @@ def test_missing_model_and_mismatched_prior_are_clear_errors(assets, tmp_path):
     model, prior = assets
     rc, out = _start_error(f"prior:={prior}", f"model:={tmp_path / 'nope'}")
     assert rc == 2 and "does not exist" in out and "Traceback" not in out, out
+    assert "-p model:=MODEL_DIR" in out and "--model" not in out, out    # a node's fix, not gabl's option
+    rc, out = _start_error(f"prior:={prior.parent}", f"model:={model}")
+    assert rc == 2 and "is a folder; a prior bundle is an .npz file" in out and "Traceback" not in out, out
     rc, out = _start_error(f"prior:={tmp_path / 'none.npz'}", f"model:={model}")
     assert rc == 2 and "prior bundle" in out and "does not exist" in out, out
     b = PriorBundle.load(prior)
