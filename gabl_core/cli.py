@@ -22,7 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("bags.replay", "publish a rosbag2 MCAP with its original timing"),
     "record": ("bags.record", "record topics to a rosbag2 MCAP"),
     "demo": ("gabl_ros.demo", "the localizer on the bundled demo, end to end"),
-    "bench": ("gabl_core.bench", "benchmarks that print their figures (airways, priors, simulate, model, ros)"),
+    "bench": ("gabl_core.bench", "benchmarks that print their figures (airways, priors, simulate, model, ros, train)"),
 }
 
 

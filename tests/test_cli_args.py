@@ -1,5 +1,5 @@
-"""Every --seed is an integer >= 0, refused by the argument parser (numpy's generators raise a bare
-ValueError for a negative seed, after the work has started)."""
+"""Command-line arguments: every --seed is an integer >= 0, refused by the argument parser (numpy's
+generators raise a bare ValueError for a negative seed, after the work has started); `gabl --help`."""
 from __future__ import annotations
 
 import pytest
@@ -26,3 +26,10 @@ def test_a_seed_that_is_no_integer_is_named():
     with pytest.raises(Exception, match="'x' is not an integer"):
         seed_arg("x")
     assert seed_arg("0") == 0 and seed_arg("12") == 12
+
+
+def test_gabl_help_names_every_benchmark(capsys):
+    from gabl_core.bench import BENCHES
+    assert gabl(["--help"]) == 0
+    line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.strip().startswith("bench "))
+    assert all(name in line for name in BENCHES), line
