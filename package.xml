@@ -9,7 +9,12 @@
   <maintainer email="dev@gabl-ros.invalid">gabl_ros developers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- What the node, replay, record and the launch file import at run time (rosdep keys). The PyPI-only
+       ones (onnxruntime, rosbags, and the offline tools' torch, trimesh, pyrender) are in
+       requirements.txt: `make setup` installs them into .venv. -->
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>nav_msgs</exec_depend>
@@ -17,7 +22,13 @@
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>
+  <exec_depend>tf2_ros_py</exec_depend>   <!-- the Python tf2_ros module (publish_tf) -->
+  <exec_depend>ament_index_python</exec_depend>
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
+  <exec_depend>python3-networkx</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
 
   <test_depend>python3-pytest</test_depend>

@@ -63,6 +63,15 @@ def test_ros2_run_localizer_without_prior_is_a_clear_error(install):
     assert "the parameter 'prior' is required" in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 
+def test_ros2_run_localizer_help(install):
+    """`ros2 run gabl_ros localizer --help`: the node's usage from the installed config, not rclpy's
+    UnknownROSArgsError."""
+    r = subprocess.run([str(resolve(install, "localizer")), "--help"], env=ros2_run_env(install), capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.startswith("usage: localizer"), r.stdout + r.stderr
+    assert "camera_frame_id = ''" in r.stdout and "Traceback" not in r.stderr, r.stdout + r.stderr
+
+
 def test_ros2_run_localizer_starts_the_real_node(install, tmp_path):
     model, prior = rf.model_and_prior(tmp_path)
     proc = rf.NodeProcess(f"prior:={prior}", f"model:={model}", cmd=[str(resolve(install, "localizer"))],
