@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import datetime
 import json
+import math
 import platform
 import os
 from typing import Any, Sequence
@@ -36,8 +37,31 @@ def table(rows: Sequence[dict[str, Any]], title: str | None = None, columns: Seq
     return "\n".join(out)
 
 
+def _finite(v: Any) -> Any:
+    """v with every NaN or infinite float as None: JSON has no NaN, and a strict reader (jq, JavaScript,
+    Python's json with parse_constant) refuses the `NaN` that json.dumps writes by default."""
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_finite(x) for x in v]
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    return v
+
+
+def _scalar(o: Any) -> Any:
+    """json.dumps' fallback: numpy arrays and scalars as lists and numbers, anything else as a float."""
+    return _finite(o.tolist() if hasattr(o, "tolist") else float(o))
+
+
+def dumps(obj: Any, indent: int | None = None) -> str:
+    """Strict JSON (RFC 8259): a non-finite number is written as null ("no value"), never as NaN."""
+    return json.dumps(_finite(obj), default=_scalar, allow_nan=False, indent=indent)
+
+
 def emit(result: dict[str, Any], text: str, as_json: bool) -> None:
-    """Print the human table; with as_json, also the whole result as one JSON line, last."""
+    """Print the human table; with as_json, also the whole result as one JSON line, last (strict JSON:
+    NaN and inf are null)."""
     print(text)
     if as_json:
-        print(json.dumps({"machine": machine(), **result}, default=float))
+        print(dumps({"machine": machine(), **result}))

@@ -131,3 +131,30 @@ def test_evaluate_oracle_row_retrieves_the_anchor_whose_depth_the_frame_shows(mo
     assert gabl(["evaluate", "--model", str(model_dir), "--data", str(case), "--oracle"]) == 2
     err = capsys.readouterr().err
     assert "--oracle needs" in err and "depth.npy" in err and "gabl simulate" in err
+
+
+def test_evaluate_damaged_cases_and_plots_are_checked_first(model_dir, dataset, tmp_path, capsys):
+    """The case files are read as train reads them (training.data.read_frames): a NaN ground-truth pose is
+    named, not evaluated to nan; --plots naming a file is refused before the first case runs."""
+    import shutil
+    case = tmp_path / "data" / "case_0000"
+    shutil.copytree(dataset / "case_0000", case)
+    poses = np.load(case / "poses.npy")
+    poses[3, 1, 1] = np.nan
+    np.save(case / "poses.npy", poses)
+    assert gabl(["evaluate", "--model", str(model_dir), "--data", str(case), "--json"]) == 2
+    assert "non-finite ground-truth pose (NaN or inf) at frame 3" in capsys.readouterr().err
+    (case / "rgb.npy").write_bytes((case / "rgb.npy").read_bytes()[:200])
+    assert gabl(["evaluate", "--model", str(model_dir), "--data", str(case)]) == 2
+    assert "unreadable array rgb.npy" in capsys.readouterr().err
+    (tmp_path / "afile").write_text("x")
+    assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset), "--plots", str(tmp_path / "afile")]) == 2
+    captured = capsys.readouterr()
+    assert "--plots" in captured.err and "is a file" in captured.err and "case_0000" not in captured.out
+
+
+def test_evaluate_model_naming_a_file_says_so(dataset, tmp_path, capsys):
+    (tmp_path / "checkpoint.pt").write_bytes(b"weights")
+    assert gabl(["evaluate", "--model", str(tmp_path / "checkpoint.pt"), "--data", str(dataset)]) == 2
+    err = capsys.readouterr().err
+    assert "is a file, not a folder" in err and "does not exist" not in err and "gabl export" in err

@@ -78,10 +78,9 @@ class Case:
     def __init__(self, path: Path, model: ModelConf, clip: ClipConf):
         self.path = path
         require_case_files(path, TRAIN_FILES)
-        self.meta = json.loads((path / "meta.json").read_text())
-        self.rgb = np.load(path / "rgb.npy", mmap_mode="r")
-        self.depth = np.load(path / "depth.npy", mmap_mode="r")
-        self.poses = np.load(path / "poses.npy")
+        self.meta = read_meta(path)
+        self.rgb, self.poses = read_frames(path)
+        self.depth = read_array(path, "depth.npy", mmap=True)
         self.prior = PriorBundle.load(path / "prior.npz")
         ds = model.depth_size
         self.prior.check_compatible((ds, ds), Intrinsics.snrlab().scaled(ds), what=f"preset '{model.preset}'")
@@ -133,6 +132,46 @@ def require_case_files(case: Path, names: tuple[str, ...]) -> None:
     if missing:
         raise GablError(f"case {case} lacks {', '.join(missing)}",
                         "point at a folder written by `gabl simulate` (re-run it if it was interrupted)")
+
+
+# One reading of a case's files for train, diagnose and evaluate: a damaged file is a GablError naming the
+# case and the file, not numpy's or json's traceback.
+RESIMULATE = "regenerate it with `gabl simulate`"
+
+
+def read_array(case: Path, name: str, mmap: bool = False) -> np.ndarray:
+    """case/name (.npy), memory-mapped with mmap; truncated or not an array: a GablError."""
+    try:
+        return np.load(case / name, mmap_mode="r" if mmap else None, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as e:
+        raise GablError(f"case {case} has an unreadable array {name} ({e})", RESIMULATE) from None
+
+
+def read_meta(case: Path) -> dict:
+    """case/meta.json; not a JSON object: a GablError."""
+    try:
+        meta = json.loads((case / "meta.json").read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise GablError(f"case {case} has an unreadable meta.json ({e})", RESIMULATE) from None
+    if not isinstance(meta, dict):
+        raise GablError(f"case {case}: meta.json holds a {type(meta).__name__}, not an object", RESIMULATE)
+    return meta
+
+
+def read_frames(case: Path) -> tuple[np.ndarray, np.ndarray]:
+    """-> (rgb [N, H, W, 3] uint8 memory-mapped, poses [N, 4, 4] finite), checked."""
+    rgb, poses = read_array(case, "rgb.npy", mmap=True), read_array(case, "poses.npy")
+    if (rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8 or poses.shape != (len(rgb), 4, 4)
+            or not np.issubdtype(poses.dtype, np.number) or len(rgb) == 0):
+        raise GablError(f"case {case}: rgb.npy is {rgb.dtype} {list(rgb.shape)} and poses.npy {poses.dtype} "
+                        f"{list(poses.shape)}, expected [N, H, W, 3] uint8 and [N, 4, 4] numbers with N > 0", RESIMULATE)
+    # A NaN pose would read as a divergence in training and a NaN metric in evaluation: the cause is named here.
+    bad = np.flatnonzero(~np.isfinite(poses).all(axis=(1, 2)))
+    if len(bad):
+        more = f" (and {len(bad) - 1} more frames)" if len(bad) > 1 else ""
+        raise GablError(f"case {case}: poses.npy holds a non-finite ground-truth pose (NaN or inf) at frame {bad[0]}{more}",
+                        RESIMULATE)
+    return rgb, poses
 
 
 def find_cases(data: Path) -> list[Path]:

@@ -33,7 +33,6 @@ probability P (the paper trains with 0.25), `--batch-stats` normalises with each
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -180,7 +179,8 @@ def main(argv: list[str], prog: str = "gabl diagnose") -> int:
     res.update(checkpoint=str(args.checkpoint), step=int(state["step"]), cases=len(cases),
                pose_keep_prob=args.pose_keep_prob, batch_stats=args.batch_stats)
     if args.json:
-        print(json.dumps(res, indent=1))
+        from gabl_core.report import dumps
+        print(dumps(res, indent=1))
         return 0
     mode = "eval mode" if not args.batch_stats else "eval mode but BatchNorm on batch statistics"
     if args.pose_keep_prob > 0:

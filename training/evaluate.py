@@ -27,7 +27,7 @@ import numpy as np
 
 from gabl_core.errors import GablError
 
-from .data import find_cases, require_case_files
+from .data import find_cases, read_array, read_frames, require_case_files
 
 CASE_FILES = ("meta.json", "rgb.npy", "poses.npy", "prior.npz")
 COLUMNS = ("case", "estimate", "frames", "ATE_trans", "ATE_rot", "axis_err", "SR-5", "SR-10", "branch_acc", "track_%", "fps")
@@ -57,16 +57,11 @@ def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_
     from gabl_core.runtime import AnchorFilterConfig, FusionConfig, Localizer, prepare_image
 
     require_case_files(case, CASE_FILES)
-    try:
-        rgb = np.load(case / "rgb.npy", mmap_mode="r")
-        T_gt = np.load(case / "poses.npy")
-        branch_path = case / "branch.npy"
-        branch_gt = np.load(branch_path) if branch_path.is_file() else None
-    except (OSError, ValueError) as e:
-        raise GablError(f"case {case} has an unreadable array ({e})", "regenerate it with `gabl simulate`") from None
-    if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8 or T_gt.shape != (len(rgb), 4, 4) or len(rgb) == 0:
-        raise GablError(f"case {case}: rgb.npy is {rgb.dtype} {list(rgb.shape)} and poses.npy {list(T_gt.shape)}, "
-                        "expected [N, H, W, 3] uint8 and [N, 4, 4] with N > 0", "regenerate it with `gabl simulate`")
+    rgb, T_gt = read_frames(case)
+    branch_gt = read_array(case, "branch.npy") if (case / "branch.npy").is_file() else None
+    if branch_gt is not None and branch_gt.shape != (len(rgb),):
+        raise GablError(f"case {case}: branch.npy is {list(branch_gt.shape)}, expected one branch id per frame "
+                        f"[{len(rgb)}]", "regenerate it with `gabl simulate`")
     bundle = PriorBundle.load(case / "prior.npz")
     loc = Localizer(model, bundle, threads=threads, fusion=fusion or FusionConfig(),
                     anchor_filter=anchor_filter or AnchorFilterConfig())
@@ -94,7 +89,7 @@ def _oracle(case: Path, bundle, n: int) -> np.ndarray:
     path = case / "depth.npy"
     if not path.is_file():
         raise GablError(f"--oracle needs {path} (the frames' exact depth maps)", "regenerate the case with `gabl simulate`")
-    depth = np.load(path, mmap_mode="r")
+    depth = read_array(case, "depth.npy", mmap=True)
     if depth.shape[1:] != bundle.anchor_depths.shape[1:] or len(depth) < n:
         raise GablError(f"{path} is {list(depth.shape)}; --oracle needs one map per frame at the prior's depth size "
                         f"{list(bundle.anchor_depths.shape[1:])}", "regenerate the case with `gabl simulate`")
@@ -258,6 +253,9 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
                                            jump_prob=a.filter_jump)
     except ValueError as e:
         raise GablError(str(e), "pass --filter-sigma-mm > 0 and --filter-jump in (0, 1]") from None
+    if a.plots is not None:   # before the first case runs, not after it
+        from gabl_core.fileio import check_folder_writable
+        check_folder_writable(a.plots, "--plots")
     runs, rows = [], []
     for case in find_cases(a.data):
         run = run_case(case, a.model, a.threads, fusion, a.frames, a.oracle, anchor_filter)

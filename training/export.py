@@ -149,7 +149,7 @@ def main(argv: list[str], prog: str = "gabl export") -> int:
         torch.manual_seed(args.seed)
         model = GABL(get_preset(args.preset))
     else:
-        model, _ = load_trained(args.checkpoint)
+        model, _ = load_trained(args.checkpoint, ", or pass --untrained to export a preset's fresh weights")
     counts = parameter_counts(model)
     out = export_model(model, args.out, args.opset)
     sizes = ", ".join(f"{f.name} {f.stat().st_size / 1e6:.1f} MB" for f in sorted(out.glob("*.onnx")))

@@ -118,7 +118,8 @@ def load_model(model_dir: str | Path | None, threads: int = 2
     model_dir = default_model_dir() if model_dir is None else Path(model_dir)
     if not model_dir.is_dir():
         hint = " (the shipped model is not in this checkout yet)" if model_dir == default_model_dir() else ""
-        raise ModelError(f"model folder {model_dir} does not exist{hint}", EXPORT_FIX)
+        what = "is a file, not a folder of the two graphs" if model_dir.exists() else "does not exist"
+        raise ModelError(f"model folder {model_dir} {what}{hint}", EXPORT_FIX)
     anchor = open_session(model_dir / ANCHOR_ENCODER, threads)
     frame = open_session(model_dir / FRAME_STEP, threads)
     _check_io(anchor, model_dir / ANCHOR_ENCODER, ANCHOR_INPUTS, ("anchor_embedding",))
