@@ -10,8 +10,16 @@ stamp_src=$(cat requirements.txt requirements-ros.txt setup.py package.xml scrip
 STAMP=$VENV/.gabl-installed-$stamp_src
 [ -f "$STAMP" ] && exit 0
 
-# 1. Debian packages (EGL + Mesa for pyrender offscreen rendering).
+# 1. Debian packages (EGL + Mesa for pyrender offscreen rendering), and python3-venv where the venv is
+#    still to be made and `python3 -m venv` fails (Debian and Ubuntu ship its ensurepip there): probed by
+#    making a throw-away venv, so a Python that makes venvs already (any other install) is left alone.
 apt_pkgs=(libegl1 libegl-mesa0 libgl1-mesa-dri libgles2)
+if [ -f "$ROS_SYSTEM/setup.bash" ]; then VENV_PYTHON=/usr/bin/python3; else VENV_PYTHON=python3; fi
+if [ ! -d "$VENV" ]; then
+  probe=$(mktemp -d)
+  "$VENV_PYTHON" -m venv "$probe/venv" >/dev/null 2>&1 || apt_pkgs+=(python3-venv)
+  rm -rf "$probe"
+fi
 missing=()
 for p in "${apt_pkgs[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
@@ -25,9 +33,9 @@ fi
 
 # 2. The virtual environment. With a system ROS, its Python and packages are used.
 if [ -f "$ROS_SYSTEM/setup.bash" ]; then
-  [ -d "$VENV" ] || /usr/bin/python3 -m venv --system-site-packages "$VENV"
+  [ -d "$VENV" ] || "$VENV_PYTHON" -m venv --system-site-packages "$VENV"
 else
-  [ -d "$VENV" ] || python3 -m venv "$VENV"
+  [ -d "$VENV" ] || "$VENV_PYTHON" -m venv "$VENV"
 fi
 PIP="$VENV/bin/python -m pip install -q --disable-pip-version-check"
 echo "setup: installing Python packages into $VENV (first run only; a few minutes)"
