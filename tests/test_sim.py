@@ -424,6 +424,7 @@ def test_resume_refuses_every_other_recorded_setting(tmp_path, y_case, monkeypat
         assert want in kept_case_differs(case, spec, c), want
     assert "target None (now [1.0, 2.0, 3.0])" in kept_case_differs(case, replace(spec, target=(1, 2, 3)), conf)
     assert "airway" in kept_case_differs(case, replace(spec, airway=str(tmp_path / "other")), conf)
+    assert "depth_intrinsics.width 32 (now 64)" in kept_case_differs(case, replace(spec, prior=None), conf)
     # Through the CLI: refused before any rendering, naming the setting.
     base = ["--airway", spec.airway, "--prior", spec.prior, "--frames", "2", "--size", str(SIZE), "--quiet",
             "--workers", "1", "--out", str(tmp_path / "ds"), "--resume", "--bag"]

@@ -100,7 +100,7 @@ def kept_case_differs(case_dir: Path, spec: CaseSpec, conf: SimConf) -> str:
     want = {"seed": spec.seed, "num_frames": spec.frames, "fps": conf.fps, "intrinsics": K.to_dict(),
             "distortion": [effects.distortion_k1, effects.distortion_k2],
             "target": None if spec.target is None else list(map(float, spec.target)),
-            "trajectory": asdict(conf.trajectory)}
+            "trajectory": asdict(conf.trajectory), "depth_intrinsics": _depth_intrinsics(spec)}
     names = {"num_frames": "frames"}
     diffs: list[str] = []
     for key, value in _as_json(want).items():
@@ -126,6 +126,16 @@ def kept_case_differs(case_dir: Path, spec: CaseSpec, conf: SimConf) -> str:
     if (case_dir / "rgb.npy").is_file() != conf.arrays:
         diffs.append("no rgb/depth arrays (now written)" if conf.arrays else "rgb/depth arrays (now none)")
     return ", ".join(diffs)
+
+
+def _depth_intrinsics(spec: CaseSpec) -> dict:
+    """The depth camera a case of spec is rendered with: its prior's (read from the bundle's meta alone,
+    not its depth maps), else that of the prior render_case builds."""
+    if spec.prior is None:
+        from ..prior.build import PriorConf
+        return PriorConf().camera().to_dict()
+    with np.load(spec.prior, allow_pickle=False) as z:
+        return json.loads(z["meta"].tobytes().decode())["intrinsics"]
 
 
 def _read_text(path: Path) -> str:
