@@ -458,3 +458,31 @@ def test_anchor_filter_parameters_reach_the_localizer(assets):
     r = subprocess.run([sys.executable, "-c", code], cwd=rf.REPO, env=env, capture_output=True,
                        text=True, timeout=60)
     assert "filter: None\nfilter: (3.5, 0.2)\n" in r.stdout and "Traceback" not in r.stderr, r.stdout + r.stderr
+
+
+def test_the_tf_child_is_the_images_frame(assets):
+    """publish_tf:=true with camera_frame_id '' (the default): the transform's child is each image's
+    header.frame_id ('bronchoscope' for an image without one); a set camera_frame_id wins. tf2_ros comes
+    with a system ROS only, so a stand-in broadcaster records what the node sends."""
+    import subprocess
+    import sys
+    model, prior = assets
+    code = ("import sys, types, numpy as np, rclpy\nfrom rclpy.parameter import Parameter\n"
+            "sent = []\nfake = types.ModuleType('tf2_ros')\n"
+            "class TransformBroadcaster:\n    def __init__(self, node): pass\n"
+            "    def sendTransform(self, t): sent.append((t.header.frame_id, t.child_frame_id))\n"
+            "fake.TransformBroadcaster = TransformBroadcaster\nsys.modules['tf2_ros'] = fake\n"
+            "from gabl_ros.localizer import _load_node_class\nrclpy.init()\ntry:\n"
+            "    for cam in ('', 'scope_optical'):\n"
+            f"        n = _load_node_class()(parameter_overrides=[Parameter('prior', value={str(prior)!r}), "
+            f"Parameter('model', value={str(model)!r}), Parameter('publish_tf', value=True), "
+            "Parameter('camera_frame_id', value=cam)])\n"
+            "        res = n.loc.step(np.zeros((*n.input_size, 3), np.uint8))\n"
+            "        n._publish(res, 1_000_000_000, 'camera')\n        n._publish(res, 1_100_000_000, '')\n"
+            "        n.destroy_node()\n"
+            "    print('sent', sent)\nfinally:\n    rclpy.try_shutdown()\n")
+    env = rf.ros_env()   # another domain: these nodes share the name of the module's running node
+    env["ROS_DOMAIN_ID"] = str((int(env["ROS_DOMAIN_ID"]) + 2 - 20) % 181 + 20)
+    r = subprocess.run([sys.executable, "-c", code], cwd=rf.REPO, env=env, capture_output=True, text=True, timeout=60)
+    want = [("ct", "camera"), ("ct", "bronchoscope"), ("ct", "scope_optical"), ("ct", "scope_optical")]
+    assert f"sent {want}" in r.stdout and "Traceback" not in r.stderr, r.stdout + r.stderr
