@@ -11,7 +11,7 @@ import argparse
 import copy
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -30,10 +30,15 @@ class BenchConf:
 
 
 def _case(preset: ModelConf, tmp: Path, frames: int) -> Path:
-    """One simulated procedural case (seed 0) at the preset's input size -> its folder."""
-    from gabl_core.sim.dataset import CaseSpec, SimConf, simulate_case
-    return simulate_case(CaseSpec(index=0, seed=0, frames=frames, airway_seed=0), tmp / "case_0000",
-                         SimConf(size=preset.input_size))
+    """One simulated procedural case (seed 0) at the preset's input size, its prior at the preset's depth
+    size -> its folder. simulate_case builds a prior at the default depth size (64, the realtime and paper
+    presets'), so the prior is built here and handed to it as the case's prior file."""
+    from gabl_core.sim.dataset import CaseSpec, SimConf, case_prior, load_case_airway, simulate_case
+    spec = CaseSpec(index=0, seed=0, frames=frames, airway_seed=0)
+    ds = preset.depth_size
+    prior_path = tmp / "prior.npz"
+    case_prior(spec, *load_case_airway(spec), depth_size=(ds, ds)).save(prior_path)
+    return simulate_case(replace(spec, prior=str(prior_path)), tmp / "case_0000", SimConf(size=preset.input_size))
 
 
 def _grads(model) -> "torch.Tensor":
