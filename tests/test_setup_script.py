@@ -2,7 +2,6 @@
 `python3 -m venv` fails (a bare Debian or Ubuntu), and not asked for where venvs work."""
 from __future__ import annotations
 
-import os
 import shutil
 import subprocess
 from pathlib import Path
