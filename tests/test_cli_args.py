@@ -22,7 +22,7 @@ def test_a_negative_seed_is_refused_at_parsing(argv, tmp_path, monkeypatch, caps
 
 
 def test_a_seed_that_is_no_integer_is_named():
-    from gabl_core.airway.cli import seed_arg
+    from gabl_core.airway.io import seed_arg
     with pytest.raises(Exception, match="'x' is not an integer"):
         seed_arg("x")
     assert seed_arg("0") == 0 and seed_arg("12") == 12

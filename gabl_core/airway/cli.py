@@ -12,18 +12,6 @@ import time
 import warnings
 
 
-def seed_arg(text: str) -> int:
-    """argparse type of every --seed: a non-negative int (numpy's generators refuse negative seeds
-    with a bare ValueError, minutes into a run)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"'{text}' is not an integer") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{value} is negative: seeds are integers >= 0")
-    return value
-
-
 def _load(args):
     from .io import AirwayWarning, load_airway, read_args
 
@@ -116,9 +104,6 @@ def main(argv: list[str], prog: str = "gabl airway") -> int:
     p.set_defaults(func=cmd_centerline)
     from .procedural import add_generate_parser  # `generate` and its options live with the generator
 
-    gen = add_generate_parser(sub)
-    for action in gen._actions:   # its --seed is declared with the generator: the same check as every --seed
-        if action.dest == "seed":
-            action.type = seed_arg
+    add_generate_parser(sub)
     args = ap.parse_args(argv)
     return int(args.func(args) or 0)

@@ -7,6 +7,7 @@ caller. Every problem raises AirwayError naming the fix; recoverable ones are wa
 """
 from __future__ import annotations
 
+import argparse
 import re
 import warnings
 from dataclasses import dataclass, field
@@ -61,6 +62,18 @@ def _warn(msgs: list[str], msg: str) -> None:
 def suffix_of(path: Path) -> str:
     name = path.name.lower()
     return ".nii.gz" if name.endswith(".nii.gz") else path.suffix.lower()
+
+
+def seed_arg(text: str) -> int:
+    """argparse type of every --seed: a non-negative int (numpy's generators refuse negative seeds
+    with a bare ValueError, minutes into a run)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not an integer") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{value} is negative: seeds are integers >= 0")
+    return value
 
 
 def add_read_args(p) -> None:

@@ -420,8 +420,10 @@ def load_generated(path: str | Path) -> tuple["trimesh.Trimesh", CenterlineTree,
 
 def add_generate_parser(subparsers) -> argparse.ArgumentParser:
     """`gabl airway generate`: for the airway CLI's subparsers."""
+    from .io import seed_arg
+
     p = subparsers.add_parser("generate", help="a procedural airway (mesh + exact centerline) from a seed")
-    p.add_argument("--seed", type=int, required=True, help="random seed: one seed, one patient")
+    p.add_argument("--seed", type=seed_arg, required=True, help="random seed (an integer >= 0): one seed, one patient")
     p.add_argument("--out", required=True, help="output folder (airway.ply, centerline.npz, meta.json)")
     p.add_argument("--generations", type=int, default=None,
                    help=f"deepest generation (default {default_conf['max_generation']})")

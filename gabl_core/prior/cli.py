@@ -136,7 +136,7 @@ def _show(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str], prog: str = "gabl prior") -> int:
-    from ..airway.cli import seed_arg
+    from ..airway.io import seed_arg
     from .anchors import AnchorConf
     p = argparse.ArgumentParser(prog=prog, description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)

@@ -12,7 +12,7 @@ DEMO = {"airway_seed": 9001, "seed": 9001, "frames": 750, "size": 256}  # 25 s a
 
 
 def parser(prog: str) -> argparse.ArgumentParser:
-    from ..airway.cli import seed_arg
+    from ..airway.io import seed_arg
     p = argparse.ArgumentParser(prog=prog, description=__doc__)
     src = p.add_mutually_exclusive_group()
     src.add_argument("--airway", help="airway mask/mesh file, or a folder from `gabl airway generate`")
