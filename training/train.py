@@ -118,7 +118,7 @@ def save_checkpoint(path: Path, model, optim, step: int, model_conf, train_conf:
     bad = [k for k, v in model.state_dict().items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
     if bad:
         raise GablError(f"the weights at step {step} are not finite ({', '.join(bad[:3])}), so {path} was not "
-                        "written", f"resume from the last checkpoint with a lower --lr")
+                        "written", "resume from the last checkpoint with a lower --lr")
     state = {"model": model.state_dict(), "optim": optim.state_dict(), "step": step,
              "model_conf": model_conf.to_dict(), "train_conf": asdict(train_conf), "clip_conf": asdict(clip_conf)}
     with atomic_path(path) as tmp:
