@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import struct
 import sys
 import tempfile
 import time
@@ -21,11 +22,22 @@ SETTINGS = [("model input, best effort", None, "best_effort"),
             ("1280x720, reliable", (720, 1280), "reliable")]
 
 
+def stamped(cdr: bytes, stamp_ns: int) -> bytes:
+    """A serialized message with a Header first (CDR, little endian) -> the same with header.stamp set
+    (int32 sec and uint32 nanosec right after the 4-byte encapsulation header)."""
+    if cdr[:2] != b"\x00\x01":
+        raise ValueError("expected little-endian CDR")
+    out = bytearray(cdr)
+    struct.pack_into("<iI", out, 4, *divmod(stamp_ns, 1_000_000_000))
+    return bytes(out)
+
+
 def publish(h: int, w: int, fps: float, seconds: float, reliability: str) -> None:
     """The publisher role: rgb8 frames of h x w at fps for `seconds`, after a subscriber matched."""
+    from rclpy.serialization import serialize_message
     from sensor_msgs.msg import Image
 
-    from .conversions import ns_to_stamp, qos
+    from .conversions import qos
     from .entry import StopFlag, init_rclpy
     stop = StopFlag()
     rclpy = init_rclpy()
@@ -33,7 +45,10 @@ def publish(h: int, w: int, fps: float, seconds: float, reliability: str) -> Non
     try:
         pub = node.create_publisher(Image, "/bronchoscope/image_raw", qos(reliability, 5))
         frames = np.random.default_rng(0).integers(0, 256, (8, h, w, 3), dtype=np.uint8)
-        msgs = [Image(height=h, width=w, encoding="rgb8", step=w * 3, data=f.tobytes()) for f in frames]
+        # Serialized once: rclpy converts a Python Image field by field (about 60 ms at 1280x720 here),
+        # which would measure this publisher, not the node; a camera driver in C++ costs next to nothing.
+        msgs = [serialize_message(Image(height=h, width=w, encoding="rgb8", step=w * 3, data=f.tobytes()))
+                for f in frames]
         t_end = time.monotonic() + 20
         while pub.get_subscription_count() == 0 and time.monotonic() < t_end and not stop:
             time.sleep(0.05)
@@ -44,9 +59,7 @@ def publish(h: int, w: int, fps: float, seconds: float, reliability: str) -> Non
         for i in range(n):
             if stop:
                 break
-            m = msgs[i % len(msgs)]
-            m.header.stamp = ns_to_stamp(time.time_ns())
-            pub.publish(m)
+            pub.publish(stamped(msgs[i % len(msgs)], time.time_ns()))
             sent += 1
             delay = t0 + (i + 1) / fps - time.monotonic()
             if delay > 0:

@@ -38,3 +38,14 @@ def test_bench_ros_a_swept_value_out_of_range_names_the_range():
            "--sweep", "path_rate_hz=0"]      # an int for a float parameter: typed as the YAML types it
     r = subprocess.run(cmd, cwd=rf.REPO, env=rf.ros_env(), capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "parameter 'path_rate_hz' is out of its range [0.01, 1000.0]" in r.stderr, r.stderr[-2000:]
+
+
+def test_the_publisher_stamps_a_serialized_image_in_place():
+    from rclpy.serialization import deserialize_message, serialize_message
+    from sensor_msgs.msg import Image
+
+    from gabl_ros.bench import stamped
+    cdr = serialize_message(Image(height=2, width=3, encoding="rgb8", step=9, data=bytes(range(18))))
+    msg = deserialize_message(stamped(cdr, 1_765_000_123_456_789_012), Image)
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (1_765_000_123, 456_789_012)
+    assert (msg.height, msg.width, msg.encoding, bytes(msg.data)) == (2, 3, "rgb8", bytes(range(18)))
