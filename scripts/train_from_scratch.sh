@@ -8,6 +8,7 @@
 #   DATA: `gabl simulate` folders; keep clips from the start of the procedure among them (README,
 #   "Training data of your own"). STEPS_A, STEPS_B, LR_B, SEED override the defaults below; PRESET and
 #   TRAIN_ARGS (more `gabl train` options, split on spaces) are for quick checks (tests/test_train.py).
+#   Run again with the same arguments after an interruption: a stage with a checkpoint resumes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -26,8 +27,10 @@ read -r -a extra <<< "${TRAIN_ARGS:-}"
 # Without this, torch's OpenMP threads spin-wait beside any other process (10 s per step instead of 2).
 export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}
 flags=(--preset "${PRESET:-realtime}" "${extra[@]}" --skip-rgb --frame-coarse-weight 1 --pose-keep-prob 0 --no-progress)
-gabl train "${flags[@]}" "${data[@]}" --out "$out/stage_a" --steps "$steps_a" --warmup 50 --seed "$seed"
-gabl train "${flags[@]}" --freeze-bn "${data[@]}" --out "$out/stage_b" --init "$out/stage_a/checkpoint.pt" \
-  --steps "$steps_b" --lr "$lr_b" --warmup 20 --seed "$((seed + 1))"
+resume() { [[ -f "$1/checkpoint.pt" ]] && echo --resume || true; }
+gabl train "${flags[@]}" "${data[@]}" --out "$out/stage_a" $(resume "$out/stage_a") --steps "$steps_a" --warmup 50 \
+  --seed "$seed"
+gabl train "${flags[@]}" --freeze-bn "${data[@]}" --out "$out/stage_b" $(resume "$out/stage_b") \
+  --init "$out/stage_a/checkpoint.pt" --steps "$steps_b" --lr "$lr_b" --warmup 20 --seed "$((seed + 1))"
 gabl export "$out/stage_b/checkpoint.pt" --out "$out/model"
 echo "trained: $out/model (stage logs: $out/stage_a/log.csv, $out/stage_b/log.csv)"

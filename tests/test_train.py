@@ -402,6 +402,13 @@ def test_the_from_scratch_recipe_chains_its_two_stages_and_exports(data, tmp_pat
     assert stats and all(torch.equal(a["model"][k], b["model"][k]) for k in stats)
     assert not all(torch.equal(a["model"][k], torch.ones_like(a["model"][k])) for k in stats)
     assert {p.name for p in (tmp_path / "run" / "model").glob("*.onnx")} == {"anchor_encoder.onnx", "frame_step.onnx"}
+    # run again (after an interruption): each stage with a checkpoint resumes; B goes on to its new length
+    res = subprocess.run(["bash", str(script), str(tmp_path / "run"), str(data)], env=env | {"STEPS_B": "3"},
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "nothing to train" in res.stdout
+    a2, b2 = (torch.load(tmp_path / "run" / s / "checkpoint.pt", weights_only=False) for s in ("stage_a", "stage_b"))
+    assert (a2["step"], b2["step"]) == (2, 3) and all(torch.equal(a["model"][k], a2["model"][k]) for k in a["model"])
     # without data it says how it is called
     res = subprocess.run(["bash", str(script), str(tmp_path / "x")], env=env, capture_output=True, text=True)
     assert res.returncode == 2 and "usage: bash scripts/train_from_scratch.sh OUT DATA" in res.stderr
