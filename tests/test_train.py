@@ -378,7 +378,7 @@ def test_bf16_runs_the_convolutions_in_bfloat16(data):
     hooks = [c.register_forward_hook(lambda mod, inp, out: seen.append(out.dtype)) for c in convs]
     for precision, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
         seen.clear()
-        losses = train_step_module(model, precision)(batch, keep, torch.Generator().manual_seed(0), "gt")
+        losses = train_step_module(model, precision)(batch, keep, torch.Generator().manual_seed(0))
         assert seen and set(seen) == {dtype}, (precision, set(seen))
         assert losses["total"].dtype == torch.float32
     for h in hooks:

@@ -70,7 +70,7 @@ def bench_preset(name: str, conf: BenchConf, tmp: Path, precisions: tuple[str, .
     for precision in precisions:
         model = copy.deepcopy(base).train()
         step = train_step_module(model, precision)
-        losses = step(batch, keep, torch.Generator().manual_seed(0), "gt", 1.0)
+        losses = step(batch, keep, torch.Generator().manual_seed(0), 1.0)
         losses["total"].backward()
         total, grads = float(losses["total"]), _grads(model)
         optim = torch.optim.AdamW(model.parameters(), lr=1e-4)
@@ -78,7 +78,7 @@ def bench_preset(name: str, conf: BenchConf, tmp: Path, precisions: tuple[str, .
         for i in range(conf.warmup + conf.steps):
             t = time.perf_counter()
             b = batch_to_torch(make_batch([case], np.random.default_rng(i + 1), mc, clip), "cpu")
-            out = step(b, keep, torch.Generator().manual_seed(i + 1), "gt", 1.0)
+            out = step(b, keep, torch.Generator().manual_seed(i + 1), 1.0)
             optim.zero_grad(set_to_none=True)
             out["total"].backward()
             optim.step()

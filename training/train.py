@@ -33,7 +33,6 @@ class TrainConf:
     checkpoint_every: int = 200
     log_every: int = 10
     seed: int = 0
-    fine_anchor: str = "gt"   # regressor conditioned on the GT anchor in training (docs/model.md)
     frame_coarse_weight: float = 0.0   # extra coarse loss on each frame's RGB embedding, before the
                                        # Transformer (0: the paper's four losses; docs/model.md)
     loss_weights: tuple = (1.0, 1.0, 1.0, 1.0)   # coarse, fine, track, match: the paper's 1:1:1:1
@@ -68,14 +67,14 @@ def train_step_module(model, precision: str = "fp32"):
             super().__init__()
             self.model = model
 
-        def forward(self, batch: dict, keep: torch.Tensor, generator: torch.Generator, fine_anchor: str,
+        def forward(self, batch: dict, keep: torch.Tensor, generator: torch.Generator,
                     frame_coarse_weight: float = 0.0, loss_weights: tuple = (1.0, 1.0, 1.0, 1.0)):
             m = self.model
             device = batch["rgb"].device.type
             with torch.autocast(device, dtype=torch.bfloat16, enabled=precision == "bf16"):
                 emb = torch.stack([m.encode_anchors(d, p, a) for d, p, a in batch["anchors"]])   # [C, K, D]
                 out = m(batch["rgb"], emb[batch["case_slot"]], batch["pose"], keep,
-                        batch["anchor_label"] if fine_anchor == "gt" else None)
+                        batch["anchor_label"])   # regressor on the true anchor, its target's frame (docs/model.md)
                 losses = gabl_losses(m, out, batch, generator, frame_coarse_weight, emb[batch["case_slot"]],
                                      dict(zip(("coarse", "fine", "track", "match"), loss_weights)))
             losses["anchor_acc"] = (out["anchor_index"] == batch["anchor_label"]).float().mean().detach()
@@ -269,7 +268,7 @@ LOG_FIELDS = ["step", "total", "coarse", "fine", "track", "match", "coarse_frame
 
 # The options of the TrainConf and ClipConf fields not named as their option (others have none: max_skip, betas, ...).
 OPTION_OF = {"clips_per_batch": "--batch", "label_sigma_mm": "--label-sigma", "label_view_mm": "--label-view-mm"}
-HAS_OPTION = ("seed", "warmup", "fine_anchor", "frame_coarse_weight", "loss_weights", "freeze_bn", "precision",
+HAS_OPTION = ("seed", "warmup", "frame_coarse_weight", "loss_weights", "freeze_bn", "precision",
               "clip_len", "cases_per_batch", "view_sets_per_batch")
 
 
@@ -471,7 +470,7 @@ def train(data: Path | list[Path], out: Path, model_conf, train_conf: TrainConf,
         keep = (torch.rand(B, S, generator=gen) < model_conf.pose_keep_prob).to(device)
         for g in optim.param_groups:
             g["lr"] = lr_at(step, train_conf)
-        losses = step_module(batch, keep, gen, train_conf.fine_anchor, train_conf.frame_coarse_weight,
+        losses = step_module(batch, keep, gen, train_conf.frame_coarse_weight,
                              train_conf.loss_weights)
         optim.zero_grad(set_to_none=True)
         losses["total"].backward()
@@ -567,7 +566,6 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                         "with view sets need more to tell their views apart (docs/model.md, 'View sets')")
     p.add_argument("--view-sets-per-batch", type=int, default=ClipConf.view_sets_per_batch,
                    help="priors with view sets: the look-at set and this many - 1 drawn per case and step")
-    p.add_argument("--fine-anchor", choices=("gt", "pred"), default="gt")
     p.add_argument("--pose-keep-prob", type=float, default=None,
                    help="Bernoulli keep probability of the pose tokens (preset: 0.25, the paper's; its dropout ablation)")
     p.add_argument("--fine-frame", choices=FINE_FRAMES, default=None,
@@ -642,7 +640,7 @@ def main(argv: list[str], prog: str = "gabl train") -> int:
     if args.clip_len > model_conf.transformer.window:
         print(f"note: clips of {args.clip_len} frames exceed the window {model_conf.transformer.window}", file=sys.stderr)
     train_conf = replace(TrainConf(), steps=args.steps, seed=args.seed, lr=args.lr, warmup=args.warmup,
-                         checkpoint_every=args.checkpoint_every, log_every=args.log_every, fine_anchor=args.fine_anchor,
+                         checkpoint_every=args.checkpoint_every, log_every=args.log_every,
                          frame_coarse_weight=args.frame_coarse_weight, freeze_bn=args.freeze_bn, precision=args.precision,
                          loss_weights=_loss_weights(args.loss_weights))
     # What counts is whether weights come from somewhere: --resume into a run without a checkpoint starts from scratch.
