@@ -130,7 +130,7 @@ def run_setting(name, size, reliability, model: Path, prior: Path, fps: float, s
 
 
 def main(argv: list[str], prog: str = "gabl bench ros") -> int:
-    p = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     p.add_argument("--model", type=Path, default=None, help="model folder (default: the shipped one)")
     p.add_argument("--prior", type=Path, default=None, help="prior bundle made for the model (default: bags/demo/prior.npz)")
     p.add_argument("--fps", type=float, default=30.0, help="camera rate")

@@ -1,4 +1,4 @@
-"""ros2 launch gabl_ros localizer.launch.py prior:=PRIOR.npz [model:=MODEL_DIR] [publish_tf:=true]
+"""ros2 launch gabl_ros localizer.launch.py prior:=PRIOR.npz [model:=MODEL_DIR] [publish_tf:=true] [qos_reliability:=reliable]
 
 The localizer with config/localizer.yaml, for users with a full ROS 2 install (launch is not on PyPI).
 """

@@ -8,7 +8,8 @@
 #   DATA: `gabl simulate` folders; keep clips from the start of the procedure among them (README,
 #   "Training data of your own"). STEPS_A, STEPS_B, LR_B, SEED override the defaults below; PRESET and
 #   TRAIN_ARGS (more `gabl train` options, split on spaces) are for quick checks (tests/test_train.py).
-#   Run again with the same arguments after an interruption: a stage with a checkpoint resumes.
+#   Run again with the same arguments after an interruption: a stage that has started resumes (from its
+#   checkpoint, or from step 0 if it has none yet).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -27,7 +28,7 @@ read -r -a extra <<< "${TRAIN_ARGS:-}"
 # Without this, torch's OpenMP threads spin-wait beside any other process (10 s per step instead of 2).
 export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}
 flags=(--preset "${PRESET:-realtime}" "${extra[@]}" --skip-rgb --frame-coarse-weight 1 --pose-keep-prob 0 --no-progress)
-resume() { [[ -f "$1/checkpoint.pt" ]] && echo --resume || true; }
+resume() { [[ -f "$1/checkpoint.pt" || -f "$1/log.csv" ]] && echo --resume || true; }
 gabl train "${flags[@]}" "${data[@]}" --out "$out/stage_a" $(resume "$out/stage_a") --steps "$steps_a" --warmup 50 \
   --seed "$seed"
 gabl train "${flags[@]}" --freeze-bn "${data[@]}" --out "$out/stage_b" $(resume "$out/stage_b") \

@@ -58,7 +58,7 @@ def table(tilt: np.ndarray, e_oracle: np.ndarray, e_model: np.ndarray) -> list[s
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("data")
     p.add_argument("--model", default=None, help="model folder (default: the shipped one)")
     p.add_argument("--frames", type=int, default=None, help="first N frames of each case")
