@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+# Fast DDS reads its XML profile from this variable when a process starts its first ROS context.
+DDS_PROFILE_VAR = "FASTRTPS_DEFAULT_PROFILES_FILE"
 # name, image size (h, w) or None for the model's input size, reliability of publisher and node
 SETTINGS = [("model input, best effort", None, "best_effort"),
             ("1280x720, best effort", (720, 1280), "best_effort"),
@@ -138,6 +140,9 @@ def main(argv: list[str], prog: str = "gabl bench ros") -> int:
     p.add_argument("--only", type=int, nargs="+", help="run only these settings (0-based)")
     p.add_argument("--sweep", metavar="NAME=V1,V2", help="one node parameter (config/localizer.yaml) and its "
                                                          "values, each a run of every setting (e.g. threads=1,2)")
+    p.add_argument("--dds-profile", type=Path, default=None,
+                   help="a Fast DDS XML profile for all three processes (FASTRTPS_DEFAULT_PROFILES_FILE), e.g. "
+                        "config/fastdds_large_images.xml for HD frames (default: the environment's, if any)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--publisher", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
@@ -181,16 +186,24 @@ def main(argv: list[str], prog: str = "gabl bench ros") -> int:
         raise GablError(f"no model at {model}", "pass --model MODEL_DIR (an export of `gabl export`)")
     if not prior.is_file():
         raise GablError(f"no prior bundle at {prior}", "pass --prior PRIOR.npz made for the model")
+    if a.dds_profile is not None and not a.dds_profile.is_file():
+        raise GablError(f"--dds-profile {a.dds_profile} does not exist", "pass a Fast DDS XML profile, e.g. "
+                        "config/fastdds_large_images.xml")
     env = isolated_ros_env()
-    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+    if a.dds_profile is not None:
+        env[DDS_PROFILE_VAR] = str(a.dds_profile.absolute())
+    dds_profile = env.get(DDS_PROFILE_VAR) or None
+    # this process is the subscriber: read by Fast DDS when rclpy starts, below
+    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", DDS_PROFILE_VAR) if k in env})
     rclpy = init_rclpy()
     try:
         rows = [run_setting(*SETTINGS[i], model, prior, a.fps, a.seconds, env, sw)
                 for sw in swept for i in (a.only if a.only is not None else range(len(SETTINGS)))]
     finally:
         rclpy.try_shutdown()
-    emit({"fps": a.fps, "seconds": a.seconds, "model": str(model), "rows": rows},
-         table(rows, title=f"{prog}: publisher -> localizer node -> subscriber over DDS, {a.fps:g} fps, {a.seconds:g} s"),
+    emit({"fps": a.fps, "seconds": a.seconds, "model": str(model), "dds_profile": dds_profile, "rows": rows},
+         table(rows, title=f"{prog}: publisher -> localizer node -> subscriber over DDS, {a.fps:g} fps, {a.seconds:g} s"
+                           f", DDS profile: {dds_profile or 'none (Fast DDS built-in transports)'}"),
          a.json)
     return 0
 

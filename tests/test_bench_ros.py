@@ -49,3 +49,23 @@ def test_the_publisher_stamps_a_serialized_image_in_place():
     msg = deserialize_message(stamped(cdr, 1_765_000_123_456_789_012), Image)
     assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (1_765_000_123, 456_789_012)
     assert (msg.height, msg.width, msg.encoding, bytes(msg.data)) == (2, 3, "rgb8", bytes(range(18)))
+
+
+def test_hd_frames_arrive_best_effort_with_the_shipped_dds_profile():
+    """config/fastdds_large_images.xml (shared memory with large segments): 2.7 MB frames under best-effort
+    QoS arrive whole; with Fast DDS's built-in transports most lose a UDP fragment (README, the node's benchmark)."""
+    profile = rf.REPO / "config" / "fastdds_large_images.xml"
+    cmd = [sys.executable, "-m", "gabl_core.cli", "bench", "ros", "--only", "1", "--seconds", "1", "--fps", "5",
+           "--dds-profile", str(profile), "--json"]
+    r = subprocess.run(cmd, cwd=rf.REPO, env=rf.ros_env(), capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["dds_profile"] == str(profile)
+    (row,) = out["rows"]
+    assert row["image"] == "1280x720" and row["qos"] == "best_effort" and row["sent"] == 5
+    assert row["poses"] >= 4, row
+
+
+def test_bench_ros_names_a_missing_dds_profile(capsys):
+    assert main(["bench", "ros", "--dds-profile", "no/such.xml"]) == 2
+    assert "--dds-profile no/such.xml does not exist" in capsys.readouterr().err
