@@ -28,6 +28,9 @@ TRANSPORTS = ("auto", "raw", "compressed")
 # image_transport:=auto takes frames from one input at a time; it switches to the other input once the one
 # it takes has been silent this long (a replay of another bag, a driver restarted with another transport).
 AUTO_SWITCH_S = 1.0
+# Warn once when DDS reports this many image messages lost before they reached the node (large frames under
+# best effort lose UDP fragments); /diagnostics counts them all (lost_in_transport).
+LOST_WARN_MIN = 10
 # The TF child frame when camera_frame_id is '' and an image comes without a frame_id.
 FALLBACK_CAMERA_FRAME = "bronchoscope"
 
@@ -98,6 +101,7 @@ class Stats:
         self.latency_ms = collections.deque(maxlen=window)  # receipt -> publish
         self.frames = self.drops = self.bad = self.resets = 0
         self.other_input = 0   # frames ignored from the input not taken (image_transport:=auto)
+        self.lost = 0          # image messages DDS reports lost on the way (never received)
 
     def rate_hz(self) -> float:
         if len(self.done) < 2 or time.monotonic() - self.done[-1] > 2.0:
@@ -134,6 +138,7 @@ def _load_node_class():
             self._source = None if p["image_transport"] == "auto" else p["image_transport"]
             self._source_t = 0.0
             self._warned_zero_stamp = False
+            self._warned_lost = False
             self._path_period_ns = round(1e9 / float(p["path_rate_hz"]))
             self._path_stamp: int | None = None   # image stamp of the last published path
             self._mode, self._tau, self._branch = "-", float(p["fusion_base_mm"]), None
@@ -204,10 +209,10 @@ def _load_node_class():
             image_qos = cv.qos(p["qos_reliability"], int(p["qos_depth"]))
             self._inputs = {"raw": p["image_topic"], "compressed": p["compressed_topic"]}
             if p["image_transport"] != "compressed":
-                self.create_subscription(Image, p["image_topic"], lambda m: self._on_image(m, "raw"), image_qos)
+                self._subscribe_images(Image, p["image_topic"], lambda m: self._on_image(m, "raw"), image_qos)
             if p["image_transport"] != "raw":
-                self.create_subscription(CompressedImage, p["compressed_topic"],
-                                         lambda m: self._on_image(m, "compressed"), image_qos)
+                self._subscribe_images(CompressedImage, p["compressed_topic"],
+                                       lambda m: self._on_image(m, "compressed"), image_qos)
             self.create_subscription(CameraInfo, p["camera_info_topic"], self._on_info, cv.qos("best_effort", 1))
             # Deep enough that a slow reliable subscriber does not lose poses to KEEP_LAST overwrites.
             out = cv.qos("reliable", 100)
@@ -232,7 +237,29 @@ def _load_node_class():
             self.pub_markers.publish(cv.prior_markers(self.loc.bundle, p["frame_id"]))
             self._publish_branch_marker()
 
+        def _subscribe_images(self, msg_type, topic: str, callback, qos) -> None:
+            """An image subscription that also counts the messages DDS reports lost on the way."""
+            from rclpy.event_handler import SubscriptionEventCallbacks, UnsupportedEventTypeError
+            try:
+                self.create_subscription(msg_type, topic, callback, qos,
+                                         event_callbacks=SubscriptionEventCallbacks(message_lost=self._on_lost))
+            except UnsupportedEventTypeError:   # an RMW without the event: no count, the images still come
+                self.create_subscription(msg_type, topic, callback, qos)
+
         # --- callbacks: store only -----------------------------------------------------------
+        def _on_lost(self, status) -> None:
+            with self._lock:
+                self.stats.lost += int(status.total_count_change)
+                lost, sent = self.stats.lost, self.stats.lost + self.stats.frames
+                if self._warned_lost or lost < LOST_WARN_MIN:
+                    return
+                self._warned_lost = True
+            self.get_logger().warning(
+                f"{lost} of {sent} image messages were lost on the way to the node (DDS): large frames under "
+                f"best-effort QoS lose UDP fragments. Fix: set FASTRTPS_DEFAULT_PROFILES_FILE to "
+                f"{shared_config('fastdds_large_images.xml')} for the camera driver and the node (shared "
+                f"memory for large frames), or use reliable QoS on both (-p qos_reliability:=reliable)")
+
         def _on_image(self, msg, source: str) -> None:
             now = time.monotonic()
             with self._lock:
@@ -363,6 +390,7 @@ def _load_node_class():
             values = {"rate_hz": f"{rate:.2f}", "latency_ms_p50": f"{np.percentile(lat, 50):.2f}",
                       "latency_ms_p99": f"{np.percentile(lat, 99):.2f}", "frames": s.frames, "drops": s.drops,
                       "bad_frames": s.bad, "resets": s.resets, "other_input_frames": s.other_input,
+                      "lost_in_transport": s.lost,
                       "mode": self._mode,
                       "threshold_mm": f"{self._tau:.2f}",
                       "branch": "" if self._branch is None else str(self._branch)}
@@ -382,17 +410,22 @@ def _load_node_class():
     return LocalizerNode
 
 
-def default_params_file() -> Path | None:
-    """config/localizer.yaml: installed share/gabl_ros/config when colcon-installed, else the source tree."""
+def shared_config(name: str) -> Path | None:
+    """config/NAME: in the installed share/gabl_ros/config when colcon-installed, else in the source tree."""
     try:
         from ament_index_python.packages import get_package_share_directory
-        f = Path(get_package_share_directory("gabl_ros")) / "config" / "localizer.yaml"
+        f = Path(get_package_share_directory("gabl_ros")) / "config" / name
         if f.is_file():
             return f
     except (ImportError, LookupError, OSError):   # no ament index (not colcon-installed): the source tree
         pass
-    f = Path(__file__).resolve().parents[1] / "config" / "localizer.yaml"
+    f = Path(__file__).resolve().parents[1] / "config" / name
     return f if f.is_file() else None
+
+
+def default_params_file() -> Path | None:
+    """config/localizer.yaml (shared_config)."""
+    return shared_config("localizer.yaml")
 
 
 def with_default_params(args: list[str]) -> list[str]:

@@ -377,6 +377,26 @@ def _start_error(*params, timeout=60):
     return proc.proc.returncode, proc.output
 
 
+def test_images_lost_on_the_way_are_counted(node, client):
+    """HD frames under best effort: what the node received plus what DDS reports lost is what was sent,
+    and a large loss is named once with its fix (here, on UDP loopback, most 2.7 MB frames lose a fragment)."""
+    from rclpy.serialization import serialize_message
+    n, base = 20, STAMP0 + 10**12
+    client.wait(lambda: "lost_in_transport" in client.diag, 5)
+    frames0, lost0 = int(client.diag["frames"]), int(client.diag["lost_in_transport"])
+    hd = np.random.default_rng(3).integers(0, 256, (720, 1280, 3), dtype=np.uint8)
+    client._input("raw")
+    for i in range(n):
+        client.pub.publish(serialize_message(client.image(hd, base + i * DT)))
+        time.sleep(0.05)
+    seen = lambda: int(client.diag["frames"]) - frames0 + int(client.diag["lost_in_transport"]) - lost0  # noqa: E731
+    assert client.wait(lambda: seen() >= n - 2, 10), (client.diag, node.output[-2000:])
+    assert seen() <= n
+    if int(client.diag["lost_in_transport"]) - lost0 >= 10:
+        assert node.wait_for("image messages were lost on the way", 5), node.output[-2000:]
+        assert "fastdds_large_images.xml" in node.output and "qos_reliability:=reliable" in node.output
+
+
 def test_the_tests_dds_maps_no_shared_memory(node, client):
     """Fast DDS runs on UDP loopback alone here (ros_fixtures.ros_env): neither the node's process nor
     this one maps a Fast DDS shared-memory segment (with the LOCALHOST range both would)."""
