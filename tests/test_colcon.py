@@ -50,6 +50,7 @@ def resolve(install: Path, exe: str) -> Path:
 def test_installed_files(install):
     share = install / "gabl_ros" / "share" / "gabl_ros"
     assert (share / "package.xml").is_file() and (share / "config" / "localizer.yaml").is_file()
+    assert (share / "config" / "fastdds_large_images.xml").is_file()   # README: for HD cameras
     assert (share / "launch" / "localizer.launch.py").is_file()
     assert (install / "gabl_ros" / "share" / "ament_index" / "resource_index" / "packages" / "gabl_ros").is_file()
     for exe in ("localizer", "replay", "record", "gabl"):
