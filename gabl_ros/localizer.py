@@ -209,10 +209,9 @@ def _load_node_class():
             image_qos = cv.qos(p["qos_reliability"], int(p["qos_depth"]))
             self._inputs = {"raw": p["image_topic"], "compressed": p["compressed_topic"]}
             if p["image_transport"] != "compressed":
-                self._subscribe_images(Image, p["image_topic"], lambda m: self._on_image(m, "raw"), image_qos)
+                self._subscribe_images(Image, p["image_topic"], "raw", image_qos)
             if p["image_transport"] != "raw":
-                self._subscribe_images(CompressedImage, p["compressed_topic"],
-                                       lambda m: self._on_image(m, "compressed"), image_qos)
+                self._subscribe_images(CompressedImage, p["compressed_topic"], "compressed", image_qos)
             self.create_subscription(CameraInfo, p["camera_info_topic"], self._on_info, cv.qos("best_effort", 1))
             # Deep enough that a slow reliable subscriber does not lose poses to KEEP_LAST overwrites.
             out = cv.qos("reliable", 100)
@@ -237,18 +236,21 @@ def _load_node_class():
             self.pub_markers.publish(cv.prior_markers(self.loc.bundle, p["frame_id"]))
             self._publish_branch_marker()
 
-        def _subscribe_images(self, msg_type, topic: str, callback, qos) -> None:
-            """An image subscription that also counts the messages DDS reports lost on the way."""
+        def _subscribe_images(self, msg_type, topic: str, source: str, qos) -> None:
+            """An image subscription ("raw" | "compressed") that also counts the messages DDS reports lost."""
             from rclpy.event_handler import SubscriptionEventCallbacks, UnsupportedEventTypeError
+            on_image, on_lost = (lambda m: self._on_image(m, source)), (lambda st: self._on_lost(st, source))
             try:
-                self.create_subscription(msg_type, topic, callback, qos,
-                                         event_callbacks=SubscriptionEventCallbacks(message_lost=self._on_lost))
+                self.create_subscription(msg_type, topic, on_image, qos,
+                                         event_callbacks=SubscriptionEventCallbacks(message_lost=on_lost))
             except UnsupportedEventTypeError:   # an RMW without the event: no count, the images still come
-                self.create_subscription(msg_type, topic, callback, qos)
+                self.create_subscription(msg_type, topic, on_image, qos)
 
         # --- callbacks: store only -----------------------------------------------------------
-        def _on_lost(self, status) -> None:
+        def _on_lost(self, status, source: str) -> None:
             with self._lock:
+                if self._source not in (None, source):   # the input not taken (image_transport:=auto)
+                    return
                 self.stats.lost += int(status.total_count_change)
                 lost, sent = self.stats.lost, self.stats.lost + self.stats.frames
                 if self._warned_lost or lost < LOST_WARN_MIN:
@@ -257,7 +259,7 @@ def _load_node_class():
             self.get_logger().warning(
                 f"{lost} of {sent} image messages were lost on the way to the node (DDS): large frames under "
                 f"best-effort QoS lose UDP fragments. Fix: set FASTRTPS_DEFAULT_PROFILES_FILE to "
-                f"{shared_config('fastdds_large_images.xml')} for the camera driver and the node (shared "
+                f"{shared_config('fastdds_large_images.xml') or 'config/fastdds_large_images.xml'} for the camera driver and the node (shared "
                 f"memory for large frames), or use reliable QoS on both (-p qos_reliability:=reliable)")
 
         def _on_image(self, msg, source: str) -> None:

@@ -15,6 +15,8 @@ STAMP=$VENV/.gabl-installed-$stamp_src
 #    making a throw-away venv, so a Python that makes venvs already (any other install) is left alone.
 apt_pkgs=(libegl1 libegl-mesa0 libgl1-mesa-dri libgles2)
 if [ -f "$ROS_SYSTEM/setup.bash" ]; then VENV_PYTHON=/usr/bin/python3; else VENV_PYTHON=python3; fi
+# A venv that a failed `python3 -m venv` left behind (no pip in it) is made again.
+if [ -d "$VENV" ] && ! "$VENV/bin/python" -m pip --version >/dev/null 2>&1; then rm -rf "$VENV"; fi
 if [ ! -d "$VENV" ]; then
   probe=$(mktemp -d)
   "$VENV_PYTHON" -m venv "$probe/venv" >/dev/null 2>&1 || apt_pkgs+=(python3-venv)

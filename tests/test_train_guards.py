@@ -178,3 +178,13 @@ def test_checkpoints_that_are_not_ones_are_clear_errors(data, tmp_path, capsys):
         assert main(cmd) == 2
         err = capsys.readouterr().err
         assert "is an exported model folder" in err and f"gabl import {model}" in err and "--untrained" not in err
+
+
+def test_trim_log_drops_a_row_cut_off_mid_write(tmp_path):
+    """A last row cut off after its first characters ('4' of '40,...') is not kept as step 4."""
+    from training.train import LOG_FIELDS, trim_log
+    log = tmp_path / "log.csv"
+    rows = [",".join([str(s)] + ["1.0"] * (len(LOG_FIELDS) - 1)) for s in (10, 20, 30)]
+    log.write_text(",".join(LOG_FIELDS) + "\n" + "\n".join(rows) + "\n4")
+    trim_log(log, 20)
+    assert [line.split(",")[0] for line in log.read_text().splitlines()[1:]] == ["10", "20"]

@@ -334,7 +334,8 @@ def trim_log(path: Path, step: int) -> None:
     """Keep the rows of log.csv up to `step` (a resumed run logs the steps after its checkpoint again)."""
     from gabl_core.fileio import atomic_path
     with open(path, newline="") as f:
-        rows = [r for r in csv.DictReader(f) if _log_step(r) <= step]
+        # a row cut off mid-write (missing cells) goes, even if what is left of its step reads as a number
+        rows = [r for r in csv.DictReader(f) if None not in r.values() and _log_step(r) <= step]
     with atomic_path(path) as tmp:
         with open(tmp, "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=LOG_FIELDS, extrasaction="ignore")

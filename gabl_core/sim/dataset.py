@@ -379,7 +379,9 @@ def simulate_dataset(specs: list[CaseSpec], out: str | Path, conf: SimConf, work
     check_folder_writable(out)   # makes nothing
     depth_hw = max((tuple(b.anchor_depths.shape[1:]) for b in priors.values()),
                    default=(DEFAULT_DEPTH_SIZE, DEFAULT_DEPTH_SIZE), key=lambda hw: hw[0] * hw[1])
-    check_memory(specs, conf, workers, depth_hw)
+    # only what will be rendered: cases --resume keeps cost nothing
+    check_memory([sp for sp in specs if overwrite or not is_complete(out / case_name(sp.index))], conf, workers,
+                 depth_hw)
     if not overwrite and out.is_dir():
         for s in specs:
             case_dir = out / case_name(s.index)
