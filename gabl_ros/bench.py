@@ -103,6 +103,12 @@ def run_setting(name, size, reliability, model: Path, prior: Path, fps: float, s
                                      qos("reliable", 100))
         sub_node.create_subscription(PathMsg, "/bronchoscope/path", lambda m: paths.append(len(m.poses)),
                                      qos("reliable", 10))
+        # The camera starts once this subscriber sees the node's outputs: the node publishes the path only to
+        # a subscriber it has matched, and on a loaded machine discovery can take longer than a short run.
+        t_end = time.monotonic() + 30
+        while (min(sub_node.count_publishers(t) for t in ("/bronchoscope/pose", "/bronchoscope/path")) == 0
+               and time.monotonic() < t_end):
+            rclpy.spin_once(sub_node, timeout_sec=0.05)
         pub = Child("camera", ["-m", "gabl_ros.bench", "--publisher", f"{h},{w},{fps},{seconds},{reliability}"], env)
         t_end = time.monotonic() + 60
         while "publishing" not in pub.output and time.monotonic() < t_end and pub.proc.poll() is None:
