@@ -4,8 +4,8 @@
   machine: a shared-memory transport with 32 MB segments, UDP beside it for other hosts and discovery.
 
   Why: with the built-in transports a 1280x720 rgb8 frame (2.7 MB) goes as UDP fragments, and under
-  best-effort QoS (sensor data) most frames lose a fragment and never arrive: `gabl bench ros` got 51-89 of
-  300 HD frames through. With this profile it got 300 of 300, and the latency fell by about a half
+  best-effort QoS (sensor data) most frames lose a fragment and never arrive: `gabl bench ros` got 51 and 73 of
+  300 HD frames through in two runs. With this profile it got 300 of 300, and the latency fell by about a half
   (README, "Node over real DDS").
 
   Use: set it in the environment of the camera driver AND of the localizer (in Fast DDS's shared memory the

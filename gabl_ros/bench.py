@@ -47,7 +47,7 @@ def publish(h: int, w: int, fps: float, seconds: float, reliability: str) -> Non
     try:
         pub = node.create_publisher(Image, "/bronchoscope/image_raw", qos(reliability, 5))
         frames = np.random.default_rng(0).integers(0, 256, (8, h, w, 3), dtype=np.uint8)
-        # Serialized once: rclpy converts a Python Image field by field (about 60 ms at 1280x720 here),
+        # Serialized once: rclpy converts a Python Image field by field (tens of ms at 1280x720 here),
         # which would measure this publisher, not the node; a camera driver in C++ costs next to nothing.
         msgs = [serialize_message(Image(height=h, width=w, encoding="rgb8", step=w * 3, data=f.tobytes()))
                 for f in frames]

@@ -40,13 +40,21 @@ def rel(tmp_path, monkeypatch):
     return tmp_path
 
 
-def test_demo_passes_absolute_paths(rel):
-    from gabl_ros.demo import main
+@pytest.mark.parametrize("module, args", [("gabl_ros.demo", ["--bag", "bag", "--keep", "out"]),
+                                          ("gabl_ros.bench", ["--only", "0", "--seconds", "1"])])
+def test_children_get_absolute_paths(rel, module, args):
+    """The node runs in the repository root (procs.Child): a relative --prior must reach it absolute."""
+    import importlib
+    main = importlib.import_module(module).main
     with pytest.raises(GablError, match="fake child"):
-        main(["--prior", "rel.npz", "--bag", "bag", "--keep", "out"])
+        main(["--prior", "rel.npz", *args])
     (node_args,) = FakeChild.started
     assert f"prior:={rel / 'rel.npz'}" in node_args, node_args
     assert all(Path(a.split(":=", 1)[1]).is_absolute() for a in node_args if a.startswith(("prior:=", "model:=")))
+
+
+def test_demo_refuses_a_missing_bag_by_its_absolute_path(rel):
+    from gabl_ros.demo import main
     with pytest.raises(GablError, match=f"bag {rel / 'nope'} does not exist"):
         main(["--prior", "rel.npz", "--bag", "nope"])
 
@@ -55,12 +63,3 @@ def test_demo_bag_hint_names_simulate_demo(tmp_path):
     from gabl_ros.demo import find_demo_bag
     with pytest.raises(GablError, match=r"`gabl simulate --demo` writes bags/demo/"):
         find_demo_bag(tmp_path)
-
-
-def test_bench_ros_passes_absolute_paths(rel):
-    from gabl_ros.bench import main
-    with pytest.raises(GablError, match="fake child"):
-        main(["--prior", "rel.npz", "--only", "0", "--seconds", "1"])
-    (node_args,) = FakeChild.started
-    assert f"prior:={rel / 'rel.npz'}" in node_args, node_args
-    assert all(Path(a.split(":=", 1)[1]).is_absolute() for a in node_args if a.startswith(("prior:=", "model:=")))

@@ -20,6 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
+from gabl_core.runtime.metrics import summarize  # noqa: E402
 from training.data import find_cases  # noqa: E402
 from training.evaluate import run_case  # noqa: E402
 
@@ -37,8 +38,11 @@ def complementary(det: np.ndarray, trk: np.ndarray, alpha: float, use_track: boo
 
 
 def score(P: np.ndarray, T_gt: np.ndarray) -> tuple[float, float, float]:
-    e = np.linalg.norm(P - T_gt[:, :3, 3], axis=1)
-    return float(e.mean()), 100.0 * float((e < 5).mean()), 100.0 * float((e < 10).mean())
+    """P: [N, 3] positions (mm) -> ATE_trans, SR-5, SR-10 as gabl evaluate computes them."""
+    T = np.repeat(np.eye(4)[None], len(P), 0)
+    T[:, :3, 3] = P
+    m = summarize(T, T_gt)
+    return m["ATE_trans"], m["SR-5"], m["SR-10"]
 
 
 def main() -> int:
