@@ -19,6 +19,7 @@ import numpy as np
 
 from gabl_core.errors import GablError
 from gabl_core.runtime.anchor_filter import AnchorFilterConfig
+from gabl_core.runtime.photometric import PhotometricConfig
 from gabl_core.runtime.fusion import FusionConfig
 
 from . import conversions as cv
@@ -62,6 +63,9 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
                                (0.01, 1000.0)),
     "anchor_filter_jump_prob": (AnchorFilterConfig.jump_prob,
                                 "anchor filter: per-frame chance the scope is anywhere (recovery)", (1e-6, 1.0)),
+    "photometric_weight": (PhotometricConfig.weight, "weight of the photometric match (the frame's shading against "
+                                                     "each anchor's depth map) added to the model's anchor logits "
+                                                     "(0 = off: the model alone)", (0.0, 100.0)),
     "threads": (2, "onnxruntime intra-op threads", (1, 64)),
     "qos_reliability": ("best_effort", "image subscription reliability: best_effort (sensor data) or reliable", None),
     "qos_depth": (5, "image subscription queue depth", (1, 1000)),
@@ -195,7 +199,9 @@ def _load_node_class():
                                                  slope_mm=float(p["fusion_slope_mm"])),
                              anchor_filter=AnchorFilterConfig(enabled=bool(p["anchor_filter"]),
                                                               sigma_mm=float(p["anchor_filter_sigma_mm"]),
-                                                              jump_prob=float(p["anchor_filter_jump_prob"])))
+                                                              jump_prob=float(p["anchor_filter_jump_prob"])),
+                             photometric=PhotometricConfig(enabled=float(p["photometric_weight"]) > 0,
+                                                           weight=float(p["photometric_weight"])))
 
         def _create_io(self, p):
             from diagnostic_msgs.msg import DiagnosticArray

@@ -63,14 +63,18 @@ def test_evaluate_table_json_and_plots(model_dir, dataset, tmp_path, capsys):
 
 
 def test_evaluate_without_the_anchor_filter_detects_on_the_argmax(model_dir, dataset, capsys):
-    assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset), "--no-anchor-filter", "--json"]) == 0
+    """--no-anchor-filter --photometric-weight 0 is the paper's detector: the model's argmax anchor."""
+    assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset), "--no-anchor-filter",
+                 "--photometric-weight", "0", "--json"]) == 0
     result = last_json(capsys.readouterr().out)
-    assert result["anchor_filter"]["enabled"] is False
+    assert result["anchor_filter"]["enabled"] is False and result["photometric"]["enabled"] is False
     rows = {(r["case"], r["estimate"]): r for r in result["rows"]}
     for case in ("case_0000", "case_0001", "mean"):
         assert rows[case, "detect"]["ATE_trans"] == rows[case, "detect-argmax"]["ATE_trans"]
     assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset), "--filter-sigma-mm", "0"]) == 2
     assert "sigma_mm must be a finite number > 0" in capsys.readouterr().err
+    assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset), "--photometric-weight", "-1"]) == 2
+    assert "weight must be a finite number >= 0" in capsys.readouterr().err
 
 
 def test_evaluate_one_case_and_frame_limit(model_dir, dataset, capsys):

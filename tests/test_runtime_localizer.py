@@ -236,6 +236,25 @@ def test_anchor_filter_smooths_the_models_argmax_and_can_be_switched_off(model_d
     assert on.anchor_filter.belief is None
 
 
+def test_the_photometric_score_moves_the_anchor_and_can_be_switched_off(model_dir):
+    """The match's NCC, weighted, is added to the model's logits before the anchor is picked (filter off:
+    their argmax); weight 0 / enabled False is the model alone. The model's own argmax stays beside it."""
+    from gabl_core.runtime import AnchorFilterConfig, PhotometricConfig, PhotometricMatch
+    bundle = fx.make_bundle()
+    off = AnchorFilterConfig(enabled=False)
+    heavy = Localizer(model_dir, bundle, anchor_filter=off, photometric=PhotometricConfig(weight=100.0))
+    alone = Localizer(model_dir, bundle, anchor_filter=off, photometric=PhotometricConfig(enabled=False))
+    assert alone.photometric is None and Localizer(model_dir, bundle, photometric=PhotometricConfig(weight=0.0)).photometric is None
+    match = PhotometricMatch(bundle.anchor_depths, bundle.intrinsics)
+    moved = 0
+    for rgb in frames(6, seed=4):
+        h, a = heavy.step(rgb), alone.step(rgb)
+        assert a.anchor == a.anchor_model == h.anchor_model                  # the model is the same
+        assert h.anchor == int(match.scores(rgb, heavy.intrinsics)[0].argmax())
+        moved += h.anchor != a.anchor
+    assert moved >= 1
+
+
 def test_two_log_variance_export_gives_translation_and_rotation_variances(tmp_path):
     """An export with logvar_parts 2 outputs fine_logvar [2]; the covariance takes translation and rotation
     variances apart (fine scale 10 mm: exp(s_t) / 3 * 100 mm^2, exp(s_r) / 4 rad^2 per axis)."""

@@ -13,8 +13,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import map_coordinates
 from scipy.spatial.transform import Rotation
+
+from gabl_core.camera import Intrinsics
+from gabl_core.runtime.photometric import polar_sampler, ring_radii, sample_polar
 
 
 @dataclass(frozen=True)
@@ -27,15 +29,12 @@ class OracleConf:
 
 
 def polar_descriptor(depth: np.ndarray, cx: float, cy: float, conf: OracleConf = OracleConf()) -> np.ndarray:
-    """depth: [N, h, w] mm (0 = no hit); (cx, cy): principal point in pixels -> [N, rings, angles]."""
-    depth = np.asarray(depth, np.float32)
-    h, w = depth.shape[1:]
-    r_max = min(cx, cy, w - 1 - cx, h - 1 - cy)
-    r = np.linspace(2.0, r_max, conf.rings)
-    a = np.linspace(0.0, 2 * np.pi, conf.angles, endpoint=False)
-    coords = [cy + r[:, None] * np.sin(a)[None], cx + r[:, None] * np.cos(a)[None]]
-    x = np.log1p(np.where(depth > 0, depth, conf.no_hit_mm) / conf.depth_scale_mm)
-    return np.stack([map_coordinates(xi, coords, order=1, mode="nearest") for xi in x]).astype(np.float32)
+    """depth: [N, h, w] mm (0 = no hit); (cx, cy): principal point in pixels -> [N, rings, angles].
+    The rings of the runtime's photometric match (gabl_core/runtime/photometric.py), to the edge."""
+    h, w = np.shape(depth)[1:]
+    intr = Intrinsics(w, h, 1.0, 1.0, cx, cy)        # rings in pixels: only the principal point matters
+    sampler = polar_sampler(intr, ring_radii(intr, conf.rings), conf.angles)
+    return sample_polar(np.log1p(np.where(depth > 0, depth, conf.no_hit_mm) / conf.depth_scale_mm), sampler, conf.angles)
 
 
 def retrieve(frame_depth: np.ndarray, bundle, conf: OracleConf = OracleConf()) -> tuple[np.ndarray, np.ndarray]:

@@ -50,11 +50,11 @@ class CaseRun:
 
 
 def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_frames: int | None = None,
-             oracle: bool = False, anchor_filter=None) -> CaseRun:
+             oracle: bool = False, anchor_filter=None, photometric=None) -> CaseRun:
     """Run the Localizer over one case's rgb.npy, frame by frame (and, with oracle, the depth-oracle
     reference over its depth.npy)."""
     from gabl_core.prior.bundle import PriorBundle
-    from gabl_core.runtime import AnchorFilterConfig, FusionConfig, Localizer, prepare_image
+    from gabl_core.runtime import AnchorFilterConfig, FusionConfig, Localizer, PhotometricConfig, prepare_image
 
     require_case_files(case, CASE_FILES)
     rgb, T_gt = read_frames(case)
@@ -64,7 +64,7 @@ def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_
                         f"[{len(rgb)}]", "regenerate it with `gabl simulate`")
     bundle = PriorBundle.load(case / "prior.npz")
     loc = Localizer(model, bundle, threads=threads, fusion=fusion or FusionConfig(),
-                    anchor_filter=anchor_filter or AnchorFilterConfig())
+                    anchor_filter=anchor_filter or AnchorFilterConfig(), photometric=photometric or PhotometricConfig())
     n = len(rgb) if max_frames is None else min(len(rgb), max_frames)
     fused, det, det_model, trk, tracked = [], [], [], [], []
     seconds = 0.0
@@ -210,7 +210,8 @@ def evaluate_bag(bag: Path, pose_topic: str, gt_topic: str, prior: Path | None =
 def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     from gabl_core.runtime.anchor_filter import AnchorFilterConfig
     from gabl_core.runtime.fusion import FusionConfig
-    d, df = FusionConfig(), AnchorFilterConfig()
+    from gabl_core.runtime.photometric import PhotometricConfig
+    d, df, dp = FusionConfig(), AnchorFilterConfig(), PhotometricConfig()
     p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--data", type=Path, help="a case folder, or a folder of cases (gabl simulate)")
@@ -231,6 +232,9 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
                    help=f"anchor filter: geodesic motion per frame (default {df.sigma_mm})")
     p.add_argument("--filter-jump", type=float, default=df.jump_prob,
                    help=f"anchor filter: per-frame jump probability (default {df.jump_prob})")
+    p.add_argument("--photometric-weight", type=float, default=dp.weight,
+                   help=f"weight of the shading-vs-anchor-depth score added to the model's anchor logits "
+                        f"(0: off, the model alone; default {dp.weight})")
     p.add_argument("--pose-topic", default="/bronchoscope/pose")
     p.add_argument("--gt-topic", default="/bronchoscope/pose_gt")
     p.add_argument("--prior", type=Path, default=None, help="with --bag: the prior bundle, for branch accuracy")
@@ -253,12 +257,16 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
                                            jump_prob=a.filter_jump)
     except ValueError as e:
         raise GablError(str(e), "pass --filter-sigma-mm > 0 and --filter-jump in (0, 1]") from None
+    try:
+        photometric = PhotometricConfig(enabled=a.photometric_weight > 0, weight=a.photometric_weight)
+    except ValueError as e:
+        raise GablError(str(e), "pass --photometric-weight >= 0 (0 turns it off)") from None
     if a.plots is not None:   # before the first case runs, not after it
         from gabl_core.fileio import check_folder_writable
         check_folder_writable(a.plots, "--plots")
     runs, rows = [], []
     for case in find_cases(a.data):
-        run = run_case(case, a.model, a.threads, fusion, a.frames, a.oracle, anchor_filter)
+        run = run_case(case, a.model, a.threads, fusion, a.frames, a.oracle, anchor_filter, photometric)
         runs.append(run)
         rows += case_rows(run)
         if a.plots is not None:
@@ -270,5 +278,5 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     if a.plots is not None:
         print(f"plots: {a.plots}/<case>_trajectory.png, <case>_error.png")
     emit({"model": model, "data": str(a.data), "fusion": asdict(fusion), "anchor_filter": asdict(anchor_filter),
-          "rows": rows}, table(rows, title=title, columns=COLUMNS), a.json)
+          "photometric": asdict(photometric), "rows": rows}, table(rows, title=title, columns=COLUMNS), a.json)
     return 0

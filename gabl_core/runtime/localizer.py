@@ -23,6 +23,7 @@ from ..prior.bundle import PriorBundle
 from .anchor_filter import AnchorFilter, AnchorFilterConfig
 from .fusion import Fusion, FusionConfig
 from .onnx_model import ModelInfo, load_model, zeros_state
+from .photometric import PhotometricConfig, PhotometricMatch
 from .preprocess import ImageError, to_model_input
 
 
@@ -68,9 +69,11 @@ class Localizer:
     call both from one thread (the node's inference worker; its ~/reset only sets a flag for it)."""
 
     def __init__(self, model_dir: str | Path | None, bundle: PriorBundle, threads: int = 2,
-                 fusion: FusionConfig = FusionConfig(), anchor_filter: AnchorFilterConfig = AnchorFilterConfig()):
+                 fusion: FusionConfig = FusionConfig(), anchor_filter: AnchorFilterConfig = AnchorFilterConfig(),
+                 photometric: PhotometricConfig = PhotometricConfig()):
         """model_dir: folder with anchor_encoder.onnx + frame_step.onnx (None: the shipped model);
-        anchor_filter: the Bayes filter over the anchor tree (anchor_filter.py; enabled=False: the paper's argmax).
+        anchor_filter: the Bayes filter over the anchor tree (anchor_filter.py; enabled=False: the paper's argmax);
+        photometric: the shading-vs-anchor-depth score added to the model's logits (photometric.py).
         Raises ModelError (missing / corrupt model) or BundleError (bundle made for another model)."""
         self.anchor_sess, self.frame_sess, self.info = load_model(model_dir, threads)
         info: ModelInfo = self.info
@@ -79,6 +82,8 @@ class Localizer:
         self.fusion = Fusion(fusion)
         self.anchor_filter = (AnchorFilter(bundle.anchor_positions, bundle.filter_edges(), anchor_filter)
                               if anchor_filter.enabled else None)
+        self.photometric = (PhotometricMatch(bundle.anchor_depths, bundle.intrinsics, photometric)
+                            if photometric.enabled and photometric.weight > 0 else None)
         self._branches = {b.id: b for b in bundle.tree.branches}
         # CenterlineTree.nearest_branch, with its KD-tree built once instead of per frame (~1 ms each).
         self._nodes = cKDTree(bundle.tree.points)
@@ -148,19 +153,25 @@ class Localizer:
         saved = (None if self.anchor_filter is None else self.anchor_filter.belief,
                  self.fusion.threshold_mm, self.fusion.started)
         try:
-            return self._decode(out, position, t0)
+            return self._decode(out, rgb, position, t0)
         except BaseException:
             if self.anchor_filter is not None:
                 self.anchor_filter.belief = saved[0]
             self.fusion.threshold_mm, self.fusion.started = saved[1:]
             raise
 
-    def _decode(self, out: dict, position: int, t0: float) -> StepResult:
-        """The frame step's outputs -> StepResult; the state moves on at the end, all of it at once."""
+    def _decode(self, out: dict, rgb: np.ndarray, position: int, t0: float) -> StepResult:
+        """The frame step's outputs (and its image) -> StepResult; the state moves on at the end, all of it at once."""
         info = self.info
         k_model = int(out["anchor_index"].reshape(-1)[0])
         fine = pose_from_offset_vector(out["fine_pose"].reshape(9), info.fine_scale_mm)
-        k = k_model if self.anchor_filter is None else self.anchor_filter.update(out["anchor_logits"])
+        logits = np.asarray(out["anchor_logits"], np.float64).reshape(-1)
+        if self.photometric is not None:   # a second, model-free opinion on the anchor (photometric.py)
+            logits = logits + self.photometric.conf.weight * self.photometric.scores(rgb, info.intrinsics)[0]
+        if self.anchor_filter is not None:
+            k = self.anchor_filter.update(logits)
+        else:   # the paper's detector: the argmax (the model's own unless the photometric score moved it)
+            k = k_model if self.photometric is None else int(logits.argmax())
         # The regressor's offset is conditioned on the model's anchor (inside the graph), but the filtered
         # anchor is mostly its tree neighbour, and there the same offset measured better than none
         # (validation airways: docs/model.md, "The anchor filter").

@@ -1,0 +1,80 @@
+"""Probe: the photometric match's weight (docs/model.md, "The photometric match").
+
+    python scripts/probes/photometric.py DATA [DATA ...] [--model DIR] [--cases N] [--weights 1,2,3,5,8]
+
+Runs the shipped runtime with the match off over the first N cases of each DATA, records the model's
+anchor logits, then re-runs the anchor filter offline on `logits + weight * NCC` for each weight
+(gabl_core.runtime.photometric, the runtime's own match). Scores the filtered anchor's position (ATE_trans,
+SR-10), beside the model's argmax, the filter alone (weight 0) and the match alone (its argmax), per set
+and pooled (the plain mean of the sets' means).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from gabl_core.prior.bundle import PriorBundle  # noqa: E402
+from gabl_core.runtime import AnchorFilter, AnchorFilterConfig, Localizer, PhotometricConfig, PhotometricMatch, prepare_image  # noqa: E402
+from training.data import find_cases, read_frames  # noqa: E402
+
+
+def run_case(case: Path, model, weights: list[float]) -> dict[str, tuple[float, float]]:
+    """-> estimate -> (ATE_trans mm, SR-10 %) of one case."""
+    rgb, T_gt = read_frames(case)
+    b = PriorBundle.load(case / "prior.npz")
+    loc = Localizer(model, b, threads=2, photometric=PhotometricConfig(enabled=False))
+    match = PhotometricMatch(b.anchor_depths, b.intrinsics)
+    logits, ncc = [], []
+    record = loc.anchor_filter.update
+    loc.anchor_filter.update = lambda x: (logits.append(np.asarray(x, np.float64).reshape(-1)), record(x))[1]
+    for frame in rgb:
+        img = prepare_image(np.asarray(frame), loc.input_size)
+        loc.step(img)
+        ncc.append(match.scores(img, loc.intrinsics)[0])
+    L, S, P, gt = np.stack(logits), np.stack(ncc), b.anchor_positions, T_gt[:, :3, 3]
+
+    def score(k):
+        e = np.linalg.norm(P[k] - gt, axis=1)
+        return float(e.mean()), 100.0 * float((e < 10).mean())
+
+    def filtered(x):
+        f = AnchorFilter(P, b.filter_edges(), AnchorFilterConfig())
+        return np.array([f.update(row) for row in x])
+
+    out = {"model argmax": score(L.argmax(1)), "match argmax": score(S.argmax(1)), "weight 0 (filter)": score(filtered(L))}
+    for w in weights:
+        out[f"weight {w:g}"] = score(filtered(L + w * S))
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("data", type=Path, nargs="+")
+    ap.add_argument("--model", default=None, help="model folder (default: the shipped one)")
+    ap.add_argument("--cases", type=int, default=12)
+    ap.add_argument("--weights", default="1,2,3,5,8")
+    a = ap.parse_args()
+    weights = [float(w) for w in a.weights.split(",")]
+    means = {}
+    for d in a.data:
+        rows = []
+        for case in find_cases(d)[:a.cases]:
+            rows.append(run_case(case, a.model, weights))
+            print(f"{d.name} {case.name}: " + " | ".join(f"{k} {v[0]:.1f}/{v[1]:.0f}" for k, v in rows[-1].items()), flush=True)
+        means[d.name] = {k: np.mean([r[k] for r in rows], axis=0) for k in rows[0]}
+    names = list(next(iter(means.values())))
+    print(f"\n{'estimate':20s} " + " ".join(f"{n[:24]:>24s}" for n in means) + f" {'pooled':>16s}   (ATE_trans mm / SR-10 %)")
+    for k in names:
+        pooled = np.mean([m[k] for m in means.values()], axis=0)
+        print(f"{k:20s} " + " ".join(f"{m[k][0]:13.2f} / {m[k][1]:6.2f}" for m in means.values())
+              + f" {pooled[0]:7.2f} / {pooled[1]:6.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

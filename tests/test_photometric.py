@@ -1,0 +1,98 @@
+"""The photometric match (gabl_core/runtime/photometric.py): the simulator's real rendering of the Y airway
+of conftest, shaded frames against the anchors' depth maps."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from gabl_core.camera import Intrinsics
+from gabl_core.runtime.photometric import PhotometricConfig, PhotometricMatch
+from gabl_core.sim.appearance import sample_appearance
+from gabl_core.sim.scope import VirtualScope
+from training.depth_oracle import polar_descriptor
+
+
+def _rolled(T: np.ndarray, deg: float) -> np.ndarray:
+    T = T.copy()
+    T[:3, :3] = T[:3, :3] @ Rotation.from_euler("z", deg, degrees=True).as_matrix()
+    return T
+
+
+@pytest.fixture(scope="module")
+def shaded(y_airway, y_prior):
+    """(bundle, picks, rolls, rgb [4, 128, 128, 3], intrinsics): simulator video frames at 4 of the Y's anchor
+    poses, each turned about its optical axis, at the model input size (twice the depth maps')."""
+    mesh, tree = y_airway
+    _, bundle = y_prior
+    intr = Intrinsics.snrlab().scaled(128)
+    match = PhotometricMatch(bundle.anchor_depths, bundle.intrinsics)
+    # the anchors whose views vary most around the axis: in a straight tube every roll looks alike
+    c = bundle.intrinsics
+    spread = polar_descriptor(bundle.anchor_depths, c.cx, c.cy).std(-1).mean(-1)
+    picks = [int(k) for k in np.argsort(-spread)[:4]]
+    rolls = [0.0, 45.0, -100.0, 170.0]
+    poses = np.stack([_rolled(bundle.anchor_poses[k], r) for k, r in zip(picks, rolls)])
+    with VirtualScope(mesh, tree, intr, bundle.intrinsics, sample_appearance(5)) as scope:
+        rgb = scope.rgb(poses, seed=5)
+    return bundle, match, picks, rolls, rgb, intr
+
+
+def test_a_shaded_frame_scores_its_own_anchor_highest_and_finds_its_roll(shaded):
+    """-0.5 log(intensity) of the rendered video is log depth up to an offset: the frame's own anchor has
+    an anchor within 6 mm of its own has the best NCC (0.6-0.9 here: texture, vessels, highlights), and the best roll is the camera's, to within the descriptor's resolution or half
+    a turn (a Y bifurcation's two equal daughters look alike turned by 180 degrees)."""
+    bundle, match, picks, rolls, rgb, intr = shaded
+    res = 360 / match.conf.angles
+    hits, roll_ok = 0, 0
+    for k, r, img in zip(picks, rolls, rgb):
+        ncc, roll = match.scores(img, intr)
+        assert ncc.shape == roll.shape == (bundle.num_anchors,) and np.all(np.abs(ncc) <= 1 + 1e-6)
+        near = np.linalg.norm(bundle.anchor_positions - bundle.anchor_positions[k], axis=1) < 6.0
+        hits += bool(near[int(ncc.argmax())])
+        assert ncc[k] > 0.5 and ncc.max() > 0.75, (k, ncc[k], ncc.max())
+        err = abs((np.degrees(roll[k]) - r + 180) % 360 - 180)
+        roll_ok += err <= res or abs(err - 180) <= res
+        assert min(err, abs(err - 180)) <= 2 * res, (k, r, np.degrees(roll[k]))
+    assert hits >= 3 and roll_ok >= 3, (hits, roll_ok)
+
+
+def test_the_same_rays_at_any_image_size(shaded):
+    """The frame is sampled on the anchors' rays whatever its size: a 256 px frame (its 128 px frame
+    upsampled) scores as the 128 px one does."""
+    import cv2
+    bundle, match, picks, rolls, rgb, intr = shaded
+    big = cv2.resize(rgb[1], (256, 256), interpolation=cv2.INTER_LINEAR)
+    a, ra = match.scores(rgb[1], intr)
+    b, rb = match.scores(big, intr.scaled(256))
+    assert int(a.argmax()) == int(b.argmax()) and np.abs(a - b).max() < 0.05
+
+
+def test_a_black_or_flat_frame_scores_nothing_and_stays_finite(y_prior):
+    """No shading (a covered lens, a blank frame): NCC 0 for every anchor, so the model's logits decide."""
+    _, bundle = y_prior
+    match = PhotometricMatch(bundle.anchor_depths, bundle.intrinsics)
+    for value in (0, 255):
+        ncc, roll = match.scores(np.full((64, 64, 3), value, np.uint8), bundle.intrinsics)
+        assert np.all(np.isfinite(ncc)) and np.abs(ncc).max() < 1e-6
+
+
+@pytest.mark.parametrize("bad", [dict(weight=-1.0), dict(weight=float("nan")), dict(rings=0),
+                                 dict(angles=2), dict(radius_frac=0.0), dict(radius_frac=1.5)])
+def test_bad_numbers_are_refused(bad):
+    with pytest.raises(ValueError, match="PhotometricConfig"):
+        PhotometricConfig(**bad)
+
+
+def test_the_ring_sampler_is_bilinear_interpolation():
+    """polar_sampler's sparse matrix gives what scipy's bilinear map_coordinates gives on the same rings."""
+    from scipy.ndimage import map_coordinates
+
+    from gabl_core.runtime.photometric import polar_sampler, ring_radii, sample_polar
+    intr = Intrinsics(40, 32, 30.0, 27.0, 19.3, 15.8)
+    radii, M = ring_radii(intr, 5, 0.9), 16
+    img = np.random.default_rng(0).normal(size=(2, 32, 40))
+    a = np.linspace(0, 2 * np.pi, M, endpoint=False)
+    coords = [intr.cy + radii[:, None] * (27.0 / 30.0) * np.sin(a), intr.cx + radii[:, None] * np.cos(a)]
+    want = np.stack([map_coordinates(x, coords, order=1) for x in img])
+    assert np.allclose(sample_polar(img, polar_sampler(intr, radii, M), M), want, atol=1e-5)
