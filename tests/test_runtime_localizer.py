@@ -255,6 +255,24 @@ def test_the_photometric_score_moves_the_anchor_and_can_be_switched_off(model_di
     assert moved >= 1
 
 
+def test_the_photometric_roll_turns_the_selected_anchor(model_dir):
+    """PhotometricConfig.roll: the detected rotation is the selected anchor's turned about its optical axis
+    by the match's roll for it; the detected position is the fine offset's, as without it."""
+    from scipy.spatial.transform import Rotation
+
+    from gabl_core.runtime import PhotometricConfig, PhotometricMatch
+    bundle = fx.make_bundle()
+    rolled = Localizer(model_dir, bundle, photometric=PhotometricConfig(roll=True))
+    plain = Localizer(model_dir, bundle)
+    match = PhotometricMatch(bundle.anchor_depths, bundle.intrinsics)
+    for rgb in frames(4, seed=5):
+        r, p = rolled.step(rgb), plain.step(rgb)
+        assert r.anchor == p.anchor and np.allclose(r.T_detect[:3, 3], p.T_detect[:3, 3])
+        turn = Rotation.from_rotvec([0, 0, match.scores(rgb, rolled.intrinsics)[1][r.anchor]]).as_matrix()
+        assert np.allclose(r.T_detect[:3, :3], bundle.anchor_poses[r.anchor, :3, :3] @ turn)
+        assert np.allclose(r.T_detect_model, p.T_detect_model)                 # the paper's detection: the model's
+
+
 def test_two_log_variance_export_gives_translation_and_rotation_variances(tmp_path):
     """An export with logvar_parts 2 outputs fine_logvar [2]; the covariance takes translation and rotation
     variances apart (fine scale 10 mm: exp(s_t) / 3 * 100 mm^2, exp(s_r) / 4 rad^2 per axis)."""

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from ..camera import Intrinsics
 from ..errors import ModelError
@@ -167,7 +168,8 @@ class Localizer:
         fine = pose_from_offset_vector(out["fine_pose"].reshape(9), info.fine_scale_mm)
         logits = np.asarray(out["anchor_logits"], np.float64).reshape(-1)
         if self.photometric is not None:   # a second, model-free opinion on the anchor (photometric.py)
-            logits = logits + self.photometric.conf.weight * self.photometric.scores(rgb, info.intrinsics)[0]
+            ncc, roll = self.photometric.scores(rgb, info.intrinsics)
+            logits = logits + self.photometric.conf.weight * ncc
         if self.anchor_filter is not None:
             k = self.anchor_filter.update(logits)
         else:   # the paper's detector: the argmax (the model's own unless the photometric score moved it)
@@ -176,6 +178,8 @@ class Localizer:
         # anchor is mostly its tree neighbour, and there the same offset measured better than none
         # (validation airways: docs/model.md, "The anchor filter").
         T_detect_model, T_detect = self.fine_frames[k_model] @ fine, self.fine_frames[k] @ fine
+        if self.photometric is not None and self.photometric.conf.roll:
+            T_detect[:3, :3] = self.bundle.anchor_poses[k, :3, :3] @ Rotation.from_rotvec([0.0, 0.0, roll[k]]).as_matrix()
         cov_detect = covariance_from_logvar(out["fine_logvar"], info.fine_scale_mm)
         cov_offset = covariance_from_logvar(out["track_logvar"], info.track_scale_mm)
         if self.T_prev is None:

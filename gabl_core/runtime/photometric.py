@@ -32,6 +32,7 @@ class PhotometricConfig:
     """Numbers of the match (docs/model.md, "The photometric match")."""
     enabled: bool = True
     weight: float = 2.0          # logits += weight * NCC (NCC in [-1, 1]; chosen on val2 from 1, 2, 3, 5, 8)
+    roll: bool = False           # the detected rotation: the selected anchor's, turned by the match's roll
     rings: int = 10              # polar rings from 2 px of the depth map to radius_frac of its edge
     angles: int = 64             # samples per ring (roll resolution 360 / angles degrees)
     radius_frac: float = 0.92    # stay inside the circular field of view (camera.FOV_RADIUS 0.98)
