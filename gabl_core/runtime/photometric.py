@@ -3,7 +3,7 @@
 Not in the paper. The bronchoscope lights the airway from its tip, so a surface at depth d appears with
 intensity ~ albedo * cos / d^2, and
 
-    -0.5 log(intensity) = log d + c          (c: albedo, gain, exposure; unknown, constant per pixel set)
+    -0.5 log(intensity) = log d + c          (c: albedo, gain, exposure: unknown)
 
 is log depth up to an offset. Sampled on polar rings around the principal point and made zero-mean and
 unit-norm, it is compared with every anchor's log depth map on the same rays by normalised
@@ -13,8 +13,8 @@ score. The Localizer adds `weight * NCC` to the model's anchor logits before the
 Alone it places the scope badly (about 52 mm on the val2 airways: without the unknown offset c, a wide
 bronchus far away looks like a narrow one near), but it errs where the model does not: with the model's
 logits it took 2.7 mm and 3.7 points of SR-10 off the filtered anchor there (docs/model.md,
-"The photometric match"; rule and figures in docs/results/selection_val2.md). Cost: one [K, rings, angles/2]
-complex product per frame, well under a millisecond for 512 anchors.
+"The photometric match"; rule and figures in docs/results/selection_val2.md). Cost per frame: one sparse
+product (the ring sampler) and one [K, rings, angles/2 + 1] complex product, about 1 ms for 512 anchors.
 """
 from __future__ import annotations
 

@@ -1,12 +1,17 @@
 """Probe: the photometric match's weight (docs/model.md, "The photometric match").
 
     python scripts/probes/photometric.py DATA [DATA ...] [--model DIR] [--cases N] [--weights 1,2,3,5,8]
+        [--match-views DIR [DIR ...]]
 
 Runs the shipped runtime with the match off over the first N cases of each DATA, records the model's
 anchor logits, then re-runs the anchor filter offline on `logits + weight * NCC` for each weight
 (gabl_core.runtime.photometric, the runtime's own match). Scores the filtered anchor's position (ATE_trans,
 SR-10), beside the model's argmax, the filter alone (weight 0) and the match alone (its argmax), per set
 and pooled (the plain mean of the sets' means).
+
+--match-views: for each DATA, a copy whose priors hold view sets (scripts/rebuild_case_priors.sh ...
+--views 12x4,24x4); the model still runs on DATA's own prior, and the match is also run against every
+view of each anchor, its NCC max-pooled over the views of one centre ("views, weight W" rows).
 """
 from __future__ import annotations
 
@@ -23,19 +28,32 @@ from gabl_core.runtime import AnchorFilter, AnchorFilterConfig, Localizer, Photo
 from training.data import find_cases, read_frames  # noqa: E402
 
 
-def run_case(case: Path, model, weights: list[float]) -> dict[str, tuple[float, float]]:
+def view_pooled(match: PhotometricMatch, bundle: PriorBundle, img: np.ndarray, intr) -> np.ndarray:
+    """[K]: the match's NCC max-pooled over the view sets of a view-set prior (view set v's anchor k is
+    row v * K + k, prior/bundle.py)."""
+    return match.scores(img, intr)[0].reshape(bundle.view_sets, -1).max(axis=0)
+
+
+def run_case(case: Path, model, weights: list[float], views: Path | None = None) -> dict[str, tuple[float, float]]:
     """-> estimate -> (ATE_trans mm, SR-10 %) of one case."""
     rgb, T_gt = read_frames(case)
     b = PriorBundle.load(case / "prior.npz")
     loc = Localizer(model, b, threads=2, photometric=PhotometricConfig(enabled=False))
     match = PhotometricMatch(b.anchor_depths, b.intrinsics)
-    logits, ncc = [], []
+    if views is not None:
+        bv = PriorBundle.load(views / case.name / "prior.npz")
+        if bv.num_anchors != bv.view_sets * b.num_anchors or not np.allclose(bv.anchor_positions[:b.num_anchors], b.anchor_positions):
+            raise SystemExit(f"{views / case.name}: not a view-set copy of {case}'s prior")
+        match_v = PhotometricMatch(bv.anchor_depths, bv.intrinsics)
+    logits, ncc, ncc_v = [], [], []
     record = loc.anchor_filter.update
     loc.anchor_filter.update = lambda x: (logits.append(np.asarray(x, np.float64).reshape(-1)), record(x))[1]
     for frame in rgb:
         img = prepare_image(np.asarray(frame), loc.input_size)
         loc.step(img)
         ncc.append(match.scores(img, loc.intrinsics)[0])
+        if views is not None:
+            ncc_v.append(view_pooled(match_v, bv, img, loc.intrinsics))
     L, S, P, gt = np.stack(logits), np.stack(ncc), b.anchor_positions, T_gt[:, :3, 3]
 
     def score(k):
@@ -49,6 +67,10 @@ def run_case(case: Path, model, weights: list[float]) -> dict[str, tuple[float, 
     out = {"model argmax": score(L.argmax(1)), "match argmax": score(S.argmax(1)), "weight 0 (filter)": score(filtered(L))}
     for w in weights:
         out[f"weight {w:g}"] = score(filtered(L + w * S))
+    if views is not None:
+        out["views, match argmax"] = score(np.stack(ncc_v).argmax(1))
+        for w in weights:
+            out[f"views, weight {w:g}"] = score(filtered(L + w * np.stack(ncc_v)))
     return out
 
 
@@ -58,13 +80,17 @@ def main() -> int:
     ap.add_argument("--model", default=None, help="model folder (default: the shipped one)")
     ap.add_argument("--cases", type=int, default=12)
     ap.add_argument("--weights", default="1,2,3,5,8")
+    ap.add_argument("--match-views", type=Path, nargs="+", default=None,
+                    help="per DATA, a copy with view-set priors (scripts/rebuild_case_priors.sh ... --views 12x4,24x4)")
     a = ap.parse_args()
+    if a.match_views is not None and len(a.match_views) != len(a.data):
+        ap.error("--match-views needs one folder per DATA")
     weights = [float(w) for w in a.weights.split(",")]
     means = {}
-    for d in a.data:
+    for i, d in enumerate(a.data):
         rows = []
         for case in find_cases(d)[:a.cases]:
-            rows.append(run_case(case, a.model, weights))
+            rows.append(run_case(case, a.model, weights, None if a.match_views is None else a.match_views[i]))
             print(f"{d.name} {case.name}: " + " | ".join(f"{k} {v[0]:.1f}/{v[1]:.0f}" for k, v in rows[-1].items()), flush=True)
         means[d.name] = {k: np.mean([r[k] for r in rows], axis=0) for k in rows[0]}
     names = list(next(iter(means.values())))
