@@ -44,6 +44,8 @@
     anchor_filter_jump_prob: 0.01
     # weight of the photometric match (the frame's shading against each anchor's depth map) added to the model's anchor logits (0 = off: the model alone) [0.0, 100.0]
     photometric_weight: 2.0
+    # detected rotation: the selected anchor's, turned by the photometric match's roll (false: from the model's fine offset)
+    photometric_roll: true
     # onnxruntime intra-op threads [1, 64]
     threads: 2
     # image subscription reliability: best_effort (sensor data) or reliable

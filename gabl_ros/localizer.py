@@ -66,6 +66,8 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
     "photometric_weight": (PhotometricConfig.weight, "weight of the photometric match (the frame's shading against "
                                                      "each anchor's depth map) added to the model's anchor logits "
                                                      "(0 = off: the model alone)", (0.0, 100.0)),
+    "photometric_roll": (PhotometricConfig.roll, "detected rotation: the selected anchor's, turned by the photometric "
+                                                 "match's roll (false: from the model's fine offset)", None),
     "threads": (2, "onnxruntime intra-op threads", (1, 64)),
     "qos_reliability": ("best_effort", "image subscription reliability: best_effort (sensor data) or reliable", None),
     "qos_depth": (5, "image subscription queue depth", (1, 1000)),
@@ -201,7 +203,8 @@ def _load_node_class():
                                                               sigma_mm=float(p["anchor_filter_sigma_mm"]),
                                                               jump_prob=float(p["anchor_filter_jump_prob"])),
                              photometric=PhotometricConfig(enabled=float(p["photometric_weight"]) > 0,
-                                                           weight=float(p["photometric_weight"])))
+                                                           weight=float(p["photometric_weight"]),
+                                                           roll=bool(p["photometric_roll"])))
 
         def _create_io(self, p):
             from diagnostic_msgs.msg import DiagnosticArray

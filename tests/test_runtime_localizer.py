@@ -11,13 +11,17 @@ import runtime_fixtures as fx  # noqa: E402
 
 from gabl_core.errors import BundleError, ModelError  # noqa: E402
 from gabl_core.geometry import make_pose, matrix_from_rot6d, rotation_from_offset6d  # noqa: E402
-from gabl_core.runtime import FusionConfig, Localizer, prepare_image  # noqa: E402
+from gabl_core.runtime import FusionConfig, Localizer, PhotometricConfig, prepare_image  # noqa: E402
 from gabl_core.runtime.preprocess import ImageError  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def model_dir(tmp_path_factory):
     return fx.export_tiny_model(tmp_path_factory.mktemp("model") / "tiny")
+
+
+# The detected rotation from the model's fine offset (the photometric match's roll replaces it by default).
+FINE_ROT = PhotometricConfig(roll=False)
 
 
 def frames(n, seed=0):
@@ -30,7 +34,7 @@ def test_fine_offsets_are_relative_to_the_reference_frames(tmp_path):
     an unknown value is a clear model error."""
     from gabl_core.prior.anchors import reference_poses
     bundle = fx.make_bundle()
-    loc = Localizer(fx.export_tiny_model(tmp_path / "ref", fine_frame="reference"), bundle)
+    loc = Localizer(fx.export_tiny_model(tmp_path / "ref", fine_frame="reference"), bundle, photometric=FINE_ROT)
     fine = make_pose(rotation_from_offset6d(fx.FINE_VEC[3:]), fx.FINE_VEC[:3] * 10.0)
     ref = reference_poses(bundle.anchor_poses, bundle.canonical_from_ct)
     for rgb in frames(3):
@@ -42,7 +46,7 @@ def test_fine_offsets_are_relative_to_the_reference_frames(tmp_path):
 
 def test_decode_follows_the_contract(model_dir):
     bundle = fx.make_bundle()
-    loc = Localizer(model_dir, bundle, fusion=FusionConfig(base_mm=100.0))   # always agree -> detect
+    loc = Localizer(model_dir, bundle, fusion=FusionConfig(base_mm=100.0), photometric=FINE_ROT)   # always agree -> detect
     assert loc.input_size == (fx.INPUT, fx.INPUT) and loc.intrinsics.width == fx.INPUT
     fine = make_pose(rotation_from_offset6d(fx.FINE_VEC[3:]), fx.FINE_VEC[:3] * 10.0)
     # the fixture's shrunken columns: Gram-Schmidt would decode another rotation
@@ -220,9 +224,9 @@ def test_anchor_filter_smooths_the_models_argmax_and_can_be_switched_off(model_d
     # the tiny model's argmax: anchor 6 for a grey frame, 3 (14 mm away along the tree) for a black one
     grey = np.full((fx.INPUT, fx.INPUT, 3), 128, np.uint8)
     seq = [grey] * 10 + [np.zeros_like(grey)] + [grey] * 3
-    on = Localizer(model_dir, bundle, fusion=FusionConfig(base_mm=1e3))
+    on = Localizer(model_dir, bundle, fusion=FusionConfig(base_mm=1e3), photometric=FINE_ROT)
     off = Localizer(model_dir, bundle, fusion=FusionConfig(base_mm=1e3),
-                    anchor_filter=AnchorFilterConfig(enabled=False))
+                    anchor_filter=AnchorFilterConfig(enabled=False), photometric=FINE_ROT)
     a_on, a_off = [on.step(f) for f in seq], [off.step(f) for f in seq]
     assert all(a.anchor == a.anchor_model and np.allclose(a.T_detect, a.T_detect_model) for a in a_off)
     assert [a.anchor_model for a in a_on] == [a.anchor for a in a_off]      # the model is the same
@@ -239,7 +243,7 @@ def test_anchor_filter_smooths_the_models_argmax_and_can_be_switched_off(model_d
 def test_the_photometric_score_moves_the_anchor_and_can_be_switched_off(model_dir):
     """The match's NCC, weighted, is added to the model's logits before the anchor is picked (filter off:
     their argmax); weight 0 / enabled False is the model alone. The model's own argmax stays beside it."""
-    from gabl_core.runtime import AnchorFilterConfig, PhotometricConfig, PhotometricMatch
+    from gabl_core.runtime import AnchorFilterConfig, PhotometricMatch
     bundle = fx.make_bundle()
     off = AnchorFilterConfig(enabled=False)
     heavy = Localizer(model_dir, bundle, anchor_filter=off, photometric=PhotometricConfig(weight=100.0))
@@ -256,14 +260,15 @@ def test_the_photometric_score_moves_the_anchor_and_can_be_switched_off(model_di
 
 
 def test_the_photometric_roll_turns_the_selected_anchor(model_dir):
-    """PhotometricConfig.roll: the detected rotation is the selected anchor's turned about its optical axis
-    by the match's roll for it; the detected position is the fine offset's, as without it."""
+    """PhotometricConfig.roll (the default): the detected rotation is the selected anchor's turned about its
+    optical axis by the match's roll for it; the detected position is the fine offset's, as without it."""
     from scipy.spatial.transform import Rotation
 
-    from gabl_core.runtime import PhotometricConfig, PhotometricMatch
+    from gabl_core.runtime import PhotometricMatch
     bundle = fx.make_bundle()
-    rolled = Localizer(model_dir, bundle, photometric=PhotometricConfig(roll=True))
-    plain = Localizer(model_dir, bundle)
+    rolled = Localizer(model_dir, bundle)
+    plain = Localizer(model_dir, bundle, photometric=PhotometricConfig(roll=False))
+    assert rolled.photometric.conf.roll
     match = PhotometricMatch(bundle.anchor_depths, bundle.intrinsics)
     for rgb in frames(4, seed=5):
         r, p = rolled.step(rgb), plain.step(rgb)

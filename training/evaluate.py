@@ -235,8 +235,9 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     p.add_argument("--photometric-weight", type=float, default=dp.weight,
                    help=f"weight of the shading-vs-anchor-depth score added to the model's anchor logits "
                         f"(0: off, the model alone; default {dp.weight})")
-    p.add_argument("--photometric-roll", action="store_true",
-                   help="detected rotation: the selected anchor's turned by the photometric match's roll")
+    p.add_argument("--no-photometric-roll", action="store_true",
+                   help="detected rotation from the model's fine offset, not the selected anchor turned by the "
+                        "photometric match's roll")
     p.add_argument("--pose-topic", default="/bronchoscope/pose")
     p.add_argument("--gt-topic", default="/bronchoscope/pose_gt")
     p.add_argument("--prior", type=Path, default=None, help="with --bag: the prior bundle, for branch accuracy")
@@ -261,7 +262,7 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
         raise GablError(str(e), "pass --filter-sigma-mm > 0 and --filter-jump in (0, 1]") from None
     try:
         photometric = PhotometricConfig(enabled=a.photometric_weight > 0, weight=a.photometric_weight,
-                                        roll=a.photometric_roll)
+                                        roll=not a.no_photometric_roll)
     except ValueError as e:
         raise GablError(str(e), "pass --photometric-weight >= 0 (0 turns it off)") from None
     if a.plots is not None:   # before the first case runs, not after it

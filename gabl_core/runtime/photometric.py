@@ -8,7 +8,8 @@ intensity ~ albedo * cos / d^2, and
 is log depth up to an offset. Sampled on polar rings around the principal point and made zero-mean and
 unit-norm, it is compared with every anchor's log depth map on the same rays by normalised
 cross-correlation, at every roll at once (FFT over the ring angle); the best roll's NCC is the anchor's
-score. The Localizer adds `weight * NCC` to the model's anchor logits before the anchor filter.
+score. The Localizer adds `weight * NCC` to the model's anchor logits before the anchor filter, and
+(`roll`) turns the selected anchor by its best roll for the detected rotation.
 
 Alone it places the scope badly (about 52 mm on the val2 airways: without the unknown offset c, a wide
 bronchus far away looks like a narrow one near), but it errs where the model does not: with the model's
@@ -32,7 +33,7 @@ class PhotometricConfig:
     """Numbers of the match (docs/model.md, "The photometric match")."""
     enabled: bool = True
     weight: float = 2.0          # logits += weight * NCC (NCC in [-1, 1]; chosen on val2 from 1, 2, 3, 5, 8)
-    roll: bool = False           # the detected rotation: the selected anchor's, turned by the match's roll
+    roll: bool = True            # the detected rotation: the selected anchor's, turned by the match's roll
     rings: int = 10              # polar rings from 2 px of the depth map to radius_frac of its edge
     angles: int = 64             # samples per ring (roll resolution 360 / angles degrees)
     radius_frac: float = 0.92    # stay inside the circular field of view (camera.FOV_RADIUS 0.98)
