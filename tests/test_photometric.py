@@ -96,3 +96,10 @@ def test_the_ring_sampler_is_bilinear_interpolation():
     coords = [intr.cy + radii[:, None] * (27.0 / 30.0) * np.sin(a), intr.cx + radii[:, None] * np.cos(a)]
     want = np.stack([map_coordinates(x, coords, order=1) for x in img])
     assert np.allclose(sample_polar(img, polar_sampler(intr, radii, M), M), want, atol=1e-5)
+
+
+def test_bench_model_times_the_match():
+    """`gabl bench model` prints the match's time per frame beside the model step's."""
+    from training.bench_model import bench_photometric
+    row = bench_photometric((128, 128), (64, 64), anchors=16, n=5)
+    assert row["step"] == "photometric match 128x128 vs K=16 anchors at 64x64" and 0 < row["p50_ms"] <= row["p99_ms"]

@@ -69,6 +69,7 @@ def bench_dir(model_dir: Path, label: str, frames: int, conf: BenchConf) -> dict
     lat = np.asarray(lat)
     size = sum(f.stat().st_size for f in model_dir.glob("*.onnx")) / 1e6
     return {"model": label, "preset": info.preset, "input": f"{info.input_size[1]}x{info.input_size[0]}",
+            "depth": f"{w}x{h}",
             "frames": len(lat), "step_mean_ms": float(lat.mean()), "step_p50_ms": float(np.percentile(lat, 50)),
             "step_p99_ms": float(np.percentile(lat, 99)), "fps_p50": 1e3 / float(np.percentile(lat, 50)),
             "anchor_encoder_ms": float(np.median(anchor_ms)), "onnx_MB": size}
@@ -85,6 +86,25 @@ def bench_prepare(input_size: tuple[int, int], n: int = 100) -> dict:
         prepare_image(img, input_size)
         t.append(1e3 * (time.perf_counter() - t0))
     return {"step": f"prepare_image 1280x720 -> {input_size[1]}x{input_size[0]}", "p50_ms": float(np.median(t)),
+            "p99_ms": float(np.percentile(t, 99))}
+
+
+def bench_photometric(input_size: tuple[int, int], depth_size: tuple[int, int], anchors: int, n: int = 200) -> dict:
+    """The runtime's photometric match (gabl_core/runtime/photometric.py) of one frame against K anchors."""
+    from gabl_core.camera import Intrinsics
+    from gabl_core.runtime.photometric import PhotometricMatch
+    rng = np.random.default_rng(0)
+    (H, W), (h, w) = input_size, depth_size
+    cam = Intrinsics.snrlab()
+    match = PhotometricMatch(rng.uniform(1, 60, (anchors, h, w)).astype(np.float32), cam.scaled(w, h))
+    img, intr = rng.integers(0, 256, (H, W, 3), dtype=np.uint8), cam.scaled(W, H)
+    match.scores(img, intr)
+    t = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        match.scores(img, intr)
+        t.append(1e3 * (time.perf_counter() - t0))
+    return {"step": f"photometric match {W}x{H} vs K={anchors} anchors at {w}x{h}", "p50_ms": float(np.median(t)),
             "p99_ms": float(np.percentile(t, 99))}
 
 
@@ -119,13 +139,15 @@ def main(argv: list[str], prog: str = "gabl bench model") -> int:
         rows.append(bench_dir(m, str(m), conf.frames, conf))
     rt = next((r for r in rows if r["preset"] == "realtime"), None)
     first = rt or (rows[0] if rows else None)
-    prep = bench_prepare(tuple(int(v) for v in first["input"].split("x"))[::-1] if first else (128, 128))
+    size = (lambda key: tuple(int(v) for v in first[key].split("x"))[::-1] if first else None)   # noqa: E731
+    prep = bench_prepare(size("input") or (128, 128))
+    match = bench_photometric(size("input") or (128, 128), size("depth") or (64, 64), conf.anchors)
     from gabl_core.report import emit, table
     text = table(rows, title=f"frame step, onnxruntime, {conf.threads} threads, batch 1, KV state carried "
                               f"(anchor encoder: K={conf.anchors}, once per patient)")
-    text += "\n\n" + table([prep], title="preprocessing")
+    text += "\n\n" + table([prep, match], title="per frame, beside the model (numpy, one thread)")
     if rt:
         ok = rt["step_p50_ms"] <= conf.target_ms
         text += f"\n\nrealtime target <= {conf.target_ms:g} ms per frame: p50 {rt['step_p50_ms']:.1f} ms -> {'met' if ok else 'NOT met'}"
-    emit({"conf": asdict(conf), "rows": rows, "prepare": prep}, text, a.json)
+    emit({"conf": asdict(conf), "rows": rows, "prepare": prep, "photometric": match}, text, a.json)
     return 0
