@@ -36,7 +36,7 @@
     fusion_base_mm: 8.0
     # tau grows by this per consecutive tracking step (mm) [0.0, 100.0]
     fusion_slope_mm: 2.0
-    # Bayes filter over the anchor tree (false: the model's argmax anchor per frame, the paper's detector)
+    # Bayes filter over the anchor tree (false: the argmax anchor per frame; with photometric_weight 0 the model's own, the paper's detector)
     anchor_filter: true
     # anchor filter: geodesic motion per processed frame (mm) [0.01, 1000.0]
     anchor_filter_sigma_mm: 2.0

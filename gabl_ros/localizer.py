@@ -57,8 +57,8 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
                             "'bronchoscope' when that is empty)", None),
     "fusion_base_mm": (FusionConfig.base_mm, "fusion threshold tau after a detection (mm)", (0.0, 1000.0)),
     "fusion_slope_mm": (FusionConfig.slope_mm, "tau grows by this per consecutive tracking step (mm)", (0.0, 100.0)),
-    "anchor_filter": (True, "Bayes filter over the anchor tree (false: the model's argmax anchor per frame, "
-                            "the paper's detector)", None),
+    "anchor_filter": (True, "Bayes filter over the anchor tree (false: the argmax anchor per frame; with "
+                            "photometric_weight 0 the model's own, the paper's detector)", None),
     "anchor_filter_sigma_mm": (AnchorFilterConfig.sigma_mm, "anchor filter: geodesic motion per processed frame (mm)",
                                (0.01, 1000.0)),
     "anchor_filter_jump_prob": (AnchorFilterConfig.jump_prob,

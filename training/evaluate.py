@@ -227,7 +227,8 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     p.add_argument("--rot-weight", type=float, default=d.rot_weight_mm_per_deg,
                    help=f"mm per degree of rotation in the discrepancy (default {d.rot_weight_mm_per_deg})")
     p.add_argument("--no-anchor-filter", action="store_true",
-                   help="take the model's argmax anchor per frame (the paper's detector) instead of the Bayes filter")
+                   help="take the argmax anchor per frame instead of the Bayes filter (with --photometric-weight 0: "
+                        "the model's own, the paper's detector)")
     p.add_argument("--filter-sigma-mm", type=float, default=df.sigma_mm,
                    help=f"anchor filter: geodesic motion per frame (default {df.sigma_mm})")
     p.add_argument("--filter-jump", type=float, default=df.jump_prob,
