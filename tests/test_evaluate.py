@@ -73,6 +73,10 @@ def test_evaluate_without_the_anchor_filter_detects_on_the_argmax(model_dir, dat
         assert rows[case, "detect"]["ATE_trans"] == rows[case, "detect-argmax"]["ATE_trans"]
     assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset), "--filter-sigma-mm", "0"]) == 2
     assert "sigma_mm must be a finite number > 0" in capsys.readouterr().err
+    assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset), "--frames", "2",
+                 "--no-photometric-roll", "--json"]) == 0
+    result = last_json(capsys.readouterr().out)
+    assert result["photometric"]["enabled"] is True and result["photometric"]["roll"] is False
     assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset), "--photometric-weight", "-1"]) == 2
     assert "weight must be a finite number >= 0" in capsys.readouterr().err
 

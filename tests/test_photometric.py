@@ -39,8 +39,8 @@ def shaded(y_airway, y_prior):
 
 
 def test_a_shaded_frame_scores_its_own_anchor_highest_and_finds_its_roll(shaded):
-    """-0.5 log(intensity) of the rendered video is log depth up to an offset: the frame's own anchor has
-    an anchor within 6 mm of its own has the best NCC (0.6-0.9 here: texture, vessels, highlights), and the best roll is the camera's, to within the descriptor's resolution or half
+    """-0.5 log(intensity) of the rendered video is log depth up to an offset: an anchor within 6 mm of the
+    frame's own has the best NCC (0.6-0.9 here: texture, vessels, highlights), and the best roll is the camera's, to within the descriptor's resolution or half
     a turn (a Y bifurcation's two equal daughters look alike turned by 180 degrees)."""
     bundle, match, picks, rolls, rgb, intr = shaded
     res = 360 / match.conf.angles
@@ -68,13 +68,29 @@ def test_the_same_rays_at_any_image_size(shaded):
     assert int(a.argmax()) == int(b.argmax()) and np.abs(a - b).max() < 0.05
 
 
-def test_a_black_or_flat_frame_scores_nothing_and_stays_finite(y_prior):
-    """No shading (a covered lens, a blank frame): NCC 0 for every anchor, so the model's logits decide."""
+def test_a_black_or_flat_frame_scores_nothing_and_has_no_roll(y_prior):
+    """No shading (a covered lens, a blank frame, grey behind the FoV mask): NCC exactly 0 for every anchor,
+    so the model's logits decide, and the roll is unknown (NaN), so the model's rotation stays."""
+    from gabl_core.runtime import prepare_image
     _, bundle = y_prior
     match = PhotometricMatch(bundle.anchor_depths, bundle.intrinsics)
-    for value in (0, 255):
-        ncc, roll = match.scores(np.full((64, 64, 3), value, np.uint8), bundle.intrinsics)
-        assert np.all(np.isfinite(ncc)) and np.abs(ncc).max() < 1e-6
+    for value in (0, 37, 128, 255):
+        for img in (np.full((64, 64, 3), value, np.uint8), prepare_image(np.full((64, 64, 3), value, np.uint8), 64)):
+            ncc, roll = match.scores(img, bundle.intrinsics)
+            assert np.all(ncc == 0) and np.all(np.isnan(roll)), value
+
+
+def test_anchor_depths_without_a_hit_count_as_far(y_prior):
+    """0, inf or NaN in an anchor's depth map is a ray that hit nothing: as far as no_hit_mm, never NaN."""
+    _, bundle = y_prior
+    d = bundle.anchor_depths[:3].copy()
+    d[0, :5], d[1, :5], d[2, :5] = 0.0, np.inf, np.nan
+    far = d.copy()
+    far[:, :5] = PhotometricConfig().no_hit_mm
+    img = np.random.default_rng(1).integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    a = PhotometricMatch(d, bundle.intrinsics).scores(img, bundle.intrinsics)
+    b = PhotometricMatch(far, bundle.intrinsics).scores(img, bundle.intrinsics)
+    assert np.all(np.isfinite(a[0])) and np.allclose(a[0], b[0]) and np.allclose(a[1], b[1])
 
 
 @pytest.mark.parametrize("bad", [dict(weight=-1.0), dict(weight=float("nan")), dict(rings=0),
@@ -84,18 +100,29 @@ def test_bad_numbers_are_refused(bad):
         PhotometricConfig(**bad)
 
 
-def test_the_ring_sampler_is_bilinear_interpolation():
-    """polar_sampler's sparse matrix gives what scipy's bilinear map_coordinates gives on the same rings."""
+@pytest.mark.parametrize("radii", [[2.0, 8.0, 14.0], [2.0, 16.0, 25.0]])   # inside; past the edges
+def test_the_ring_sampler_is_bilinear_interpolation(radii):
+    """polar_sampler's sparse matrix gives what scipy's bilinear map_coordinates gives on the same rings
+    (fx != fy), and past the image's edges its nearest pixel (mode 'nearest')."""
     from scipy.ndimage import map_coordinates
 
-    from gabl_core.runtime.photometric import polar_sampler, ring_radii, sample_polar
+    from gabl_core.runtime.photometric import polar_sampler, sample_polar
     intr = Intrinsics(40, 32, 30.0, 27.0, 19.3, 15.8)
-    radii, M = ring_radii(intr, 5, 0.9), 16
+    radii, M = np.array(radii), 16
     img = np.random.default_rng(0).normal(size=(2, 32, 40))
     a = np.linspace(0, 2 * np.pi, M, endpoint=False)
     coords = [intr.cy + radii[:, None] * (27.0 / 30.0) * np.sin(a), intr.cx + radii[:, None] * np.cos(a)]
-    want = np.stack([map_coordinates(x, coords, order=1) for x in img])
+    want = np.stack([map_coordinates(x, coords, order=1, mode="nearest") for x in img])
     assert np.allclose(sample_polar(img, polar_sampler(intr, radii, M), M), want, atol=1e-5)
+
+
+def test_ring_correlation_is_every_roll_of_every_anchor():
+    """corr[q, k, m] = sum Q[q, r, a + m] A[k, r, a], the definition the roll's sign follows."""
+    from gabl_core.runtime.photometric import anchor_spectra, ring_correlation
+    rng = np.random.default_rng(0)
+    Q, A = rng.normal(size=(3, 4, 16)), rng.normal(size=(5, 4, 16))
+    want = np.array([[[(np.roll(q, -m, axis=-1) * k).sum() for m in range(16)] for k in A] for q in Q])
+    assert np.allclose(ring_correlation(Q, anchor_spectra(A), 16), want)
 
 
 def test_bench_model_times_the_match():

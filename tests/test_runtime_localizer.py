@@ -276,6 +276,8 @@ def test_the_photometric_roll_turns_the_selected_anchor(model_dir):
         turn = Rotation.from_rotvec([0, 0, match.scores(rgb, rolled.intrinsics)[1][r.anchor]]).as_matrix()
         assert np.allclose(r.T_detect[:3, :3], bundle.anchor_poses[r.anchor, :3, :3] @ turn)
         assert np.allclose(r.T_detect_model, p.T_detect_model)                 # the paper's detection: the model's
+    grey = np.full((fx.INPUT, fx.INPUT, 3), 128, np.uint8)                       # no shading: no roll, the model's
+    assert np.allclose(rolled.step(grey).T_detect, plain.step(grey).T_detect)
 
 
 def test_two_log_variance_export_gives_translation_and_rotation_variances(tmp_path):

@@ -16,7 +16,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from gabl_core.camera import Intrinsics
-from gabl_core.runtime.photometric import polar_sampler, ring_radii, sample_polar
+from gabl_core.runtime.photometric import (anchor_spectra, polar_sampler, ring_correlation, ring_radii, roll_of_shift,
+                                           sample_polar)
 
 
 @dataclass(frozen=True)
@@ -42,21 +43,18 @@ def retrieve(frame_depth: np.ndarray, bundle, conf: OracleConf = OracleConf()) -
     -> (anchor index [N], roll [N] rad: the camera is the anchor rotated by this about its optical axis)."""
     c = bundle.intrinsics
     A = polar_descriptor(bundle.anchor_depths, c.cx, c.cy, conf)             # [K, R, M]
-    FA = np.conj(np.fft.fft(A, axis=-1))
+    FA = anchor_spectra(A)
     a2 = (A ** 2).sum((1, 2))
     ks, shifts = [], []
     for s in range(0, len(frame_depth), conf.chunk):
         Q = polar_descriptor(frame_depth[s:s + conf.chunk], c.cx, c.cy, conf)  # [n, R, M]
-        # corr[q, k, m] = sum_r,a Q[q, r, a + m] A[k, r, a]: every roll of every anchor at once.
-        corr = np.fft.ifft(np.einsum("qra,kra->qka", np.fft.fft(Q, axis=-1), FA), axis=-1).real
+        corr = ring_correlation(Q, FA, conf.angles)                           # [n, K, M], every roll
         best = corr.argmax(-1)                                                # [n, K]
         d2 = (Q ** 2).sum((1, 2))[:, None] + a2[None] - 2 * np.take_along_axis(corr, best[..., None], -1)[..., 0]
         k = d2.argmin(1)
         ks.append(k), shifts.append(best[np.arange(len(k)), k])
     k, m = np.concatenate(ks), np.concatenate(shifts)
-    # Q(a + m) = A(a): the frame is the anchor's image turned by +m bins of image angle (y down, so clockwise
-    # on screen), which is the camera turned by -m bins about its optical axis (z forward).
-    return k, -2 * np.pi * m / conf.angles
+    return k, roll_of_shift(m, conf.angles)
 
 
 def oracle_poses(frame_depth: np.ndarray, bundle, conf: OracleConf = OracleConf()) -> np.ndarray:

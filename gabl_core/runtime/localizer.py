@@ -40,7 +40,8 @@ class StepResult:
     anchor_model: int         # the model's own argmax anchor (what the paper's detector takes)
     branch: int               # branch id of the output camera centre (nearest centerline node)
     branch_name: str
-    T_detect: np.ndarray      # T_frame[k] @ fine (the anchor's reference frame, or its pose: ModelInfo.fine_frame)
+    T_detect: np.ndarray      # T_frame[k] @ fine (the anchor's reference frame, or its pose: ModelInfo.fine_frame);
+                              # with PhotometricConfig.roll its rotation is anchor k's turned by the match's roll
     T_detect_model: np.ndarray   # T_frame[anchor_model] @ fine: the paper's detection (= T_detect, filter off)
     T_track: np.ndarray       # T_prev_output @ track (the detected pose on the first frame after a reset)
     position: int             # frames seen since reset, as fed to the model
@@ -178,7 +179,8 @@ class Localizer:
         # anchor is mostly its tree neighbour, and there the same offset measured better than none
         # (validation airways: docs/model.md, "The anchor filter").
         T_detect_model, T_detect = self.fine_frames[k_model] @ fine, self.fine_frames[k] @ fine
-        if self.photometric is not None and self.photometric.conf.roll:
+        if self.photometric is not None and self.photometric.conf.roll and np.isfinite(roll[k]):
+            # The match's roll replaces the fine rotation (a frame without shading has none: NaN).
             T_detect[:3, :3] = self.bundle.anchor_poses[k, :3, :3] @ Rotation.from_rotvec([0.0, 0.0, roll[k]]).as_matrix()
         cov_detect = covariance_from_logvar(out["fine_logvar"], info.fine_scale_mm)
         cov_offset = covariance_from_logvar(out["track_logvar"], info.track_scale_mm)

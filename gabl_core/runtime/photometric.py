@@ -78,9 +78,33 @@ def sample_polar(images: np.ndarray, sampler: csr_matrix, angles: int) -> np.nda
     return (sampler @ x.T).T.reshape(len(images), -1, angles).astype(np.float32)
 
 
-def _normalise(d: np.ndarray) -> np.ndarray:
+def _normalise(d: np.ndarray, flat: float = 1e-6) -> np.ndarray:
+    """Zero mean, unit norm over the last two axes; a (near-)constant descriptor (a blank frame) -> zeros."""
+    d = np.asarray(d, np.float64)
     d = d - d.mean(axis=(-2, -1), keepdims=True)
-    return d / (np.linalg.norm(d, axis=(-2, -1), keepdims=True) + 1e-9)
+    n = np.linalg.norm(d, axis=(-2, -1), keepdims=True)
+    return np.where(n > flat * np.sqrt(d.shape[-2] * d.shape[-1]), d / np.maximum(n, 1e-300), 0.0)
+
+
+def anchor_spectra(A: np.ndarray) -> np.ndarray:
+    """A: [K, R, M] ring descriptors -> [K, R, M/2 + 1] the conjugate spectra ring_correlation takes."""
+    return np.conj(np.fft.rfft(A, axis=-1))
+
+
+def ring_correlation(Q: np.ndarray, FA: np.ndarray, angles: int) -> np.ndarray:
+    """Q: [N, R, M] frame descriptors, FA: anchor_spectra [K, R, M/2 + 1] -> corr [N, K, M] with
+    corr[q, k, m] = sum_r,a Q[q, r, a + m] A[k, r, a]: every roll of every anchor at once (FFT over the angle)."""
+    FQ = np.fft.rfft(Q, axis=-1)
+    # One [N, R] x [R, K] product per frequency (a batched matmul: faster than einsum, and no [N, K, R, .] array).
+    F = np.matmul(FQ.transpose(2, 0, 1), FA.transpose(2, 1, 0)).transpose(1, 2, 0)
+    return np.fft.irfft(F, angles, axis=-1)
+
+
+def roll_of_shift(m: np.ndarray, angles: int) -> np.ndarray:
+    """Best shift m (bins) of ring_correlation -> the camera's roll (rad) relative to the anchor.
+    Q(a + m) = A(a): the frame is the anchor's image turned by +m bins of image angle (y down, so clockwise
+    on screen), which is the camera turned by -m bins about its optical axis (z forward)."""
+    return -2 * np.pi * np.asarray(m) / angles
 
 
 class PhotometricMatch:
@@ -92,13 +116,14 @@ class PhotometricMatch:
         self.depth_intrinsics = depth_intrinsics
         self.radii = ring_radii(depth_intrinsics, conf.rings, conf.radius_frac)
         d = np.asarray(anchor_depths, np.float32)
-        log_d = np.log(np.where(d > 0, d, conf.no_hit_mm))
+        log_d = np.log(np.where(np.isfinite(d) & (d > 0), d, conf.no_hit_mm))   # no hit (0, inf, NaN): far
         A = _normalise(sample_polar(log_d, polar_sampler(depth_intrinsics, self.radii, conf.angles), conf.angles))
-        self._FA = np.conj(np.fft.rfft(A, axis=-1)).astype(np.complex64)          # [K, R, A/2+1]
+        self._FA = anchor_spectra(A).astype(np.complex64)                          # [K, R, A/2+1]
         self._frame_sampler: tuple[Intrinsics, csr_matrix] | None = None           # for the last frame camera
 
     def descriptor(self, rgb: np.ndarray, intr: Intrinsics) -> np.ndarray:
-        """rgb: [H, W, 3] uint8 at intrinsics intr -> [R, A]: pseudo log depth on the anchors' rays."""
+        """rgb: [H, W, 3] uint8 at intrinsics intr -> [R, A]: pseudo log depth on the anchors' rays, zero
+        mean and unit norm (all zeros for a frame without shading)."""
         gray = np.asarray(rgb, np.float32).mean(axis=2)
         h, w = self.depth_intrinsics.height, self.depth_intrinsics.width
         if gray.shape != (h, w):   # area-average to the depth maps' resolution first: no aliasing
@@ -112,11 +137,12 @@ class PhotometricMatch:
 
     def scores(self, rgb: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
         """rgb: [H, W, 3] uint8 (the model's input), intr: its intrinsics -> (ncc [K] in [-1, 1], the best
-        roll per anchor [K] rad: the camera is the anchor turned by this about its optical axis, z)."""
-        Q = np.fft.rfft(self.descriptor(rgb, intr), axis=-1).astype(np.complex64)   # [R, A/2+1]
-        # corr[k, m] = sum_r,a Q[r, a + m] A[k, r, a]: every roll of every anchor at once.
-        corr = np.fft.irfft((self._FA * Q[None]).sum(axis=1), self.conf.angles, axis=-1)
+        roll per anchor [K] rad: the camera is the anchor turned by this about its optical axis, z).
+        A frame without shading (blank, covered lens) scores 0 everywhere, and its roll is NaN: unknown."""
+        Q = self.descriptor(rgb, intr)
+        if not Q.any():
+            K = len(self._FA)
+            return np.zeros(K), np.full(K, np.nan)
+        corr = ring_correlation(Q[None].astype(np.float32), self._FA, self.conf.angles)[0]   # [K, M]
         m = corr.argmax(axis=1)
-        # Q(a + m) = A(a): the image is the anchor's turned by +m bins (y down: clockwise on screen),
-        # the camera turned by -m bins about z (as training/depth_oracle.py).
-        return corr[np.arange(len(m)), m].astype(np.float64), -2 * np.pi * m / self.conf.angles
+        return corr[np.arange(len(m)), m].astype(np.float64), roll_of_shift(m, self.conf.angles)
