@@ -94,7 +94,8 @@ def test_anchor_depths_without_a_hit_count_as_far(y_prior):
 
 
 @pytest.mark.parametrize("bad", [dict(weight=-1.0), dict(weight=float("nan")), dict(rings=0),
-                                 dict(angles=2), dict(radius_frac=0.0), dict(radius_frac=1.5)])
+                                 dict(angles=2), dict(radius_frac=0.0), dict(radius_frac=1.5),
+                                 dict(blur_px=-1.0), dict(blur_px=float("inf"))])
 def test_bad_numbers_are_refused(bad):
     with pytest.raises(ValueError, match="PhotometricConfig"):
         PhotometricConfig(**bad)

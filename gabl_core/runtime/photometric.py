@@ -38,6 +38,7 @@ class PhotometricConfig:
     angles: int = 64             # samples per ring (roll resolution 360 / angles degrees)
     radius_frac: float = 0.92    # stay inside the circular field of view (camera.FOV_RADIUS 0.98)
     min_intensity: float = 1.0   # floor for log (8-bit units): black pixels are far, not infinitely far
+    blur_px: float = 0.0         # Gaussian blur (sigma, depth-map pixels) of the frame before the log (0: none)
     no_hit_mm: float = 200.0     # an anchor ray that hits nothing counts as this far (depth_oracle's)
 
     def __post_init__(self):
@@ -47,6 +48,8 @@ class PhotometricConfig:
             raise ValueError(f"PhotometricConfig needs rings >= 1 and angles >= 4, got {self.rings}, {self.angles}")
         if not 0 < self.radius_frac <= 1:
             raise ValueError(f"PhotometricConfig.radius_frac must be in (0, 1], got {self.radius_frac}")
+        if not (np.isfinite(self.blur_px) and self.blur_px >= 0):
+            raise ValueError(f"PhotometricConfig.blur_px must be a finite number >= 0, got {self.blur_px}")
 
 
 def ring_radii(intr: Intrinsics, rings: int, radius_frac: float = 1.0) -> np.ndarray:
@@ -128,6 +131,8 @@ class PhotometricMatch:
         h, w = self.depth_intrinsics.height, self.depth_intrinsics.width
         if gray.shape != (h, w):   # area-average to the depth maps' resolution first: no aliasing
             gray, intr = cv2.resize(gray, (w, h), interpolation=cv2.INTER_AREA), intr.scaled(w, h)
+        if self.conf.blur_px > 0:
+            gray = cv2.GaussianBlur(gray, (0, 0), self.conf.blur_px)
         pseudo = -0.5 * np.log(np.maximum(gray, self.conf.min_intensity))
         if self._frame_sampler is None or self._frame_sampler[0] != intr:
             # The same rays as the anchors': radii in the depth maps' pixels, scaled by the focal lengths.

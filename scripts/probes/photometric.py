@@ -1,7 +1,7 @@
 """Probe: the photometric match's weight (docs/model.md, "The photometric match").
 
     python scripts/probes/photometric.py DATA [DATA ...] [--model DIR] [--cases N] [--weights 1,2,3,5,8]
-        [--match-views DIR [DIR ...]]
+        [--match-views DIR [DIR ...]] [--blur 1,2]
 
 Runs the shipped runtime with the match off over the first N cases of each DATA, records the model's
 anchor logits, then re-runs the anchor filter offline on `logits + weight * NCC` for each weight
@@ -12,6 +12,7 @@ and pooled (the plain mean of the sets' means).
 --match-views: for each DATA, a copy whose priors hold view sets (scripts/rebuild_case_priors.sh ...
 --views 12x4,24x4); the model still runs on DATA's own prior, and the match is also run against every
 view of each anchor, its NCC max-pooled over the views of one centre ("views, weight W" rows).
+--blur: also the match with the frame blurred by each sigma (PhotometricConfig.blur_px; "blur S, weight W" rows).
 """
 from __future__ import annotations
 
@@ -34,7 +35,8 @@ def view_pooled(match: PhotometricMatch, bundle: PriorBundle, img: np.ndarray, i
     return match.scores(img, intr)[0].reshape(bundle.view_sets, -1).max(axis=0)
 
 
-def run_case(case: Path, model, weights: list[float], views: Path | None = None) -> dict[str, tuple[float, float]]:
+def run_case(case: Path, model, weights: list[float], views: Path | None = None,
+             blurs: tuple[float, ...] = ()) -> dict[str, tuple[float, float]]:
     """-> estimate -> (ATE_trans mm, SR-10 %) of one case."""
     rgb, T_gt = read_frames(case)
     b = PriorBundle.load(case / "prior.npz")
@@ -45,7 +47,8 @@ def run_case(case: Path, model, weights: list[float], views: Path | None = None)
         if bv.num_anchors != bv.view_sets * b.num_anchors or not np.allclose(bv.anchor_positions[:b.num_anchors], b.anchor_positions):
             raise SystemExit(f"{views / case.name}: not a view-set copy of {case}'s prior")
         match_v = PhotometricMatch(bv.anchor_depths, bv.intrinsics)
-    logits, ncc, ncc_v = [], [], []
+    blurred = {sg: PhotometricMatch(b.anchor_depths, b.intrinsics, PhotometricConfig(blur_px=sg)) for sg in blurs}
+    logits, ncc, ncc_v, ncc_b = [], [], [], {sg: [] for sg in blurs}
     record = loc.anchor_filter.update
     loc.anchor_filter.update = lambda x: (logits.append(np.asarray(x, np.float64).reshape(-1)), record(x))[1]
     for frame in rgb:
@@ -54,6 +57,8 @@ def run_case(case: Path, model, weights: list[float], views: Path | None = None)
         ncc.append(match.scores(img, loc.intrinsics)[0])
         if views is not None:
             ncc_v.append(view_pooled(match_v, bv, img, loc.intrinsics))
+        for sg, m in blurred.items():
+            ncc_b[sg].append(m.scores(img, loc.intrinsics)[0])
     L, S, P, gt = np.stack(logits), np.stack(ncc), b.anchor_positions, T_gt[:, :3, 3]
 
     def score(k):
@@ -67,6 +72,9 @@ def run_case(case: Path, model, weights: list[float], views: Path | None = None)
     out = {"model argmax": score(L.argmax(1)), "match argmax": score(S.argmax(1)), "weight 0 (filter)": score(filtered(L))}
     for w in weights:
         out[f"weight {w:g}"] = score(filtered(L + w * S))
+    for sg in blurs:
+        for w in weights:
+            out[f"blur {sg:g}, weight {w:g}"] = score(filtered(L + w * np.stack(ncc_b[sg])))
     if views is not None:
         out["views, match argmax"] = score(np.stack(ncc_v).argmax(1))
         for w in weights:
@@ -82,7 +90,9 @@ def main() -> int:
     ap.add_argument("--weights", default="1,2,3,5,8")
     ap.add_argument("--match-views", type=Path, nargs="+", default=None,
                     help="per DATA, a copy with view-set priors (scripts/rebuild_case_priors.sh ... --views 12x4,24x4)")
+    ap.add_argument("--blur", default="", help="comma-separated blur sigmas (depth-map pixels) to try besides 0")
     a = ap.parse_args()
+    blurs = tuple(float(v) for v in a.blur.split(",") if v)
     if a.match_views is not None and len(a.match_views) != len(a.data):
         ap.error("--match-views needs one folder per DATA")
     weights = [float(w) for w in a.weights.split(",")]
@@ -90,7 +100,7 @@ def main() -> int:
     for i, d in enumerate(a.data):
         rows = []
         for case in find_cases(d)[:a.cases]:
-            rows.append(run_case(case, a.model, weights, None if a.match_views is None else a.match_views[i]))
+            rows.append(run_case(case, a.model, weights, None if a.match_views is None else a.match_views[i], blurs))
             print(f"{d.name} {case.name}: " + " | ".join(f"{k} {v[0]:.1f}/{v[1]:.0f}" for k, v in rows[-1].items()), flush=True)
         means[d.name] = {k: np.mean([r[k] for r in rows], axis=0) for k in rows[0]}
     names = list(next(iter(means.values())))
