@@ -1,7 +1,7 @@
 """Probe: the photometric match's weight (docs/model.md, "The photometric match").
 
     python scripts/probes/photometric.py DATA [DATA ...] [--model DIR] [--cases N] [--weights 1,2,3,5,8]
-        [--match-views DIR [DIR ...]] [--blur 1,2]
+        [--match-views DIR [DIR ...]] [--blur 1,2] [--filters SIGMA:JUMP,...]
 
 Runs the shipped runtime with the match off over the first N cases of each DATA, records the model's
 anchor logits, then re-runs the anchor filter offline on `logits + weight * NCC` for each weight
@@ -13,6 +13,7 @@ and pooled (the plain mean of the sets' means).
 --views 12x4,24x4); the model still runs on DATA's own prior, and the match is also run against every
 view of each anchor, its NCC max-pooled over the views of one centre ("views, weight W" rows).
 --blur: also the match with the frame blurred by each sigma (PhotometricConfig.blur_px; "blur S, weight W" rows).
+--filters: also the anchor filter with these sigma_mm:jump_prob pairs ("filter S:J, weight W" rows).
 """
 from __future__ import annotations
 
@@ -36,7 +37,7 @@ def view_pooled(match: PhotometricMatch, bundle: PriorBundle, img: np.ndarray, i
 
 
 def run_case(case: Path, model, weights: list[float], views: Path | None = None,
-             blurs: tuple[float, ...] = ()) -> dict[str, tuple[float, float]]:
+             blurs: tuple[float, ...] = (), filters: tuple[tuple[float, float], ...] = ()) -> dict[str, tuple[float, float]]:
     """-> estimate -> (ATE_trans mm, SR-10 %) of one case."""
     rgb, T_gt = read_frames(case)
     b = PriorBundle.load(case / "prior.npz")
@@ -65,13 +66,17 @@ def run_case(case: Path, model, weights: list[float], views: Path | None = None,
         e = np.linalg.norm(P[k] - gt, axis=1)
         return float(e.mean()), 100.0 * float((e < 10).mean())
 
-    def filtered(x):
-        f = AnchorFilter(P, b.filter_edges(), AnchorFilterConfig())
+    def filtered(x, conf=AnchorFilterConfig()):
+        f = AnchorFilter(P, b.filter_edges(), conf)
         return np.array([f.update(row) for row in x])
 
     out = {"model argmax": score(L.argmax(1)), "match argmax": score(S.argmax(1)), "weight 0 (filter)": score(filtered(L))}
     for w in weights:
         out[f"weight {w:g}"] = score(filtered(L + w * S))
+    for sigma, jump in filters:
+        conf = AnchorFilterConfig(sigma_mm=sigma, jump_prob=jump)
+        for w in weights:
+            out[f"filter {sigma:g}:{jump:g}, weight {w:g}"] = score(filtered(L + w * S, conf))
     for sg in blurs:
         for w in weights:
             out[f"blur {sg:g}, weight {w:g}"] = score(filtered(L + w * np.stack(ncc_b[sg])))
@@ -91,8 +96,10 @@ def main() -> int:
     ap.add_argument("--match-views", type=Path, nargs="+", default=None,
                     help="per DATA, a copy with view-set priors (scripts/rebuild_case_priors.sh ... --views 12x4,24x4)")
     ap.add_argument("--blur", default="", help="comma-separated blur sigmas (depth-map pixels) to try besides 0")
+    ap.add_argument("--filters", default="", help="comma-separated sigma_mm:jump_prob pairs for the anchor filter")
     a = ap.parse_args()
     blurs = tuple(float(v) for v in a.blur.split(",") if v)
+    filters = tuple(tuple(float(x) for x in v.split(":")) for v in a.filters.split(",") if v)
     if a.match_views is not None and len(a.match_views) != len(a.data):
         ap.error("--match-views needs one folder per DATA")
     weights = [float(w) for w in a.weights.split(",")]
@@ -100,7 +107,7 @@ def main() -> int:
     for i, d in enumerate(a.data):
         rows = []
         for case in find_cases(d)[:a.cases]:
-            rows.append(run_case(case, a.model, weights, None if a.match_views is None else a.match_views[i], blurs))
+            rows.append(run_case(case, a.model, weights, None if a.match_views is None else a.match_views[i], blurs, filters))
             print(f"{d.name} {case.name}: " + " | ".join(f"{k} {v[0]:.1f}/{v[1]:.0f}" for k, v in rows[-1].items()), flush=True)
         means[d.name] = {k: np.mean([r[k] for r in rows], axis=0) for k in rows[0]}
     names = list(next(iter(means.values())))
