@@ -202,8 +202,7 @@ def _load_node_class():
                              anchor_filter=AnchorFilterConfig(enabled=bool(p["anchor_filter"]),
                                                               sigma_mm=float(p["anchor_filter_sigma_mm"]),
                                                               jump_prob=float(p["anchor_filter_jump_prob"])),
-                             photometric=PhotometricConfig(enabled=float(p["photometric_weight"]) > 0,
-                                                           weight=float(p["photometric_weight"]),
+                             photometric=PhotometricConfig(weight=float(p["photometric_weight"]),
                                                            roll=bool(p["photometric_roll"])))
 
         def _create_io(self, p):

@@ -67,7 +67,7 @@ def test_evaluate_without_the_anchor_filter_detects_on_the_argmax(model_dir, dat
     assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset), "--no-anchor-filter",
                  "--photometric-weight", "0", "--json"]) == 0
     result = last_json(capsys.readouterr().out)
-    assert result["anchor_filter"]["enabled"] is False and result["photometric"]["enabled"] is False
+    assert result["anchor_filter"]["enabled"] is False and result["photometric"]["weight"] == 0
     rows = {(r["case"], r["estimate"]): r for r in result["rows"]}
     for case in ("case_0000", "case_0001", "mean"):
         assert rows[case, "detect"]["ATE_trans"] == rows[case, "detect-argmax"]["ATE_trans"]
@@ -76,7 +76,7 @@ def test_evaluate_without_the_anchor_filter_detects_on_the_argmax(model_dir, dat
     assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset), "--frames", "2",
                  "--no-photometric-roll", "--json"]) == 0
     result = last_json(capsys.readouterr().out)
-    assert result["photometric"]["enabled"] is True and result["photometric"]["roll"] is False
+    assert result["photometric"]["weight"] == 2.0 and result["photometric"]["roll"] is False
     assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset), "--photometric-weight", "-1"]) == 2
     assert "weight must be a finite number >= 0" in capsys.readouterr().err
 

@@ -57,6 +57,24 @@ def test_a_shaded_frame_scores_its_own_anchor_highest_and_finds_its_roll(shaded)
     assert hits >= 3 and roll_ok >= 3, (hits, roll_ok)
 
 
+def test_a_frame_of_another_camera_is_sampled_on_the_same_rays(y_prior):
+    """A frame whose camera has half the depth maps' focal length (a wider view, same pixel size) is sampled
+    where the same rays fall in it: a pattern drawn in ray space gives the same descriptor in both cameras."""
+    _, bundle = y_prior
+    match = PhotometricMatch(bundle.anchor_depths, bundle.intrinsics)
+    d = bundle.intrinsics
+    wide = Intrinsics(d.width, d.height, d.fx / 2, d.fy / 2, d.cx, d.cy)
+
+    def draw(intr):   # intensity from the ray's direction only: (x, y) / z on the image plane
+        v, u = np.mgrid[0:intr.height, 0:intr.width].astype(float)
+        x, y = (u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy
+        p = 40 + 150 * np.exp(-3 * (x ** 2 + y ** 2)) * (1.2 + np.cos(np.arctan2(y, x)))
+        return np.repeat(np.clip(p, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+
+    a, b = match.descriptor(draw(d), d), match.descriptor(draw(wide), wide)
+    assert float((a * b).sum()) > 0.98                 # NCC of the two descriptors (both unit-norm)
+
+
 def test_the_same_rays_at_any_image_size(shaded):
     """The frame is sampled on the anchors' rays whatever its size: a 256 px frame (its 128 px frame
     upsampled) scores as the 128 px one does."""
@@ -95,7 +113,8 @@ def test_anchor_depths_without_a_hit_count_as_far(y_prior):
 
 @pytest.mark.parametrize("bad", [dict(weight=-1.0), dict(weight=float("nan")), dict(rings=0),
                                  dict(angles=2), dict(radius_frac=0.0), dict(radius_frac=1.5),
-                                 dict(blur_px=-1.0), dict(blur_px=float("inf"))])
+                                 dict(blur_px=-1.0), dict(blur_px=float("inf")), dict(min_intensity=0.0),
+                                 dict(no_hit_mm=-5.0), dict(no_hit_mm=float("nan"))])
 def test_bad_numbers_are_refused(bad):
     with pytest.raises(ValueError, match="PhotometricConfig"):
         PhotometricConfig(**bad)

@@ -242,13 +242,13 @@ def test_anchor_filter_smooths_the_models_argmax_and_can_be_switched_off(model_d
 
 def test_the_photometric_score_moves_the_anchor_and_can_be_switched_off(model_dir):
     """The match's NCC, weighted, is added to the model's logits before the anchor is picked (filter off:
-    their argmax); weight 0 / enabled False is the model alone. The model's own argmax stays beside it."""
+    their argmax); weight 0 is the model alone. The model's own argmax stays beside it."""
     from gabl_core.runtime import AnchorFilterConfig, PhotometricMatch
     bundle = fx.make_bundle()
     off = AnchorFilterConfig(enabled=False)
     heavy = Localizer(model_dir, bundle, anchor_filter=off, photometric=PhotometricConfig(weight=100.0))
-    alone = Localizer(model_dir, bundle, anchor_filter=off, photometric=PhotometricConfig(enabled=False))
-    assert alone.photometric is None and Localizer(model_dir, bundle, photometric=PhotometricConfig(weight=0.0)).photometric is None
+    alone = Localizer(model_dir, bundle, anchor_filter=off, photometric=PhotometricConfig(weight=0.0))
+    assert alone.photometric is None
     match = PhotometricMatch(bundle.anchor_depths, bundle.intrinsics)
     moved = 0
     for rgb in frames(6, seed=4):

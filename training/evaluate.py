@@ -262,7 +262,7 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     except ValueError as e:
         raise GablError(str(e), "pass --filter-sigma-mm > 0 and --filter-jump in (0, 1]") from None
     try:
-        photometric = PhotometricConfig(enabled=a.photometric_weight > 0, weight=a.photometric_weight,
+        photometric = PhotometricConfig(weight=a.photometric_weight,
                                         roll=not a.no_photometric_roll)
     except ValueError as e:
         raise GablError(str(e), "pass --photometric-weight >= 0 (0 turns it off)") from None

@@ -42,7 +42,8 @@ class StepResult:
     branch_name: str
     T_detect: np.ndarray      # T_frame[k] @ fine (the anchor's reference frame, or its pose: ModelInfo.fine_frame);
                               # with PhotometricConfig.roll its rotation is anchor k's turned by the match's roll
-    T_detect_model: np.ndarray   # T_frame[anchor_model] @ fine: the paper's detection (= T_detect, filter off)
+    T_detect_model: np.ndarray   # T_frame[anchor_model] @ fine: the paper's detection (= T_detect with the filter
+                                 # and the photometric match off)
     T_track: np.ndarray       # T_prev_output @ track (the detected pose on the first frame after a reset)
     position: int             # frames seen since reset, as fed to the model
     latency_ms: float         # model + decode + fusion time of this step
@@ -85,7 +86,7 @@ class Localizer:
         self.anchor_filter = (AnchorFilter(bundle.anchor_positions, bundle.filter_edges(), anchor_filter)
                               if anchor_filter.enabled else None)
         self.photometric = (PhotometricMatch(bundle.anchor_depths, bundle.intrinsics, photometric)
-                            if photometric.enabled and photometric.weight > 0 else None)
+                            if photometric.weight > 0 else None)
         self._branches = {b.id: b for b in bundle.tree.branches}
         # CenterlineTree.nearest_branch, with its KD-tree built once instead of per frame (~1 ms each).
         self._nodes = cKDTree(bundle.tree.points)

@@ -30,8 +30,7 @@ from ..camera import Intrinsics
 
 @dataclass(frozen=True)
 class PhotometricConfig:
-    """Numbers of the match (docs/model.md, "The photometric match")."""
-    enabled: bool = True
+    """Numbers of the match (docs/model.md, "The photometric match"). weight 0 turns it off (score and roll)."""
     weight: float = 2.0          # logits += weight * NCC (NCC in [-1, 1]; chosen on val2 from 1, 2, 3, 5, 8)
     roll: bool = True            # the detected rotation: the selected anchor's, turned by the match's roll
     rings: int = 10              # polar rings from 2 px of the depth map to radius_frac of its edge
@@ -48,6 +47,10 @@ class PhotometricConfig:
             raise ValueError(f"PhotometricConfig needs rings >= 1 and angles >= 4, got {self.rings}, {self.angles}")
         if not 0 < self.radius_frac <= 1:
             raise ValueError(f"PhotometricConfig.radius_frac must be in (0, 1], got {self.radius_frac}")
+        if not (np.isfinite(self.min_intensity) and self.min_intensity > 0):
+            raise ValueError(f"PhotometricConfig.min_intensity must be a finite number > 0, got {self.min_intensity}")
+        if not (np.isfinite(self.no_hit_mm) and self.no_hit_mm > 0):
+            raise ValueError(f"PhotometricConfig.no_hit_mm must be a finite number > 0, got {self.no_hit_mm}")
         if not (np.isfinite(self.blur_px) and self.blur_px >= 0):
             raise ValueError(f"PhotometricConfig.blur_px must be a finite number >= 0, got {self.blur_px}")
 

@@ -41,7 +41,7 @@ def run_case(case: Path, model, weights: list[float], views: Path | None = None,
     """-> estimate -> (ATE_trans mm, SR-10 %) of one case."""
     rgb, T_gt = read_frames(case)
     b = PriorBundle.load(case / "prior.npz")
-    loc = Localizer(model, b, threads=2, photometric=PhotometricConfig(enabled=False))
+    loc = Localizer(model, b, threads=2, photometric=PhotometricConfig(weight=0.0))
     match = PhotometricMatch(b.anchor_depths, b.intrinsics)
     if views is not None:
         bv = PriorBundle.load(views / case.name / "prior.npz")
