@@ -79,6 +79,12 @@ def test_evaluate_without_the_anchor_filter_detects_on_the_argmax(model_dir, dat
     assert result["photometric"]["weight"] == 2.0 and result["photometric"]["roll"] is False
     assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset), "--photometric-weight", "-1"]) == 2
     assert "weight must be a finite number >= 0" in capsys.readouterr().err
+    assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset), "--frames", "2",
+                 "--roll-filter", "--roll-sharpness", "0.5", "--no-roll-odometry", "--json"]) == 0
+    result = last_json(capsys.readouterr().out)["roll_filter"]
+    assert result["enabled"] is True and result["sharpness"] == 0.5 and result["odometry"] is False
+    assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset), "--roll-diffusion-deg", "0"]) == 2
+    assert "diffusion_deg must be a finite number > 0" in capsys.readouterr().err
 
 
 def test_evaluate_one_case_and_frame_limit(model_dir, dataset, capsys):

@@ -280,6 +280,36 @@ def test_the_photometric_roll_turns_the_selected_anchor(model_dir):
     assert np.allclose(rolled.step(grey).T_detect, plain.step(grey).T_detect)
 
 
+def test_the_roll_filter_turns_the_anchor_by_the_filtered_roll(model_dir):
+    """RollFilterConfig(enabled=True): the detected rotation is the selected anchor's turned by the roll
+    filter's roll, fed with the match's curve of that anchor; reset() forgets it, and a frame that fails
+    after the model leaves its belief as it was. Off by default."""
+    from scipy.spatial.transform import Rotation
+
+    from gabl_core.runtime import PhotometricMatch, RollFilter, RollFilterConfig
+    bundle = fx.make_bundle()
+    assert Localizer(model_dir, bundle).roll_filter is None
+    conf = RollFilterConfig(enabled=True, sharpness=2.0)
+    loc = Localizer(model_dir, bundle, roll_filter=conf)
+    match, ref = PhotometricMatch(bundle.anchor_depths, bundle.intrinsics), RollFilter(loc.photometric.conf.angles, conf)
+    rgbs = frames(5, seed=6)
+    for i, rgb in enumerate(rgbs[:4]):
+        if i == 2:   # fails in the fusion: lost whole, the roll filter's belief included
+            update = loc.fusion.update
+            loc.fusion.update = lambda *a: (_ for _ in ()).throw(np.linalg.LinAlgError("SVD did not converge"))
+            with pytest.raises(np.linalg.LinAlgError):
+                loc.step(rgb)
+            loc.fusion.update = update
+            continue
+        r = loc.step(rgb)
+        Q, corr = match.correlate(rgb, loc.intrinsics)
+        R_k = bundle.anchor_poses[r.anchor, :3, :3]
+        want = R_k @ Rotation.from_rotvec([0, 0, ref.update(corr[r.anchor], R_k, Q)]).as_matrix()
+        assert np.allclose(r.T_detect[:3, :3], want, atol=1e-6)
+    loc.reset()
+    assert loc.roll_filter.belief is None
+
+
 def test_two_log_variance_export_gives_translation_and_rotation_variances(tmp_path):
     """An export with logvar_parts 2 outputs fine_logvar [2]; the covariance takes translation and rotation
     variances apart (fine scale 10 mm: exp(s_t) / 3 * 100 mm^2, exp(s_r) / 4 rad^2 per axis)."""

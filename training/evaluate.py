@@ -50,11 +50,11 @@ class CaseRun:
 
 
 def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_frames: int | None = None,
-             oracle: bool = False, anchor_filter=None, photometric=None) -> CaseRun:
+             oracle: bool = False, anchor_filter=None, photometric=None, roll_filter=None) -> CaseRun:
     """Run the Localizer over one case's rgb.npy, frame by frame (and, with oracle, the depth-oracle
     reference over its depth.npy)."""
     from gabl_core.prior.bundle import PriorBundle
-    from gabl_core.runtime import AnchorFilterConfig, FusionConfig, Localizer, PhotometricConfig, prepare_image
+    from gabl_core.runtime import AnchorFilterConfig, FusionConfig, Localizer, PhotometricConfig, RollFilterConfig, prepare_image
 
     require_case_files(case, CASE_FILES)
     rgb, T_gt = read_frames(case)
@@ -64,7 +64,8 @@ def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_
                         f"[{len(rgb)}]", "regenerate it with `gabl simulate`")
     bundle = PriorBundle.load(case / "prior.npz")
     loc = Localizer(model, bundle, threads=threads, fusion=fusion or FusionConfig(),
-                    anchor_filter=anchor_filter or AnchorFilterConfig(), photometric=photometric or PhotometricConfig())
+                    anchor_filter=anchor_filter or AnchorFilterConfig(), photometric=photometric or PhotometricConfig(),
+                    roll_filter=roll_filter or RollFilterConfig())
     n = len(rgb) if max_frames is None else min(len(rgb), max_frames)
     fused, det, det_model, trk, tracked = [], [], [], [], []
     seconds = 0.0
@@ -211,7 +212,8 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     from gabl_core.runtime.anchor_filter import AnchorFilterConfig
     from gabl_core.runtime.fusion import FusionConfig
     from gabl_core.runtime.photometric import PhotometricConfig
-    d, df, dp = FusionConfig(), AnchorFilterConfig(), PhotometricConfig()
+    from gabl_core.runtime.roll_filter import RollFilterConfig
+    d, df, dp, dr = FusionConfig(), AnchorFilterConfig(), PhotometricConfig(), RollFilterConfig()
     p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--data", type=Path, help="a case folder, or a folder of cases (gabl simulate)")
@@ -239,6 +241,14 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     p.add_argument("--no-photometric-roll", action="store_true",
                    help="detected rotation from the model's fine offset, not the selected anchor turned by the "
                         "photometric match's roll")
+    p.add_argument("--roll-filter", action=argparse.BooleanOptionalAction, default=dr.enabled,
+                   help=f"integrate the photometric roll over frames (roll_filter.py; default {dr.enabled})")
+    p.add_argument("--roll-sharpness", type=float, default=dr.sharpness,
+                   help=f"roll filter: likelihood exp(sharpness * correlation) (default {dr.sharpness})")
+    p.add_argument("--roll-diffusion-deg", type=float, default=dr.diffusion_deg,
+                   help=f"roll filter: random-walk std per frame (deg, default {dr.diffusion_deg})")
+    p.add_argument("--roll-odometry", action=argparse.BooleanOptionalAction, default=dr.odometry,
+                   help=f"roll filter: carry the belief by the frame-to-frame roll (default {dr.odometry})")
     p.add_argument("--pose-topic", default="/bronchoscope/pose")
     p.add_argument("--gt-topic", default="/bronchoscope/pose_gt")
     p.add_argument("--prior", type=Path, default=None, help="with --bag: the prior bundle, for branch accuracy")
@@ -266,12 +276,17 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
                                         roll=not a.no_photometric_roll)
     except ValueError as e:
         raise GablError(str(e), "pass --photometric-weight >= 0 (0 turns it off)") from None
+    try:
+        roll_filter = RollFilterConfig(enabled=a.roll_filter, sharpness=a.roll_sharpness,
+                                       diffusion_deg=a.roll_diffusion_deg, odometry=a.roll_odometry)
+    except ValueError as e:
+        raise GablError(str(e), "pass --roll-sharpness > 0 and --roll-diffusion-deg > 0") from None
     if a.plots is not None:   # before the first case runs, not after it
         from gabl_core.fileio import check_folder_writable
         check_folder_writable(a.plots, "--plots")
     runs, rows = [], []
     for case in find_cases(a.data):
-        run = run_case(case, a.model, a.threads, fusion, a.frames, a.oracle, anchor_filter, photometric)
+        run = run_case(case, a.model, a.threads, fusion, a.frames, a.oracle, anchor_filter, photometric, roll_filter)
         runs.append(run)
         rows += case_rows(run)
         if a.plots is not None:
@@ -283,5 +298,5 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     if a.plots is not None:
         print(f"plots: {a.plots}/<case>_trajectory.png, <case>_error.png")
     emit({"model": model, "data": str(a.data), "fusion": asdict(fusion), "anchor_filter": asdict(anchor_filter),
-          "photometric": asdict(photometric), "rows": rows}, table(rows, title=title, columns=COLUMNS), a.json)
+          "photometric": asdict(photometric), "roll_filter": asdict(roll_filter), "rows": rows}, table(rows, title=title, columns=COLUMNS), a.json)
     return 0

@@ -24,8 +24,9 @@ from ..prior.bundle import PriorBundle
 from .anchor_filter import AnchorFilter, AnchorFilterConfig
 from .fusion import Fusion, FusionConfig
 from .onnx_model import ModelInfo, load_model, zeros_state
-from .photometric import PhotometricConfig, PhotometricMatch
+from .photometric import PhotometricConfig, PhotometricMatch, best_roll
 from .preprocess import ImageError, to_model_input
+from .roll_filter import RollFilter, RollFilterConfig
 
 
 @dataclass
@@ -73,10 +74,12 @@ class Localizer:
 
     def __init__(self, model_dir: str | Path | None, bundle: PriorBundle, threads: int = 2,
                  fusion: FusionConfig = FusionConfig(), anchor_filter: AnchorFilterConfig = AnchorFilterConfig(),
-                 photometric: PhotometricConfig = PhotometricConfig()):
+                 photometric: PhotometricConfig = PhotometricConfig(),
+                 roll_filter: RollFilterConfig = RollFilterConfig()):
         """model_dir: folder with anchor_encoder.onnx + frame_step.onnx (None: the shipped model);
         anchor_filter: the Bayes filter over the anchor tree (anchor_filter.py; enabled=False: the paper's argmax);
-        photometric: the shading-vs-anchor-depth score added to the model's logits (photometric.py).
+        photometric: the shading-vs-anchor-depth score added to the model's logits (photometric.py);
+        roll_filter: the match's roll integrated over frames (roll_filter.py; only with photometric.roll).
         Raises ModelError (missing / corrupt model) or BundleError (bundle made for another model)."""
         self.anchor_sess, self.frame_sess, self.info = load_model(model_dir, threads)
         info: ModelInfo = self.info
@@ -87,6 +90,8 @@ class Localizer:
                               if anchor_filter.enabled else None)
         self.photometric = (PhotometricMatch(bundle.anchor_depths, bundle.intrinsics, photometric)
                             if photometric.weight > 0 else None)
+        self.roll_filter = (RollFilter(photometric.angles, roll_filter)
+                            if self.photometric is not None and photometric.roll and roll_filter.enabled else None)
         self._branches = {b.id: b for b in bundle.tree.branches}
         # CenterlineTree.nearest_branch, with its KD-tree built once instead of per frame (~1 ms each).
         self._nodes = cKDTree(bundle.tree.points)
@@ -133,6 +138,8 @@ class Localizer:
         self.fusion.reset()
         if self.anchor_filter is not None:
             self.anchor_filter.reset()
+        if self.roll_filter is not None:
+            self.roll_filter.reset()
         self.T_prev: np.ndarray | None = None
         self.cov_prev: np.ndarray | None = None
 
@@ -154,13 +161,16 @@ class Localizer:
         position = self.position
         # The filter and the fusion move on inside; put them back if the frame fails before its end.
         saved = (None if self.anchor_filter is None else self.anchor_filter.belief,
+                 None if self.roll_filter is None else vars(self.roll_filter).copy(),
                  self.fusion.threshold_mm, self.fusion.started)
         try:
             return self._decode(out, rgb, position, t0)
         except BaseException:
             if self.anchor_filter is not None:
                 self.anchor_filter.belief = saved[0]
-            self.fusion.threshold_mm, self.fusion.started = saved[1:]
+            if self.roll_filter is not None:
+                vars(self.roll_filter).update(saved[1])
+            self.fusion.threshold_mm, self.fusion.started = saved[2:]
             raise
 
     def _decode(self, out: dict, rgb: np.ndarray, position: int, t0: float) -> StepResult:
@@ -170,7 +180,8 @@ class Localizer:
         fine = pose_from_offset_vector(out["fine_pose"].reshape(9), info.fine_scale_mm)
         logits = np.asarray(out["anchor_logits"], np.float64).reshape(-1)
         if self.photometric is not None:   # a second, model-free opinion on the anchor (photometric.py)
-            ncc, roll = self.photometric.scores(rgb, info.intrinsics)
+            Q, corr = self.photometric.correlate(rgb, info.intrinsics)
+            ncc, roll = best_roll(corr)
             logits = logits + self.photometric.conf.weight * ncc
         if self.anchor_filter is not None:
             k = self.anchor_filter.update(logits)
@@ -180,9 +191,12 @@ class Localizer:
         # anchor is mostly its tree neighbour, and there the same offset measured better than none
         # (validation airways: docs/model.md, "The anchor filter").
         T_detect_model, T_detect = self.fine_frames[k_model] @ fine, self.fine_frames[k] @ fine
-        if self.photometric is not None and self.photometric.conf.roll and np.isfinite(roll[k]):
-            # The match's roll replaces the fine rotation (a frame without shading has none: NaN).
-            T_detect[:3, :3] = self.bundle.anchor_poses[k, :3, :3] @ Rotation.from_rotvec([0.0, 0.0, roll[k]]).as_matrix()
+        if self.photometric is not None and self.photometric.conf.roll:
+            # The match's roll (over time, with the roll filter) replaces the fine rotation; NaN: no shading yet.
+            R_k = self.bundle.anchor_poses[k, :3, :3]
+            r = roll[k] if self.roll_filter is None else self.roll_filter.update(corr[k], R_k, Q)
+            if np.isfinite(r):
+                T_detect[:3, :3] = R_k @ Rotation.from_rotvec([0.0, 0.0, r]).as_matrix()
         cov_detect = covariance_from_logvar(out["fine_logvar"], info.fine_scale_mm)
         cov_offset = covariance_from_logvar(out["track_logvar"], info.track_scale_mm)
         if self.T_prev is None:

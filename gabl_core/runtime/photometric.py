@@ -143,14 +143,26 @@ class PhotometricMatch:
             self._frame_sampler = intr, polar_sampler(intr, radii, self.conf.angles)
         return _normalise(sample_polar(pseudo[None], self._frame_sampler[1], self.conf.angles)[0])
 
+    def correlate(self, rgb: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+        """rgb: [H, W, 3] uint8 (the model's input), intr: its intrinsics -> (the frame's descriptor [R, A],
+        corr [K, A]: every anchor's correlation at every shift, ring_correlation's; all zeros for a frame
+        without shading)."""
+        Q = self.descriptor(rgb, intr)
+        if not Q.any():
+            return Q, np.zeros((len(self._FA), self.conf.angles))
+        return Q, ring_correlation(Q[None].astype(np.float32), self._FA, self.conf.angles)[0]
+
     def scores(self, rgb: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
         """rgb: [H, W, 3] uint8 (the model's input), intr: its intrinsics -> (ncc [K] in [-1, 1], the best
         roll per anchor [K] rad: the camera is the anchor turned by this about its optical axis, z).
         A frame without shading (blank, covered lens) scores 0 everywhere, and its roll is NaN: unknown."""
-        Q = self.descriptor(rgb, intr)
-        if not Q.any():
-            K = len(self._FA)
-            return np.zeros(K), np.full(K, np.nan)
-        corr = ring_correlation(Q[None].astype(np.float32), self._FA, self.conf.angles)[0]   # [K, M]
-        m = corr.argmax(axis=1)
-        return corr[np.arange(len(m)), m].astype(np.float64), roll_of_shift(m, self.conf.angles)
+        return best_roll(self.correlate(rgb, intr)[1])
+
+
+def best_roll(corr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """corr: [K, A] (PhotometricMatch.correlate's) -> (the best NCC [K], its roll [K] rad; NaN where the
+    curve is all zeros: a frame without shading)."""
+    m = corr.argmax(axis=1)
+    flat = ~corr.any(axis=1)
+    roll = np.where(flat, np.nan, roll_of_shift(m, corr.shape[1]))
+    return corr[np.arange(len(m)), m].astype(np.float64), roll

@@ -1,0 +1,116 @@
+"""A Bayes filter over the scope's roll: the photometric match's roll, integrated over time.
+
+Not in the paper. One frame's shading says little about the roll: an airway's cross-section is nearly
+round, so the match's correlation over the roll (photometric.py) is flat with a weak, often wrong peak.
+But the scope twists smoothly (a physician turns it by hand), so weak evidence adds up over frames:
+
+    b_t(theta) ∝ exp(sharpness * corr_t(theta)) * (G_sigma * shift(b_{t-1}, alpha_t + delta_t))(theta)
+
+over `angles` bins of theta, the roll relative to the selected anchor k_t. The previous belief is carried
+into anchor k_t's roll by alpha_t, the twist about the optical axis between anchor k_{t-1} and k_t, and by
+delta_t, the roll the frame turned since the last (odometry: the best circular shift between the two
+frames' ring descriptors). G_sigma is a wrapped Gaussian of diffusion_deg per frame: the odometry's error
+and the tilt the shift does not see. The output is the belief's mode.
+
+Cost per frame: two FFTs over [rings, angles] and a few [angles] products.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .photometric import anchor_spectra, ring_correlation, roll_of_shift
+
+
+@dataclass(frozen=True)
+class RollFilterConfig:
+    """Numbers of the roll filter (docs/model.md, "The roll filter"). enabled False: each frame's own roll."""
+    enabled: bool = False
+    sharpness: float = 10.0      # likelihood exp(sharpness * corr) of the match's correlation curve (corr in [-1, 1])
+    diffusion_deg: float = 3.0   # random-walk std per frame after the odometry (the roll rate is ~1 deg/frame)
+    odometry: bool = True        # carry the belief by the frame-to-frame roll (else: by diffusion alone)
+
+    def __post_init__(self):
+        for name in ("sharpness", "diffusion_deg"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"RollFilterConfig.{name} must be a finite number > 0, got {v}")
+
+
+def twist_about_z(R: np.ndarray) -> float:
+    """R: [3, 3] -> the angle (rad, in [-pi, pi]) of its twist about z (swing-twist decomposition): the roll
+    that turns a camera most nearly into R's, whatever R's tilt."""
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    if abs(z) + abs(w) < 1e-12:    # a half turn about an axis in the xy plane: no twist to speak of
+        return 0.0
+    return float(np.angle(np.exp(2j * np.arctan2(z, w))))
+
+
+def subbin_peak(c: np.ndarray) -> float:
+    """c: [M] circular curve -> its peak position in bins, refined by a parabola through the top three."""
+    M = len(c)
+    m = int(np.argmax(c))
+    l, r = c[(m - 1) % M], c[(m + 1) % M]
+    den = l - 2 * c[m] + r
+    return float(m + (0.5 * (l - r) / den if den < 0 else 0.0))
+
+
+def circular_shift(b: np.ndarray, shift_bins: float) -> np.ndarray:
+    """b: [M] -> b moved by shift_bins (fractional: linear interpolation), circularly: out[i] = b[i - shift]."""
+    M = len(b)
+    i = (np.arange(M) - shift_bins) % M
+    i0 = np.floor(i).astype(int)
+    f = i - i0
+    return (1 - f) * b[i0 % M] + f * b[(i0 + 1) % M]
+
+
+class RollFilter:
+    """Stateful: `update` once per frame with the selected anchor's correlation curve; `reset` per video."""
+
+    def __init__(self, angles: int, conf: RollFilterConfig = RollFilterConfig()):
+        """angles: bins of the match's correlation curve (PhotometricConfig.angles)."""
+        self.angles, self.conf = angles, conf
+        d = np.minimum(np.arange(angles), angles - np.arange(angles)) * (360.0 / angles)
+        kernel = np.exp(-0.5 * (d / conf.diffusion_deg) ** 2)
+        self._kernel_f = np.fft.rfft(kernel / kernel.sum())        # circular convolution by one product
+        self.reset()
+
+    def reset(self) -> None:
+        self.belief: np.ndarray | None = None    # [M] over the roll relative to self.R_anchor
+        self.R_anchor: np.ndarray | None = None  # [3, 3] the previous frame's selected anchor rotation
+        self.Q_prev: np.ndarray | None = None    # [R, M] the previous frame's ring descriptor
+
+    def frame_roll(self, Q: np.ndarray) -> float:
+        """Q: [R, M] this frame's ring descriptor -> the camera's roll (rad) since the previous frame's
+        (0 without one, or where either frame has no shading)."""
+        if self.Q_prev is None or not Q.any() or not self.Q_prev.any():
+            return 0.0
+        c = ring_correlation(Q[None], anchor_spectra(self.Q_prev[None]), self.angles)[0, 0]
+        m = subbin_peak(c)
+        return float(roll_of_shift(m - self.angles if m > self.angles / 2 else m, self.angles))
+
+    def update(self, corr: np.ndarray, R_anchor: np.ndarray, Q: np.ndarray) -> float:
+        """corr: [M] the match's correlation of the selected anchor at every shift (photometric.py), R_anchor:
+        [3, 3] that anchor's rotation, Q: [R, M] the frame's ring descriptor -> the filtered roll (rad)
+        relative to R_anchor, as roll_of_shift gives it; NaN while there has been no frame with shading."""
+        M = self.angles
+        corr = np.asarray(corr, np.float64).reshape(M)
+        if self.belief is None:
+            prior = np.full(M, 1.0 / M)
+        else:
+            # The previous roll theta (rel. R_prev) as a roll rel. R_anchor: theta + alpha (+ the frame's turn).
+            alpha = twist_about_z(R_anchor.T @ self.R_anchor)
+            turn = alpha + (self.frame_roll(Q) if self.conf.odometry else 0.0)
+            # roll_of_shift: roll = -2 pi m / M, so a roll of +turn is a shift of -turn M / (2 pi) bins.
+            prior = circular_shift(self.belief, -turn * M / (2 * np.pi))
+            prior = np.maximum(np.fft.irfft(np.fft.rfft(prior) * self._kernel_f, M), 0.0)
+        shaded = bool(np.any(corr != 0) and np.all(np.isfinite(corr)))
+        b = prior * np.exp(self.conf.sharpness * (corr - corr.max())) if shaded else prior
+        self.belief = b / b.sum() if b.sum() > 0 else np.full(M, 1.0 / M)
+        self.R_anchor, self.Q_prev = np.array(R_anchor, np.float64), (Q if Q.any() else self.Q_prev)
+        if not shaded and np.ptp(self.belief) == 0:
+            return float("nan")
+        m = subbin_peak(np.log(np.maximum(self.belief, 1e-300)))
+        return float(roll_of_shift(m, M))
