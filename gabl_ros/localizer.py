@@ -256,10 +256,14 @@ def _load_node_class():
 
         # --- callbacks: store only -----------------------------------------------------------
         def _on_lost(self, status, source: str) -> None:
+            self._count_lost(int(status.total_count_change), source)
+
+        def _count_lost(self, count: int, source: str) -> None:
+            """count image messages DDS reports lost on input source ("raw" | "compressed")."""
             with self._lock:
                 if self._source not in (None, source):   # the input not taken (image_transport:=auto)
                     return
-                self.stats.lost += int(status.total_count_change)
+                self.stats.lost += count
                 lost, sent = self.stats.lost, self.stats.lost + self.stats.frames
                 if self._warned_lost or lost < LOST_WARN_MIN:
                     return

@@ -397,6 +397,33 @@ def test_images_lost_on_the_way_are_counted(node, client):
         assert "fastdds_large_images.xml" in node.output and "qos_reliability:=reliable" in node.output
 
 
+def test_losses_on_the_input_not_taken_are_not_counted(assets):
+    """image_transport:=auto: once the node takes the raw input, DDS losses reported on the compressed one
+    (the same frames, not taken) are not counted; the raw input's are, and a large loss is named once.
+    The node's own count handler, called as its message_lost callback would call it: rclpy's loss status
+    cannot be made with counts, and DDS cannot be made to lose frames on one input alone."""
+    import subprocess
+    import sys
+    model, prior = assets
+    code = ("import rclpy, numpy as np; from rclpy.parameter import Parameter; from sensor_msgs.msg import Image\n"
+            "from gabl_ros.localizer import _load_node_class\nrclpy.init()\ntry:\n"
+            f"    n = _load_node_class()(parameter_overrides=[Parameter('prior', value={str(prior)!r}), "
+            f"Parameter('model', value={str(model)!r})])\n"
+            "    m = Image(height=128, width=128, encoding='rgb8', step=384, data=bytes(128 * 384))\n"
+            "    n._on_image(m, 'raw')\n"
+            "    n._count_lost(50, 'compressed')\n    print('after compressed:', n.stats.lost)\n"
+            "    n._count_lost(4, 'raw')\n    print('after raw:', n.stats.lost)\n"
+            "    n._count_lost(8, 'raw')\n    n._count_lost(20, 'raw')\n    print('total:', n.stats.lost)\n"
+            "    n.destroy_node()\n"
+            "finally:\n    rclpy.try_shutdown()\n")
+    env = rf.ros_env()   # another domain: this node must not join the module's running node's graph
+    env["ROS_DOMAIN_ID"] = str((int(env["ROS_DOMAIN_ID"]) + 2 - 20) % 181 + 20)
+    r = subprocess.run([sys.executable, "-c", code], cwd=rf.REPO, env=env, capture_output=True, text=True, timeout=60)
+    assert "after compressed: 0\nafter raw: 4\ntotal: 32\n" in r.stdout and "Traceback" not in r.stderr, r.stdout + r.stderr
+    log = r.stdout + r.stderr
+    assert log.count("image messages were lost on the way") == 1 and "12 of 13 image messages" in log, log
+
+
 def test_the_tests_dds_maps_no_shared_memory(node, client):
     """Fast DDS runs on UDP loopback alone here (ros_fixtures.ros_env): neither the node's process nor
     this one maps a Fast DDS shared-memory segment (with the LOCALHOST range both would)."""
