@@ -85,6 +85,9 @@ def test_evaluate_without_the_anchor_filter_detects_on_the_argmax(model_dir, dat
     assert result["enabled"] is True and result["sharpness"] == 0.5 and result["odometry"] is False
     assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset), "--roll-diffusion-deg", "0"]) == 2
     assert "diffusion_deg must be a finite number > 0" in capsys.readouterr().err
+    assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset), "--roll-filter",
+                 "--no-photometric-roll"]) == 2
+    assert "--roll-filter filters the photometric match's roll, which is off here" in capsys.readouterr().err
 
 
 def test_evaluate_one_case_and_frame_limit(model_dir, dataset, capsys):

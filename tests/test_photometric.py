@@ -111,6 +111,17 @@ def test_anchor_depths_without_a_hit_count_as_far(y_prior):
     assert np.all(np.isfinite(a[0])) and np.allclose(a[0], b[0]) and np.allclose(a[1], b[1])
 
 
+def test_an_anchor_without_relief_in_a_shaded_frame_has_roll_zero(y_prior):
+    """An anchor whose depth is the same on every ray (all no-hit) scores 0 and keeps its own rotation
+    (roll 0) in a shaded frame; only a frame without shading has no roll (NaN)."""
+    _, bundle = y_prior
+    d = bundle.anchor_depths[:3].copy()
+    d[1] = 0.0
+    img = np.random.default_rng(2).integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    ncc, roll = PhotometricMatch(d, bundle.intrinsics).scores(img, bundle.intrinsics)
+    assert ncc[1] == 0 and roll[1] == 0 and np.all(np.isfinite(roll))
+
+
 @pytest.mark.parametrize("bad", [dict(weight=-1.0), dict(weight=float("nan")), dict(rings=0),
                                  dict(angles=2), dict(radius_frac=0.0), dict(radius_frac=1.5),
                                  dict(blur_px=-1.0), dict(blur_px=float("inf")), dict(min_intensity=0.0),

@@ -6,7 +6,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from gabl_core.runtime.photometric import roll_of_shift
-from gabl_core.runtime.roll_filter import RollFilter, RollFilterConfig, circular_shift, subbin_peak, twist_about_z
+from gabl_core.runtime.roll_filter import RollFilter, RollFilterConfig, subbin_peak, twist_about_z
 
 M = 64
 BIN = 2 * np.pi / M
@@ -42,19 +42,22 @@ def test_the_filter_outvotes_outlier_frames():
     assert filt.mean() < own.mean() / 2
 
 
-def test_a_new_anchor_carries_the_belief_into_its_own_roll():
-    """The belief is the camera's: when the selected anchor turns by alpha about its axis, the roll relative
-    to it turns by -alpha, and the camera's rotation stays."""
+@pytest.mark.parametrize("tilt_deg", [0.0, 25.0])
+def test_a_new_anchor_carries_the_belief_into_its_own_roll(tilt_deg):
+    """The belief is the camera's: when the selected anchor turns by 40 degrees about its axis (and tilts),
+    the roll relative to it turns so that the camera's up direction stays (the twist of the rotation
+    between the two anchors)."""
     rng = np.random.default_rng(1)
-    f = RollFilter(M, RollFilterConfig(enabled=True, sharpness=10.0, odometry=False))
+    f = RollFilter(M, RollFilterConfig(enabled=True, sharpness=10.0, diffusion_deg=0.5, odometry=False))
     R0, Q = np.eye(3), np.zeros((3, M))
     for _ in range(30):
         r0 = f.update(_curve(0.7, rng), R0, Q)
-    R1 = Rotation.from_euler("z", 40, degrees=True).as_matrix()
+    R1 = Rotation.from_euler("xz", [tilt_deg, 40], degrees=True).as_matrix()
     r1 = f.update(np.zeros(M), R1, Q)                   # no shading: the belief alone
     cam0 = R0 @ Rotation.from_rotvec([0, 0, r0]).as_matrix()
     cam1 = R1 @ Rotation.from_rotvec([0, 0, r1]).as_matrix()
-    assert np.degrees(np.arccos(np.clip((np.trace(cam0.T @ cam1) - 1) / 2, -1, 1))) < 2.0
+    assert np.degrees(np.arccos(np.clip((np.trace(cam0.T @ cam1) - 1) / 2, -1, 1))) < tilt_deg + 1.0
+    assert _err_deg(twist_about_z(cam0.T @ cam1), 0.0) < 1.0     # no turn about the axis
 
 
 def test_odometry_measures_the_frames_turn():
@@ -66,9 +69,6 @@ def test_odometry_measures_the_frames_turn():
     f.Q_prev = Q0
     for m in (3, -5):
         assert _err_deg(f.frame_roll(np.roll(Q0, m, axis=1)), float(roll_of_shift(m, M))) < 1e-6
-    half = circular_shift(Q0[0], 0.5)                     # a turn of half a bin, found between the bins
-    f.Q_prev = Q0[:1]
-    assert _err_deg(f.frame_roll(half[None]), float(roll_of_shift(0.5, M))) < 0.35 * np.degrees(BIN)
 
 
 def test_odometry_follows_a_turning_scope_between_weak_frames():
@@ -102,13 +102,25 @@ def test_no_shading_gives_no_roll_until_a_shaded_frame():
 
 
 def test_helpers():
-    assert twist_about_z(Rotation.from_euler("zx", [30, 20], degrees=True).as_matrix()) == pytest.approx(np.radians(30), abs=0.06)
+    # a turn about z, then a tilt in the camera's own frame: the twist is the turn
+    assert twist_about_z(Rotation.from_euler("zx", [30, 20], degrees=True).as_matrix()) == pytest.approx(np.radians(30))
     assert twist_about_z(Rotation.from_euler("z", -170, degrees=True).as_matrix()) == pytest.approx(np.radians(-170))
     c = np.exp(-0.5 * ((np.arange(M) - 10.3) / 2) ** 2)
     assert subbin_peak(c) == pytest.approx(10.3, abs=0.05)
-    b = np.zeros(M)
-    b[5] = 1
-    assert np.allclose(circular_shift(b, 2.0)[7], 1) and circular_shift(b, -6.0)[M - 1] == pytest.approx(1)
+
+
+def test_the_prediction_turns_and_spreads_the_belief_exactly():
+    """A belief at roll r, turned by t, is centred at r + t (fractional bins too); its spread grows by
+    diffusion_deg per frame, also below one bin; the mass stays 1 (within the ringing clipped below 0)."""
+    f = RollFilter(M, RollFilterConfig(enabled=True, diffusion_deg=1.0))
+    a = -np.arange(M) * BIN                                  # the roll of each bin
+    b = np.exp(-0.5 * (np.angle(np.exp(1j * (a - 0.4))) / np.radians(6.0)) ** 2)
+    b /= b.sum()
+    p = f.predict(b, np.radians(2.0))                         # 2 degrees: a third of a bin
+    mean = float(np.angle(np.sum(p * np.exp(1j * a))))       # the circular mean
+    assert _err_deg(mean, 0.4 + np.radians(2.0)) < 0.05 and p.sum() == pytest.approx(1.0, abs=0.01)
+    spread = lambda x: np.degrees(np.sqrt(np.sum(x * np.angle(np.exp(1j * (a - 0.4))) ** 2)))   # noqa: E731
+    assert spread(f.predict(b, 0.0)) ** 2 == pytest.approx(spread(b) ** 2 + 1.0, rel=0.02)
 
 
 @pytest.mark.parametrize("bad", [dict(sharpness=0.0), dict(sharpness=float("nan")), dict(diffusion_deg=-1.0)])

@@ -281,6 +281,9 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
                                        diffusion_deg=a.roll_diffusion_deg, odometry=a.roll_odometry)
     except ValueError as e:
         raise GablError(str(e), "pass --roll-sharpness > 0 and --roll-diffusion-deg > 0") from None
+    if roll_filter.enabled and not (photometric.weight > 0 and photometric.roll):
+        raise GablError("--roll-filter filters the photometric match's roll, which is off here",
+                        "drop --no-photometric-roll and --photometric-weight 0, or drop --roll-filter")
     if a.plots is not None:   # before the first case runs, not after it
         from gabl_core.fileio import check_folder_writable
         check_folder_writable(a.plots, "--plots")

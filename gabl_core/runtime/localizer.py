@@ -161,7 +161,7 @@ class Localizer:
         position = self.position
         # The filter and the fusion move on inside; put them back if the frame fails before its end.
         saved = (None if self.anchor_filter is None else self.anchor_filter.belief,
-                 None if self.roll_filter is None else vars(self.roll_filter).copy(),
+                 None if self.roll_filter is None else self.roll_filter.state(),
                  self.fusion.threshold_mm, self.fusion.started)
         try:
             return self._decode(out, rgb, position, t0)
@@ -169,7 +169,7 @@ class Localizer:
             if self.anchor_filter is not None:
                 self.anchor_filter.belief = saved[0]
             if self.roll_filter is not None:
-                vars(self.roll_filter).update(saved[1])
+                self.roll_filter.restore(saved[1])
             self.fusion.threshold_mm, self.fusion.started = saved[2:]
             raise
 
@@ -198,6 +198,8 @@ class Localizer:
             if np.isfinite(r):
                 T_detect[:3, :3] = R_k @ Rotation.from_rotvec([0.0, 0.0, r]).as_matrix()
         cov_detect = covariance_from_logvar(out["fine_logvar"], info.fine_scale_mm)
+        if self.anchor_filter is not None and self.anchor_filter.conf.spread_covariance:
+            cov_detect[:3, :3] += self.anchor_filter.spread(self.bundle.anchor_positions, T_detect[:3, 3])
         cov_offset = covariance_from_logvar(out["track_logvar"], info.track_scale_mm)
         if self.T_prev is None:
             T_track = T_detect

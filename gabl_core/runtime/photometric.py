@@ -114,7 +114,8 @@ def roll_of_shift(m: np.ndarray, angles: int) -> np.ndarray:
 
 
 class PhotometricMatch:
-    """Per patient: the anchors' descriptors, once. Per frame: `scores(rgb)`. Stateless between frames."""
+    """Per patient: the anchors' descriptors, once. Per frame: `correlate(rgb)` (every roll) or `scores(rgb)`
+    (the best). Stateless between frames."""
 
     def __init__(self, anchor_depths: np.ndarray, depth_intrinsics: Intrinsics, conf: PhotometricConfig = PhotometricConfig()):
         """anchor_depths: [K, h, w] mm (0: no hit) at depth_intrinsics (the prior bundle's)."""
@@ -160,9 +161,8 @@ class PhotometricMatch:
 
 
 def best_roll(corr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """corr: [K, A] (PhotometricMatch.correlate's) -> (the best NCC [K], its roll [K] rad; NaN where the
-    curve is all zeros: a frame without shading)."""
+    """corr: [K, A] (PhotometricMatch.correlate's) -> (the best NCC [K], its roll [K] rad; all NaN for a
+    frame without shading, whose curves are all zeros; an anchor without relief in a shaded frame has roll 0)."""
     m = corr.argmax(axis=1)
-    flat = ~corr.any(axis=1)
-    roll = np.where(flat, np.nan, roll_of_shift(m, corr.shape[1]))
+    roll = roll_of_shift(m, corr.shape[1]) if corr.any() else np.full(len(m), np.nan)
     return corr[np.arange(len(m)), m].astype(np.float64), roll

@@ -10,9 +10,11 @@ over `angles` bins of theta, the roll relative to the selected anchor k_t. The p
 into anchor k_t's roll by alpha_t, the twist about the optical axis between anchor k_{t-1} and k_t, and by
 delta_t, the roll the frame turned since the last (odometry: the best circular shift between the two
 frames' ring descriptors). G_sigma is a wrapped Gaussian of diffusion_deg per frame: the odometry's error
-and the tilt the shift does not see. The output is the belief's mode.
+and the tilt the shift does not see. The shift and G_sigma are one product over the belief's spectrum
+(exact for fractional shifts and for a sigma under one bin). The output is the belief's mode.
 
-Cost per frame: two FFTs over [rings, angles] and a few [angles] products.
+Measured on the validation airways and not adopted: off by default (docs/model.md, "The roll filter").
+Cost per frame: three FFTs over [rings, angles] (the odometry) and two over [angles].
 """
 from __future__ import annotations
 
@@ -26,11 +28,12 @@ from .photometric import anchor_spectra, ring_correlation, roll_of_shift
 
 @dataclass(frozen=True)
 class RollFilterConfig:
-    """Numbers of the roll filter (docs/model.md, "The roll filter"). enabled False: each frame's own roll."""
+    """Numbers of the roll filter (docs/model.md, "The roll filter"): the best of the val2 grid, which was
+    not good enough to turn it on. enabled False: each frame's own roll."""
     enabled: bool = False
-    sharpness: float = 10.0      # likelihood exp(sharpness * corr) of the match's correlation curve (corr in [-1, 1])
-    diffusion_deg: float = 3.0   # random-walk std per frame after the odometry (the roll rate is ~1 deg/frame)
-    odometry: bool = True        # carry the belief by the frame-to-frame roll (else: by diffusion alone)
+    sharpness: float = 0.5         # likelihood exp(sharpness * corr) of the match's curve (corr in [-1, 1])
+    diffusion_deg: float = 2.0     # random-walk std per frame after the odometry (roll rate ~1 deg/frame)
+    odometry: bool = True          # carry the belief by the frame-to-frame roll (else: by diffusion alone)
 
     def __post_init__(self):
         for name in ("sharpness", "diffusion_deg"):
@@ -57,30 +60,37 @@ def subbin_peak(c: np.ndarray) -> float:
     return float(m + (0.5 * (l - r) / den if den < 0 else 0.0))
 
 
-def circular_shift(b: np.ndarray, shift_bins: float) -> np.ndarray:
-    """b: [M] -> b moved by shift_bins (fractional: linear interpolation), circularly: out[i] = b[i - shift]."""
-    M = len(b)
-    i = (np.arange(M) - shift_bins) % M
-    i0 = np.floor(i).astype(int)
-    f = i - i0
-    return (1 - f) * b[i0 % M] + f * b[(i0 + 1) % M]
-
-
 class RollFilter:
     """Stateful: `update` once per frame with the selected anchor's correlation curve; `reset` per video."""
 
     def __init__(self, angles: int, conf: RollFilterConfig = RollFilterConfig()):
         """angles: bins of the match's correlation curve (PhotometricConfig.angles)."""
         self.angles, self.conf = angles, conf
-        d = np.minimum(np.arange(angles), angles - np.arange(angles)) * (360.0 / angles)
-        kernel = np.exp(-0.5 * (d / conf.diffusion_deg) ** 2)
-        self._kernel_f = np.fft.rfft(kernel / kernel.sum())        # circular convolution by one product
+        self._freq = np.arange(angles // 2 + 1)
+        # The wrapped Gaussian's spectrum: exp(-k^2 sigma^2 / 2) at frequency k (cycles per turn).
+        self._diffusion_f = np.exp(-0.5 * (self._freq * np.radians(conf.diffusion_deg)) ** 2)
         self.reset()
 
     def reset(self) -> None:
+        """Forget the video: no belief, no previous anchor or frame."""
         self.belief: np.ndarray | None = None    # [M] over the roll relative to self.R_anchor
         self.R_anchor: np.ndarray | None = None  # [3, 3] the previous frame's selected anchor rotation
         self.Q_prev: np.ndarray | None = None    # [R, M] the previous frame's ring descriptor
+
+    def state(self) -> tuple:
+        """What update() moves on (its arrays are replaced, never changed in place): for restore()."""
+        return self.belief, self.R_anchor, self.Q_prev
+
+    def restore(self, state: tuple) -> None:
+        self.belief, self.R_anchor, self.Q_prev = state
+
+    def predict(self, belief: np.ndarray, turn: float) -> np.ndarray:
+        """belief: [M] over the roll (roll_of_shift's bins) -> [M] the belief of a camera turned by `turn`
+        rad about its axis, diffused by G_sigma: one product over its spectrum."""
+        M = self.angles
+        shift = -turn * M / (2 * np.pi)   # roll_of_shift: a roll of +turn is a shift of -turn M / (2 pi) bins
+        F = np.fft.rfft(belief) * np.exp(-2j * np.pi * self._freq * shift / M) * self._diffusion_f
+        return np.maximum(np.fft.irfft(F, M), 0.0)   # a sharp belief rings a little below 0
 
     def frame_roll(self, Q: np.ndarray) -> float:
         """Q: [R, M] this frame's ring descriptor -> the camera's roll (rad) since the previous frame's
@@ -102,10 +112,7 @@ class RollFilter:
         else:
             # The previous roll theta (rel. R_prev) as a roll rel. R_anchor: theta + alpha (+ the frame's turn).
             alpha = twist_about_z(R_anchor.T @ self.R_anchor)
-            turn = alpha + (self.frame_roll(Q) if self.conf.odometry else 0.0)
-            # roll_of_shift: roll = -2 pi m / M, so a roll of +turn is a shift of -turn M / (2 pi) bins.
-            prior = circular_shift(self.belief, -turn * M / (2 * np.pi))
-            prior = np.maximum(np.fft.irfft(np.fft.rfft(prior) * self._kernel_f, M), 0.0)
+            prior = self.predict(self.belief, alpha + (self.frame_roll(Q) if self.conf.odometry else 0.0))
         shaded = bool(np.any(corr != 0) and np.all(np.isfinite(corr)))
         b = prior * np.exp(self.conf.sharpness * (corr - corr.max())) if shaded else prior
         self.belief = b / b.sum() if b.sum() > 0 else np.full(M, 1.0 / M)

@@ -25,7 +25,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from gabl_core.geometry import rotation_angle_deg  # noqa: E402
 from gabl_core.prior.bundle import PriorBundle  # noqa: E402
 from gabl_core.runtime import Localizer, prepare_image  # noqa: E402
-from gabl_core.runtime.photometric import best_roll  # noqa: E402
 from gabl_core.runtime.roll_filter import RollFilter, RollFilterConfig, twist_about_z  # noqa: E402
 from training.data import find_cases, read_frames  # noqa: E402
 
@@ -33,29 +32,31 @@ from training.data import find_cases, read_frames  # noqa: E402
 def record(case: Path, model, threads: int) -> dict[str, np.ndarray]:
     rgb, T_gt = read_frames(case)
     b = PriorBundle.load(case / "prior.npz")
-    loc = Localizer(model, b, threads=threads, roll_filter=RollFilterConfig(enabled=False))
-    ks, corr, Q = [], [], []
+    loc = Localizer(model, b, threads=threads)    # the roll filter off: each frame's own roll
+    ks, corr, Q, R_det = [], [], [], []
     for frame in rgb:
         img = prepare_image(np.asarray(frame), loc.input_size)
         r = loc.step(img)
         q, c = loc.photometric.correlate(img, loc.intrinsics)
-        ks.append(r.anchor), corr.append(c[r.anchor]), Q.append(q)
+        ks.append(r.anchor), corr.append(c[r.anchor]), Q.append(q), R_det.append(r.T_detect[:3, :3])
     k = np.array(ks)
-    return {"R_anchor": b.anchor_poses[k, :3, :3], "corr": np.stack(corr), "Q": np.stack(Q), "R_gt": T_gt[:, :3, :3]}
+    return {"R_anchor": b.anchor_poses[k, :3, :3], "corr": np.stack(corr), "Q": np.stack(Q), "R_gt": T_gt[:, :3, :3],
+            "R_detect": np.stack(R_det)}
 
 
-def rot_err(R_anchor, rolls, R_gt) -> float:
-    R = R_anchor @ Rotation.from_rotvec(np.stack([0 * rolls, 0 * rolls, np.nan_to_num(rolls)], 1)).as_matrix()
-    return float(rotation_angle_deg(R, R_gt).mean())
+def rot_err(rec: dict, rolls: np.ndarray) -> float:
+    """Detected ATE_rot (deg) with the selected anchors turned by rolls [N]; where a roll is NaN (no shading
+    yet), the runtime's own detected rotation (the fine offset's), as the Localizer does."""
+    turned = rec["R_anchor"] @ Rotation.from_rotvec(np.nan_to_num(rolls)[:, None] * [0.0, 0.0, 1.0]).as_matrix()
+    R = np.where(np.isnan(rolls)[:, None, None], rec["R_detect"], turned)
+    return float(rotation_angle_deg(R, rec["R_gt"]).mean())
 
 
 def score(rec: dict, conf: RollFilterConfig | None) -> float:
-    if conf is None:   # each frame's own roll
-        rolls = best_roll(rec["corr"])[1]
-    else:
-        f = RollFilter(rec["corr"].shape[1], conf)
-        rolls = np.array([f.update(c, R, q) for c, R, q in zip(rec["corr"], rec["R_anchor"], rec["Q"])])
-    return rot_err(rec["R_anchor"], rolls, rec["R_gt"])
+    if conf is None:   # each frame's own roll: the runtime as shipped
+        return float(rotation_angle_deg(rec["R_detect"], rec["R_gt"]).mean())
+    f = RollFilter(rec["corr"].shape[1], conf)
+    return rot_err(rec, np.array([f.update(c, R, q) for c, R, q in zip(rec["corr"], rec["R_anchor"], rec["Q"])]))
 
 
 def main() -> None:
@@ -80,7 +81,7 @@ def main() -> None:
             for name, conf in confs.items():
                 per[name].append(score(rec, conf))
             ceiling = np.array([twist_about_z(Ra.T @ Rg) for Ra, Rg in zip(rec["R_anchor"], rec["R_gt"])])
-            per["best roll (ceiling)"].append(rot_err(rec["R_anchor"], ceiling, rec["R_gt"]))
+            per["best roll (ceiling)"].append(rot_err(rec, ceiling))
             print(f"{data.name}/{case.name}: " + ", ".join(f"{n} {v[-1]:.1f}" for n, v in per.items()), flush=True)
         for name, v in per.items():
             table.setdefault(name, []).append(float(np.mean(v)))
