@@ -63,6 +63,9 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
                                (0.01, 1000.0)),
     "anchor_filter_jump_prob": (AnchorFilterConfig.jump_prob,
                                 "anchor filter: per-frame chance the scope is anywhere (recovery)", (1e-6, 1.0)),
+    "anchor_filter_spread_covariance": (AnchorFilterConfig.spread_covariance,
+                                        "published covariance: add the anchor belief's spread about the detected "
+                                        "position to the heads' variance (false: the heads' alone)", None),
     "photometric_weight": (PhotometricConfig.weight, "weight of the photometric match (the frame's shading against "
                                                      "each anchor's depth map) added to the model's anchor logits "
                                                      "(0 = off: the model alone)", (0.0, 100.0)),
@@ -201,7 +204,8 @@ def _load_node_class():
                                                  slope_mm=float(p["fusion_slope_mm"])),
                              anchor_filter=AnchorFilterConfig(enabled=bool(p["anchor_filter"]),
                                                               sigma_mm=float(p["anchor_filter_sigma_mm"]),
-                                                              jump_prob=float(p["anchor_filter_jump_prob"])),
+                                                              jump_prob=float(p["anchor_filter_jump_prob"]),
+                                                              spread_covariance=bool(p["anchor_filter_spread_covariance"])),
                              photometric=PhotometricConfig(weight=float(p["photometric_weight"]),
                                                            roll=bool(p["photometric_roll"])))
 

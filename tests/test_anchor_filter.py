@@ -73,6 +73,18 @@ def test_without_a_previous_belief_it_is_the_argmax():
         assert f.update(x) == int(x.argmax())
 
 
+def test_the_spread_is_large_when_the_belief_is_split_between_branches():
+    """spread(): sum_j b_j (p_j - c)(p_j - c)^T. A belief on one anchor, about it: 0; split evenly between
+    the two branch tips (12 mm apart in x), about one of them: 0.5 * 12^2 along x, nothing across."""
+    f = AnchorFilter(POS, EDGES)
+    f.update(logits_for(4, strength=50.0))
+    assert np.allclose(f.spread(POS, POS[4]), 0.0, atol=1e-12)
+    f.belief = np.zeros(len(POS))
+    f.belief[[4, 6]] = 0.5
+    S = f.spread(POS, POS[4])
+    assert S[0, 0] == pytest.approx(72.0) and np.allclose(S[1:, :], 0) and np.allclose(S[:, 1:], 0)
+
+
 @pytest.mark.parametrize("bad", [dict(sigma_mm=0.0), dict(sigma_mm=float("nan")), dict(jump_prob=0.0),
                                  dict(jump_prob=1.5), dict(likelihood_power=-1.0)])
 def test_bad_numbers_are_refused_by_name(bad):

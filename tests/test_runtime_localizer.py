@@ -11,7 +11,7 @@ import runtime_fixtures as fx  # noqa: E402
 
 from gabl_core.errors import BundleError, ModelError  # noqa: E402
 from gabl_core.geometry import make_pose, matrix_from_rot6d, rotation_from_offset6d  # noqa: E402
-from gabl_core.runtime import FusionConfig, Localizer, PhotometricConfig, prepare_image  # noqa: E402
+from gabl_core.runtime import AnchorFilterConfig, FusionConfig, Localizer, PhotometricConfig, prepare_image  # noqa: E402
 from gabl_core.runtime.preprocess import ImageError  # noqa: E402
 
 
@@ -46,7 +46,9 @@ def test_fine_offsets_are_relative_to_the_reference_frames(tmp_path):
 
 def test_decode_follows_the_contract(model_dir):
     bundle = fx.make_bundle()
-    loc = Localizer(model_dir, bundle, fusion=FusionConfig(base_mm=100.0), photometric=FINE_ROT)   # always agree -> detect
+    # always agree -> detect; the heads' variances alone (no belief spread: its own test)
+    loc = Localizer(model_dir, bundle, fusion=FusionConfig(base_mm=100.0), photometric=FINE_ROT,
+                    anchor_filter=AnchorFilterConfig(spread_covariance=False))
     assert loc.input_size == (fx.INPUT, fx.INPUT) and loc.intrinsics.width == fx.INPUT
     fine = make_pose(rotation_from_offset6d(fx.FINE_VEC[3:]), fx.FINE_VEC[:3] * 10.0)
     # the fixture's shrunken columns: Gram-Schmidt would decode another rotation
@@ -218,7 +220,6 @@ def test_bench_dir_times_an_export(model_dir):
 def test_anchor_filter_smooths_the_models_argmax_and_can_be_switched_off(model_dir):
     """The filter picks the anchor (StepResult.anchor), the model's own argmax is kept beside it
     (anchor_model, T_detect_model); both decode with the same fine offset. Off: the paper's argmax."""
-    from gabl_core.runtime import AnchorFilterConfig
     bundle = fx.make_bundle()
     fine = make_pose(rotation_from_offset6d(fx.FINE_VEC[3:]), fx.FINE_VEC[:3] * 10.0)
     # the tiny model's argmax: anchor 6 for a grey frame, 3 (14 mm away along the tree) for a black one
@@ -280,6 +281,23 @@ def test_the_photometric_roll_turns_the_selected_anchor(model_dir):
     assert np.allclose(rolled.step(grey).T_detect, plain.step(grey).T_detect)
 
 
+def test_the_belief_spread_is_added_to_the_detected_covariance(model_dir):
+    """AnchorFilterConfig.spread_covariance: a detected frame's translation covariance is the fine head's
+    plus the anchor belief's spread about the detected position; the rotation block is unchanged. On by
+    default; off, the fine head's alone."""
+    bundle = fx.make_bundle()
+    plain = Localizer(model_dir, bundle, anchor_filter=AnchorFilterConfig(spread_covariance=False))
+    spread = Localizer(model_dir, bundle)
+    assert spread.anchor_filter.conf.spread_covariance
+    for rgb in frames(3, seed=7):
+        p, s = plain.step(rgb), spread.step(rgb)
+        assert np.allclose(p.T_ct_cam, s.T_ct_cam)
+        if s.mode == "detect":
+            S = spread.anchor_filter.spread(bundle.anchor_positions, s.T_detect[:3, 3])
+            assert np.trace(S) > 0 and np.allclose(s.covariance[:3, :3], p.covariance[:3, :3] + S)
+            assert np.allclose(s.covariance[3:, 3:], p.covariance[3:, 3:])
+
+
 def test_the_roll_filter_turns_the_anchor_by_the_filtered_roll(model_dir):
     """RollFilterConfig(enabled=True): the detected rotation is the selected anchor's turned by the roll
     filter's roll, fed with the match's curve of that anchor; reset() forgets it, and a frame that fails
@@ -324,7 +342,8 @@ def test_two_log_variance_export_gives_translation_and_rotation_variances(tmp_pa
     out = export_model(model, tmp_path / "lv2")
     from gabl_core.runtime.onnx_model import load_model
     info = load_model(out)[2]
-    loc = Localizer(out, fx.make_bundle(num_anchors=20, depth=info.depth_size[0]))
+    loc = Localizer(out, fx.make_bundle(num_anchors=20, depth=info.depth_size[0]),
+                    anchor_filter=AnchorFilterConfig(spread_covariance=False))   # the heads alone
     first = loc.step(prepare_image(np.zeros((*loc.input_size, 3), np.uint8), loc.input_size))
     assert first.mode == "detect"
     assert np.allclose(np.diag(first.covariance), [np.exp(-1.0) / 3 * 100] * 3 + [np.exp(0.5) / 4] * 3, rtol=1e-5)

@@ -31,6 +31,7 @@ class AnchorFilterConfig:
                                      # per frame at 30 Hz; the slack covers dropped frames and anchor spacing)
     jump_prob: float = 0.01          # per-frame chance that the scope is anywhere (recovery from a wrong lock)
     likelihood_power: float = 1.0    # temper the model's softmax (it already pools W frames)
+    spread_covariance: bool = True   # add the belief's spread about the detected position to its covariance
 
     def __post_init__(self):
         if not (np.isfinite(self.sigma_mm) and self.sigma_mm > 0):
@@ -93,3 +94,9 @@ class AnchorFilter:
             b = likelihood * ((1.0 - jump) * (self.motion @ self.belief) + jump / len(likelihood))
         self.belief = b / b.sum()    # > 0: the prior is, and the softmax's largest entry is >= 1 / K
         return int(self.belief.argmax())
+
+    def spread(self, positions: np.ndarray, centre: np.ndarray) -> np.ndarray:
+        """positions: [K, 3] mm (the anchors'), centre: [3] mm -> [3, 3] mm^2, sum_j b_j (p_j - c)(p_j - c)^T:
+        how far the belief reaches from the estimate (large when it is split between branches)."""
+        d = np.asarray(positions, np.float64) - np.asarray(centre, np.float64)
+        return (d * self.belief[:, None]).T @ d
