@@ -151,6 +151,7 @@ def _load_node_class():
             self._path_period_ns = round(1e9 / float(p["path_rate_hz"]))
             self._path_stamp: int | None = None   # image stamp of the last published path
             self._mode, self._tau, self._branch = "-", float(p["fusion_base_mm"]), None
+            self._sigma_mm = float("nan")   # the last pose's position sigma per axis (covariance)
             self._create_io(p)
             self._worker = threading.Thread(target=self._work, name="gabl-inference", daemon=True)
             self._worker.start()
@@ -390,6 +391,7 @@ def _load_node_class():
                 child = camera_frame(self.p["camera_frame_id"], image_frame_id)
                 self.tf.sendTransform(cv.transform_stamped(res.T_ct_cam, stamp, fid, child))
             self._mode, self._tau = res.mode, res.threshold_mm
+            self._sigma_mm = float(np.sqrt(np.trace(res.covariance[:3, :3]) / 3.0))
             if res.branch != self._branch:
                 self._branch = res.branch
                 self._publish_branch_marker()
@@ -411,6 +413,8 @@ def _load_node_class():
                       "lost_in_transport": s.lost,
                       "mode": self._mode,
                       "threshold_mm": f"{self._tau:.2f}",
+                      # how far off the last pose may be: large when the anchor belief is split between branches
+                      "position_sigma_mm": f"{self._sigma_mm:.2f}",
                       "branch": "" if self._branch is None else str(self._branch)}
             st.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
             arr = DiagnosticArray(status=[st])

@@ -191,6 +191,9 @@ def test_outputs_match_offline_runtime(node, client, assets):
     assert client.wait(lambda: len(client.covs) >= n0 + 20 and len(client.branches) >= n0 + 20)
     cov = np.asarray(client.covs[-1].pose.covariance).reshape(6, 6)
     assert np.all(np.diag(cov) > 0) and cov[0, 0] < 1.0    # m^2
+    # the diagnostics name the last pose's position sigma (mm per axis) from that covariance
+    sigma = 1e3 * np.sqrt(np.trace(cov[:3, :3]) / 3)
+    assert client.wait(lambda: abs(float(client.diag.get("position_sigma_mm", "nan")) - sigma) < 0.01, 3), client.diag
     assert client.branches[-1] in {"trachea", "right main bronchus", "left main bronchus"}
     assert client.wait(lambda: client.paths and 0 < len(client.paths[-1].poses) <= 50)
     assert client.wait(lambda: client.markers, 5), "no latched markers"
