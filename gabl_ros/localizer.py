@@ -19,6 +19,7 @@ import numpy as np
 
 from gabl_core.errors import GablError
 from gabl_core.runtime.anchor_filter import AnchorFilterConfig
+from gabl_core.runtime.covariance import CovarianceConfig
 from gabl_core.runtime.photometric import PhotometricConfig
 from gabl_core.runtime.fusion import FusionConfig
 
@@ -63,9 +64,12 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
                                (0.01, 1000.0)),
     "anchor_filter_jump_prob": (AnchorFilterConfig.jump_prob,
                                 "anchor filter: per-frame chance the scope is anywhere (recovery)", (1e-6, 1.0)),
-    "anchor_filter_spread_covariance": (AnchorFilterConfig.spread_covariance,
-                                        "published covariance: add the anchor belief's spread about the detected "
-                                        "position to the heads' variance (false: the heads' alone)", None),
+    "covariance_spread": (CovarianceConfig.spread, "published covariance: add the anchor belief's spread about "
+                                                   "the detected position to the heads' variance (with "
+                                                   "anchor_filter; false: the heads' alone)", None),
+    "covariance_translation_scale": (CovarianceConfig.translation_scale,
+                                     "published covariance: multiply its translation block by this (calibration; "
+                                     "8 was the best on the validation airways)", (1e-3, 1e6)),
     "photometric_weight": (PhotometricConfig.weight, "weight of the photometric match (the frame's shading against "
                                                      "each anchor's depth map) added to the model's anchor logits "
                                                      "(0 = off: the model alone)", (0.0, 100.0)),
@@ -205,8 +209,9 @@ def _load_node_class():
                                                  slope_mm=float(p["fusion_slope_mm"])),
                              anchor_filter=AnchorFilterConfig(enabled=bool(p["anchor_filter"]),
                                                               sigma_mm=float(p["anchor_filter_sigma_mm"]),
-                                                              jump_prob=float(p["anchor_filter_jump_prob"]),
-                                                              spread_covariance=bool(p["anchor_filter_spread_covariance"])),
+                                                              jump_prob=float(p["anchor_filter_jump_prob"])),
+                             covariance=CovarianceConfig(spread=bool(p["covariance_spread"]),
+                                                         translation_scale=float(p["covariance_translation_scale"])),
                              photometric=PhotometricConfig(weight=float(p["photometric_weight"]),
                                                            roll=bool(p["photometric_roll"])))
 
@@ -413,7 +418,8 @@ def _load_node_class():
                       "lost_in_transport": s.lost,
                       "mode": self._mode,
                       "threshold_mm": f"{self._tau:.2f}",
-                      # how far off the last pose may be: large when the anchor belief is split between branches
+                      # the last pose's RMS sigma over x, y, z, sqrt(trace / 3) of its covariance (mm): large
+                      # when the anchor belief is split between branches
                       "position_sigma_mm": f"{self._sigma_mm:.2f}",
                       "branch": "" if self._branch is None else str(self._branch)}
             st.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]

@@ -11,7 +11,9 @@ import runtime_fixtures as fx  # noqa: E402
 
 from gabl_core.errors import BundleError, ModelError  # noqa: E402
 from gabl_core.geometry import make_pose, matrix_from_rot6d, rotation_from_offset6d  # noqa: E402
-from gabl_core.runtime import AnchorFilterConfig, FusionConfig, Localizer, PhotometricConfig, prepare_image  # noqa: E402
+from gabl_core.runtime import AnchorFilterConfig, CovarianceConfig, FusionConfig, Localizer, PhotometricConfig, prepare_image  # noqa: E402
+
+HEADS_ONLY = CovarianceConfig(spread=False, translation_scale=1.0)   # the heads' variances as the contract gives them
 from gabl_core.runtime.preprocess import ImageError  # noqa: E402
 
 
@@ -46,9 +48,8 @@ def test_fine_offsets_are_relative_to_the_reference_frames(tmp_path):
 
 def test_decode_follows_the_contract(model_dir):
     bundle = fx.make_bundle()
-    # always agree -> detect; the heads' variances alone (no belief spread: its own test)
-    loc = Localizer(model_dir, bundle, fusion=FusionConfig(base_mm=100.0), photometric=FINE_ROT,
-                    anchor_filter=AnchorFilterConfig(spread_covariance=False))
+    # always agree -> detect; the heads' variances alone (the spread and the scale: their own test)
+    loc = Localizer(model_dir, bundle, fusion=FusionConfig(base_mm=100.0), photometric=FINE_ROT, covariance=HEADS_ONLY)
     assert loc.input_size == (fx.INPUT, fx.INPUT) and loc.intrinsics.width == fx.INPUT
     fine = make_pose(rotation_from_offset6d(fx.FINE_VEC[3:]), fx.FINE_VEC[:3] * 10.0)
     # the fixture's shrunken columns: Gram-Schmidt would decode another rotation
@@ -70,7 +71,8 @@ def test_decode_follows_the_contract(model_dir):
 
 
 def test_tracking_composes_offsets_and_adds_variance(model_dir):
-    loc = Localizer(model_dir, fx.make_bundle(), fusion=FusionConfig(base_mm=0.0, slope_mm=0.0))  # always track
+    loc = Localizer(model_dir, fx.make_bundle(), fusion=FusionConfig(base_mm=0.0, slope_mm=0.0),  # always track
+                    covariance=HEADS_ONLY)
     first = loc.step(frames(1)[0])
     assert first.mode == "detect"
     cov = first.covariance
@@ -281,21 +283,28 @@ def test_the_photometric_roll_turns_the_selected_anchor(model_dir):
     assert np.allclose(rolled.step(grey).T_detect, plain.step(grey).T_detect)
 
 
-def test_the_belief_spread_is_added_to_the_detected_covariance(model_dir):
-    """AnchorFilterConfig.spread_covariance: a detected frame's translation covariance is the fine head's
-    plus the anchor belief's spread about the detected position; the rotation block is unchanged. On by
-    default; off, the fine head's alone."""
+def test_the_published_covariance_adds_the_belief_spread_and_one_scale(model_dir):
+    """CovarianceConfig (defaults: spread on, translation x 8): a detected frame's translation covariance is
+    (the fine head's + the anchor belief's spread about the detected position) x 8; a tracked frame's is
+    (the previous one's + the tracker's) x 8, the spread not added again; the rotation block is the heads'.
+    Positive definite and symmetric throughout; the poses are the same."""
     bundle = fx.make_bundle()
-    plain = Localizer(model_dir, bundle, anchor_filter=AnchorFilterConfig(spread_covariance=False))
-    spread = Localizer(model_dir, bundle)
-    assert spread.anchor_filter.conf.spread_covariance
-    for rgb in frames(3, seed=7):
-        p, s = plain.step(rgb), spread.step(rgb)
-        assert np.allclose(p.T_ct_cam, s.T_ct_cam)
-        if s.mode == "detect":
-            S = spread.anchor_filter.spread(bundle.anchor_positions, s.T_detect[:3, 3])
-            assert np.trace(S) > 0 and np.allclose(s.covariance[:3, :3], p.covariance[:3, :3] + S)
-            assert np.allclose(s.covariance[3:, 3:], p.covariance[3:, 3:])
+    assert CovarianceConfig() == CovarianceConfig(spread=True, translation_scale=8.0)
+    fusion = FusionConfig(base_mm=0.0, slope_mm=0.0)          # detect the first frame, track the rest
+    plain = Localizer(model_dir, bundle, fusion=fusion, covariance=HEADS_ONLY)
+    shipped = Localizer(model_dir, bundle, fusion=fusion)
+    S0 = None
+    for i, rgb in enumerate(frames(4, seed=7)):
+        p, s = plain.step(rgb), shipped.step(rgb)
+        assert np.allclose(p.T_ct_cam, s.T_ct_cam) and p.mode == s.mode == ("detect" if i == 0 else "track")
+        if i == 0:
+            S0 = shipped.anchor_filter.spread(bundle.anchor_positions, s.T_detect[:3, 3])
+            assert np.trace(S0) > 0
+        assert np.allclose(s.covariance[:3, :3], 8.0 * (p.covariance[:3, :3] + S0))
+        assert np.allclose(s.covariance[3:, 3:], p.covariance[3:, 3:]) and not s.covariance[:3, 3:].any()
+        assert np.array_equal(s.covariance, s.covariance.T) and np.linalg.eigvalsh(s.covariance).min() > 0
+    with pytest.raises(ValueError, match="translation_scale"):
+        CovarianceConfig(translation_scale=0.0)
 
 
 def test_the_roll_filter_turns_the_anchor_by_the_filtered_roll(model_dir):
@@ -343,13 +352,13 @@ def test_two_log_variance_export_gives_translation_and_rotation_variances(tmp_pa
     from gabl_core.runtime.onnx_model import load_model
     info = load_model(out)[2]
     loc = Localizer(out, fx.make_bundle(num_anchors=20, depth=info.depth_size[0]),
-                    anchor_filter=AnchorFilterConfig(spread_covariance=False))   # the heads alone
+                    covariance=HEADS_ONLY)
     first = loc.step(prepare_image(np.zeros((*loc.input_size, 3), np.uint8), loc.input_size))
     assert first.mode == "detect"
     assert np.allclose(np.diag(first.covariance), [np.exp(-1.0) / 3 * 100] * 3 + [np.exp(0.5) / 4] * 3, rtol=1e-5)
 
 
 def test_a_log_variance_count_off_the_contract_is_a_model_error():
-    from gabl_core.runtime.localizer import covariance_from_logvar
+    from gabl_core.runtime.covariance import covariance_from_logvar
     with pytest.raises(ModelError, match="1 or 2"):
         covariance_from_logvar(np.zeros(3, np.float32), 10.0)

@@ -31,7 +31,6 @@ class AnchorFilterConfig:
                                      # per frame at 30 Hz; the slack covers dropped frames and anchor spacing)
     jump_prob: float = 0.01          # per-frame chance that the scope is anywhere (recovery from a wrong lock)
     likelihood_power: float = 1.0    # temper the model's softmax (it already pools W frames)
-    spread_covariance: bool = True   # add the belief's spread about the detected position to its covariance
 
     def __post_init__(self):
         if not (np.isfinite(self.sigma_mm) and self.sigma_mm > 0):
@@ -95,8 +94,10 @@ class AnchorFilter:
         self.belief = b / b.sum()    # > 0: the prior is, and the softmax's largest entry is >= 1 / K
         return int(self.belief.argmax())
 
-    def spread(self, positions: np.ndarray, centre: np.ndarray) -> np.ndarray:
-        """positions: [K, 3] mm (the anchors'), centre: [3] mm -> [3, 3] mm^2, sum_j b_j (p_j - c)(p_j - c)^T:
-        how far the belief reaches from the estimate (large when it is split between branches)."""
-        d = np.asarray(positions, np.float64) - np.asarray(centre, np.float64)
-        return (d * self.belief[:, None]).T @ d
+    def spread(self, points: np.ndarray, centre: np.ndarray) -> np.ndarray:
+        """points: [K, 3] mm, one per anchor (what the scope's position would be were it anchor j), centre:
+        [3] mm -> [3, 3] mm^2, sum_j b_j (p_j - c)(p_j - c)^T, symmetric: how far the belief reaches from
+        the estimate (large when it is split between branches)."""
+        d = np.asarray(points, np.float64) - np.asarray(centre, np.float64)
+        S = (d * self.belief[:, None]).T @ d
+        return 0.5 * (S + S.T)   # exactly symmetric: the product is not, by an ulp

@@ -22,6 +22,7 @@ from ..model.posevec import pose_from_offset_vector, pose_vector   # numpy only:
 from ..prior.anchors import fine_frames
 from ..prior.bundle import PriorBundle
 from .anchor_filter import AnchorFilter, AnchorFilterConfig
+from .covariance import CovarianceConfig, covariance_from_logvar, scale_translation
 from .fusion import Fusion, FusionConfig
 from .onnx_model import ModelInfo, load_model, zeros_state
 from .photometric import PhotometricConfig, PhotometricMatch, best_roll
@@ -32,7 +33,7 @@ from .roll_filter import RollFilter, RollFilterConfig
 @dataclass
 class StepResult:
     """One frame's output. Poses are T_ct_cam [4, 4] in mm; covariance [6, 6] over (x y z rx ry rz)
-    in mm^2 / rad^2 (the ROS boundary converts to m^2)."""
+    in mm^2 / rad^2, as published (covariance.py; the ROS boundary converts to m^2)."""
     T_ct_cam: np.ndarray
     mode: str                 # "detect" | "track": which pose the fusion rule output
     threshold_mm: float       # the fusion threshold tau this frame was decided with
@@ -50,24 +51,6 @@ class StepResult:
     latency_ms: float         # model + decode + fusion time of this step
 
 
-def covariance_from_logvar(logvar, scale_mm: float) -> np.ndarray:
-    """[6, 6] diagonal covariance from a head's log-variance: [1] over its 9-d pose vector, or [2] for
-    its translation and rotation apart (ModelConf.logvar_parts).
-
-    The loss (losses.uncertainty_mse) makes exp(logvar) the expected squared error summed over the part's
-    numbers. Per axis, with the same variance sigma^2 on each: 3 sigma^2 for the translation (in units of
-    scale_mm -> sigma^2 scale^2 mm^2 per axis) and 4 sigma^2 for a small rotation (rotation w moves the two
-    6D columns by |w|^2 + w_z^2, so sigma^2 rad^2 per axis); with one log variance, 7 sigma^2 for both.
-    """
-    lv = np.asarray(logvar, np.float64).reshape(-1)
-    if len(lv) not in (1, 2):
-        raise ModelError(f"a pose head returned {len(lv)} log variances; the contract has 1 or 2",
-                         "re-export the model with this version's `gabl export`")
-    e = np.exp(np.clip(lv, -30.0, 30.0))
-    var_t, var_r = (e[0] / 7.0, e[0] / 7.0) if len(e) == 1 else (e[0] / 3.0, e[1] / 4.0)
-    return np.diag([var_t * scale_mm ** 2] * 3 + [var_r] * 3)
-
-
 class Localizer:
     """One patient's causal localizer: step() per frame, reset() for a new procedure. Not thread-safe:
     call both from one thread (the node's inference worker; its ~/reset only sets a flag for it)."""
@@ -75,17 +58,19 @@ class Localizer:
     def __init__(self, model_dir: str | Path | None, bundle: PriorBundle, threads: int = 2,
                  fusion: FusionConfig = FusionConfig(), anchor_filter: AnchorFilterConfig = AnchorFilterConfig(),
                  photometric: PhotometricConfig = PhotometricConfig(),
-                 roll_filter: RollFilterConfig = RollFilterConfig()):
+                 roll_filter: RollFilterConfig = RollFilterConfig(), covariance: CovarianceConfig = CovarianceConfig()):
         """model_dir: folder with anchor_encoder.onnx + frame_step.onnx (None: the shipped model);
         anchor_filter: the Bayes filter over the anchor tree (anchor_filter.py; enabled=False: the paper's argmax);
         photometric: the shading-vs-anchor-depth score added to the model's logits (photometric.py);
-        roll_filter: the match's roll integrated over frames (roll_filter.py; only with photometric.roll).
+        roll_filter: the match's roll integrated over frames (roll_filter.py; only with photometric.roll);
+        covariance: what the published covariance holds (covariance.py).
         Raises ModelError (missing / corrupt model) or BundleError (bundle made for another model)."""
         self.anchor_sess, self.frame_sess, self.info = load_model(model_dir, threads)
         info: ModelInfo = self.info
         bundle.check_compatible(info.depth_size, info.depth_intrinsics)
         self.bundle = bundle
         self.fusion = Fusion(fusion)
+        self.covariance = covariance
         self.anchor_filter = (AnchorFilter(bundle.anchor_positions, bundle.filter_edges(), anchor_filter)
                               if anchor_filter.enabled else None)
         self.photometric = (PhotometricMatch(bundle.anchor_depths, bundle.intrinsics, photometric)
@@ -198,7 +183,7 @@ class Localizer:
             if np.isfinite(r):
                 T_detect[:3, :3] = R_k @ Rotation.from_rotvec([0.0, 0.0, r]).as_matrix()
         cov_detect = covariance_from_logvar(out["fine_logvar"], info.fine_scale_mm)
-        if self.anchor_filter is not None and self.anchor_filter.conf.spread_covariance:
+        if self.anchor_filter is not None and self.covariance.spread:   # where else the scope could be
             cov_detect[:3, :3] += self.anchor_filter.spread(self.bundle.anchor_positions, T_detect[:3, 3])
         cov_offset = covariance_from_logvar(out["track_logvar"], info.track_scale_mm)
         if self.T_prev is None:
@@ -215,7 +200,8 @@ class Localizer:
         self.past_key, self.past_value = out["present_key"], out["present_value"]
         self.position += 1
         self.T_prev, self.cov_prev = T_out.copy(), cov
-        return StepResult(T_ct_cam=T_out, mode=mode, threshold_mm=float(tau), covariance=cov, anchor=k,
+        return StepResult(T_ct_cam=T_out, mode=mode, threshold_mm=float(tau),
+                          covariance=scale_translation(cov, self.covariance.translation_scale), anchor=k,
                           anchor_model=k_model, branch=branch, branch_name=name, T_detect=T_detect,
                           T_detect_model=T_detect_model, T_track=T_track, position=position,
                           latency_ms=1e3 * (time.perf_counter() - t0))

@@ -10,8 +10,9 @@ over `angles` bins of theta, the roll relative to the selected anchor k_t. The p
 into anchor k_t's roll by alpha_t, the twist about the optical axis between anchor k_{t-1} and k_t, and by
 delta_t, the roll the frame turned since the last (odometry: the best circular shift between the two
 frames' ring descriptors). G_sigma is a wrapped Gaussian of diffusion_deg per frame: the odometry's error
-and the tilt the shift does not see. The shift and G_sigma are one product over the belief's spectrum
-(exact for fractional shifts and for a sigma under one bin). The output is the belief's mode.
+and the tilt the shift does not see. The shift and G_sigma are one product over the belief's spectrum, so
+fractional shifts and a sigma under one bin need no interpolation (the band-limited shift: a sharp belief
+rings a little). The output is the belief's mode.
 
 Measured on the validation airways and not adopted: off by default (docs/model.md, "The roll filter").
 Cost per frame: three FFTs over [rings, angles] (the odometry) and two over [angles].
@@ -82,6 +83,7 @@ class RollFilter:
         return self.belief, self.R_anchor, self.Q_prev
 
     def restore(self, state: tuple) -> None:
+        """Put back what state() gave (a frame that failed after the filter moved on)."""
         self.belief, self.R_anchor, self.Q_prev = state
 
     def predict(self, belief: np.ndarray, turn: float) -> np.ndarray:

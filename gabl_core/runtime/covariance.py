@@ -1,0 +1,54 @@
+"""What the published covariance holds: the heads' predicted variances, the anchor belief's spread, and
+one calibration scale (docs/model.md, "The published covariance").
+
+The Localizer builds a detected frame's covariance from the fine head's log variance plus, with `spread`,
+the anchor filter's spread about the detected position (anchor_filter.AnchorFilter.spread); a tracked
+frame's is the previous output's plus the tracker's. `translation_scale` multiplies the translation block
+of what is published: the variances are overconfident, and c = 8 was the best single scale on the
+validation airways (docs/results/selection_val2.md, "Seventeenth session"). The rotation block is the
+heads' (not calibrated).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ModelError
+
+
+@dataclass(frozen=True)
+class CovarianceConfig:
+    """Numbers of the published covariance, chosen on val2 (docs/results/selection_val2.md)."""
+    spread: bool = True              # add the anchor belief's spread about the detected position (needs the filter)
+    translation_scale: float = 8.0   # x the translation block: the best single scale of the val2 pooled NLL
+
+    def __post_init__(self):
+        if not (np.isfinite(self.translation_scale) and self.translation_scale > 0):
+            raise ValueError(f"CovarianceConfig.translation_scale must be a finite number > 0, "
+                             f"got {self.translation_scale}")
+
+
+def covariance_from_logvar(logvar, scale_mm: float) -> np.ndarray:
+    """[6, 6] diagonal covariance from a head's log-variance: [1] over its 9-d pose vector, or [2] for
+    its translation and rotation apart (ModelConf.logvar_parts).
+
+    The loss (losses.uncertainty_mse) makes exp(logvar) the expected squared error summed over the part's
+    numbers. Per axis, with the same variance sigma^2 on each: 3 sigma^2 for the translation (in units of
+    scale_mm -> sigma^2 scale^2 mm^2 per axis) and 4 sigma^2 for a small rotation (rotation w moves the two
+    6D columns by |w|^2 + w_z^2, so sigma^2 rad^2 per axis); with one log variance, 7 sigma^2 for both.
+    """
+    lv = np.asarray(logvar, np.float64).reshape(-1)
+    if len(lv) not in (1, 2):
+        raise ModelError(f"a pose head returned {len(lv)} log variances; the contract has 1 or 2",
+                         "re-export the model with this version's `gabl export`")
+    e = np.exp(np.clip(lv, -30.0, 30.0))
+    var_t, var_r = (e[0] / 7.0, e[0] / 7.0) if len(e) == 1 else (e[0] / 3.0, e[1] / 4.0)
+    return np.diag([var_t * scale_mm ** 2] * 3 + [var_r] * 3)
+
+
+def scale_translation(cov: np.ndarray, scale: float) -> np.ndarray:
+    """cov: [6, 6] (x y z rx ry rz) -> a copy with the translation block [3, 3] (and its cross terms with the
+    rotation, scaled by sqrt(scale), so that the matrix stays positive definite) multiplied by scale."""
+    s = np.array([np.sqrt(scale)] * 3 + [1.0] * 3)
+    return cov * s[:, None] * s[None, :]
