@@ -12,9 +12,9 @@ import runtime_fixtures as fx  # noqa: E402
 from gabl_core.errors import BundleError, ModelError  # noqa: E402
 from gabl_core.geometry import make_pose, matrix_from_rot6d, rotation_from_offset6d  # noqa: E402
 from gabl_core.runtime import AnchorFilterConfig, CovarianceConfig, FusionConfig, Localizer, PhotometricConfig, prepare_image  # noqa: E402
+from gabl_core.runtime.preprocess import ImageError  # noqa: E402
 
 HEADS_ONLY = CovarianceConfig(spread=False, translation_scale=1.0)   # the heads' variances as the contract gives them
-from gabl_core.runtime.preprocess import ImageError  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -3,8 +3,8 @@ one calibration scale (docs/model.md, "The published covariance").
 
 The Localizer builds a detected frame's covariance from the fine head's log variance plus, with `spread`,
 the anchor filter's spread about the detected position (anchor_filter.AnchorFilter.spread); a tracked
-frame's is the previous output's plus the tracker's. `translation_scale` multiplies the translation block
-of what is published: the variances are overconfident, and c = 8 was the best single scale on the
+frame's is the previous frame's (unscaled) plus the tracker's. `translation_scale` multiplies the
+translation block of what is published, and only that: the variances are overconfident, and c = 8 was the best single scale on the
 validation airways (docs/results/selection_val2.md, "Seventeenth session"). The rotation block is the
 heads' (not calibrated).
 """
@@ -29,7 +29,7 @@ class CovarianceConfig:
                              f"got {self.translation_scale}")
 
 
-def covariance_from_logvar(logvar, scale_mm: float) -> np.ndarray:
+def covariance_from_logvar(logvar: np.ndarray, scale_mm: float) -> np.ndarray:
     """[6, 6] diagonal covariance from a head's log-variance: [1] over its 9-d pose vector, or [2] for
     its translation and rotation apart (ModelConf.logvar_parts).
 
@@ -48,7 +48,11 @@ def covariance_from_logvar(logvar, scale_mm: float) -> np.ndarray:
 
 
 def scale_translation(cov: np.ndarray, scale: float) -> np.ndarray:
-    """cov: [6, 6] (x y z rx ry rz) -> a copy with the translation block [3, 3] (and its cross terms with the
-    rotation, scaled by sqrt(scale), so that the matrix stays positive definite) multiplied by scale."""
-    s = np.array([np.sqrt(scale)] * 3 + [1.0] * 3)
-    return cov * s[:, None] * s[None, :]
+    """cov: [6, 6] (x y z rx ry rz) -> a copy with the translation block [3, 3] multiplied by scale (and its
+    cross terms with the rotation by sqrt(scale): D C D with D = diag(sqrt(scale) x 3, 1 x 3), positive
+    definite as C is)."""
+    out = np.array(cov, np.float64)
+    out[:3, :3] *= scale
+    out[:3, 3:] *= np.sqrt(scale)
+    out[3:, :3] *= np.sqrt(scale)
+    return out

@@ -191,7 +191,7 @@ class Localizer:
         else:
             T_track = self.T_prev @ pose_from_offset_vector(out["track_pose"].reshape(9), info.track_scale_mm)
         T_out, mode, tau = self.fusion.update(T_detect, None if self.T_prev is None else T_track)
-        # Tracking composes the previous output with an offset: their (isotropic) variances add.
+        # Tracking composes the previous output with an offset: their variances add.
         cov = cov_detect if mode == "detect" else self.cov_prev + cov_offset
         branch = int(self.bundle.tree.node_branch[self._nodes.query(T_out[:3, 3])[1]])
         b = self._branches.get(branch)
@@ -199,6 +199,7 @@ class Localizer:
         # The state moves on only now, all of it at once: a frame that fails above is lost whole.
         self.past_key, self.past_value = out["present_key"], out["present_value"]
         self.position += 1
+        # cov_prev stays unscaled: the published c (C_prev + Q) is what the calibration measured.
         self.T_prev, self.cov_prev = T_out.copy(), cov
         return StepResult(T_ct_cam=T_out, mode=mode, threshold_mm=float(tau),
                           covariance=scale_translation(cov, self.covariance.translation_scale), anchor=k,
