@@ -70,6 +70,9 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
     "covariance_translation_scale": (CovarianceConfig.translation_scale,
                                      "published covariance: multiply its translation block by this (calibration; "
                                      "8 was the best on the validation airways)", (1e-3, 1e6)),
+    "covariance_rotation_scale": (CovarianceConfig.rotation_scale,
+                                  "published covariance: multiply its rotation block by this (calibration; "
+                                  "4 was the best on the validation airways)", (1e-3, 1e6)),
     "photometric_weight": (PhotometricConfig.weight, "weight of the photometric match (the frame's shading against "
                                                      "each anchor's depth map) added to the model's anchor logits "
                                                      "(0 = off: the model alone)", (0.0, 100.0)),
@@ -211,7 +214,8 @@ def _load_node_class():
                                                               sigma_mm=float(p["anchor_filter_sigma_mm"]),
                                                               jump_prob=float(p["anchor_filter_jump_prob"])),
                              covariance=CovarianceConfig(spread=bool(p["covariance_spread"]),
-                                                         translation_scale=float(p["covariance_translation_scale"])),
+                                                         translation_scale=float(p["covariance_translation_scale"]),
+                                                         rotation_scale=float(p["covariance_rotation_scale"])),
                              photometric=PhotometricConfig(weight=float(p["photometric_weight"]),
                                                            roll=bool(p["photometric_roll"])))
 

@@ -1,12 +1,12 @@
 """What the published covariance holds: the heads' predicted variances, the anchor belief's spread, and
-one calibration scale (docs/model.md, "The published covariance").
+two calibration scales (docs/model.md, "The published covariance").
 
 The Localizer builds a detected frame's covariance from the fine head's log variance plus, with `spread`,
 the anchor filter's spread about the detected position (anchor_filter.AnchorFilter.spread); a tracked
 frame's is the previous frame's (unscaled) plus the tracker's. `translation_scale` multiplies the
-translation block of what is published, and only that: the variances are overconfident, and c = 8 was the best single scale on the
-validation airways (docs/results/selection_val2.md, "Seventeenth session"). The rotation block is the
-heads' (not calibrated).
+translation block of what is published, and only that: the variances are overconfident, and c = 8 was
+the best single scale on the validation airways (docs/results/selection_val2.md, "Seventeenth session").
+`rotation_scale` does the same for the rotation block (c = 4 on val2).
 """
 from __future__ import annotations
 
@@ -22,11 +22,13 @@ class CovarianceConfig:
     """Numbers of the published covariance, chosen on val2 (docs/results/selection_val2.md)."""
     spread: bool = True              # add the anchor belief's spread about the detected position (needs the filter)
     translation_scale: float = 8.0   # x the translation block: the best single scale of the val2 pooled NLL
+    rotation_scale: float = 4.0      # x the rotation block: likewise, for the rotation error
 
     def __post_init__(self):
-        if not (np.isfinite(self.translation_scale) and self.translation_scale > 0):
-            raise ValueError(f"CovarianceConfig.translation_scale must be a finite number > 0, "
-                             f"got {self.translation_scale}")
+        for name in ("translation_scale", "rotation_scale"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"CovarianceConfig.{name} must be a finite number > 0, got {v}")
 
 
 def covariance_from_logvar(logvar: np.ndarray, scale_mm: float) -> np.ndarray:
@@ -47,12 +49,13 @@ def covariance_from_logvar(logvar: np.ndarray, scale_mm: float) -> np.ndarray:
     return np.diag([var_t * scale_mm ** 2] * 3 + [var_r] * 3)
 
 
-def scale_translation(cov: np.ndarray, scale: float) -> np.ndarray:
-    """cov: [6, 6] (x y z rx ry rz) -> a copy with the translation block [3, 3] multiplied by scale (and its
-    cross terms with the rotation by sqrt(scale): D C D with D = diag(sqrt(scale) x 3, 1 x 3), positive
-    definite as C is)."""
+def scale_blocks(cov: np.ndarray, translation: float, rotation: float) -> np.ndarray:
+    """cov: [6, 6] (x y z rx ry rz) -> a copy with the translation block [3, 3] multiplied by `translation`,
+    the rotation block by `rotation`, and their cross terms by sqrt of both: D C D with
+    D = diag(sqrt(translation) x 3, sqrt(rotation) x 3), positive definite as C is."""
     out = np.array(cov, np.float64)
-    out[:3, :3] *= scale
-    out[:3, 3:] *= np.sqrt(scale)
-    out[3:, :3] *= np.sqrt(scale)
+    out[:3, :3] *= translation
+    out[3:, 3:] *= rotation
+    out[:3, 3:] *= np.sqrt(translation * rotation)
+    out[3:, :3] *= np.sqrt(translation * rotation)
     return out

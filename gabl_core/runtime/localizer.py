@@ -22,7 +22,7 @@ from ..model.posevec import pose_from_offset_vector, pose_vector   # numpy only:
 from ..prior.anchors import fine_frames
 from ..prior.bundle import PriorBundle
 from .anchor_filter import AnchorFilter, AnchorFilterConfig
-from .covariance import CovarianceConfig, covariance_from_logvar, scale_translation
+from .covariance import CovarianceConfig, covariance_from_logvar, scale_blocks
 from .fusion import Fusion, FusionConfig
 from .onnx_model import ModelInfo, load_model, zeros_state
 from .photometric import PhotometricConfig, PhotometricMatch, best_roll
@@ -202,7 +202,8 @@ class Localizer:
         # cov_prev stays unscaled: the published c (C_prev + Q) is what the calibration measured.
         self.T_prev, self.cov_prev = T_out.copy(), cov
         return StepResult(T_ct_cam=T_out, mode=mode, threshold_mm=float(tau),
-                          covariance=scale_translation(cov, self.covariance.translation_scale), anchor=k,
+                          covariance=scale_blocks(cov, self.covariance.translation_scale,
+                                                  self.covariance.rotation_scale), anchor=k,
                           anchor_model=k_model, branch=branch, branch_name=name, T_detect=T_detect,
                           T_detect_model=T_detect_model, T_track=T_track, position=position,
                           latency_ms=1e3 * (time.perf_counter() - t0))
