@@ -79,10 +79,17 @@ def test_evaluate_without_the_anchor_filter_detects_on_the_argmax(model_dir, dat
     assert result["photometric"]["weight"] == 2.0 and result["photometric"]["roll"] is False
     assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset), "--photometric-weight", "-1"]) == 2
     assert "weight must be a finite number >= 0" in capsys.readouterr().err
-    assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset), "--frames", "2",
-                 "--roll-filter", "--roll-sharpness", "0.5", "--no-roll-odometry", "--json"]) == 0
-    result = last_json(capsys.readouterr().out)["roll_filter"]
-    assert result["enabled"] is True and result["sharpness"] == 0.5 and result["odometry"] is False
+    runs = {}
+    for flag in ("--no-roll-filter", "--roll-filter"):
+        assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset), "--frames", "6", flag,
+                     "--roll-sharpness", "0.5", "--no-roll-odometry", "--json"]) == 0
+        runs[flag] = last_json(capsys.readouterr().out)
+    conf = runs["--roll-filter"]["roll_filter"]
+    assert conf["enabled"] is True and conf["sharpness"] == 0.5 and conf["odometry"] is False
+    # it reaches the Localizer: the detected rotation changes, the position does not
+    det = {f: {r["case"]: r for r in run["rows"] if r["estimate"] == "detect"} for f, run in runs.items()}
+    assert det["--roll-filter"]["mean"]["ATE_trans"] == det["--no-roll-filter"]["mean"]["ATE_trans"]
+    assert det["--roll-filter"]["mean"]["ATE_rot"] != det["--no-roll-filter"]["mean"]["ATE_rot"]
     assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset), "--roll-diffusion-deg", "0"]) == 2
     assert "diffusion_deg must be a finite number > 0" in capsys.readouterr().err
     assert gabl(["evaluate", "--model", str(model_dir), "--data", str(dataset), "--roll-filter",

@@ -18,7 +18,6 @@ learning). The mean row pools all frames.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path

@@ -74,12 +74,16 @@ def record(case: Path, model, threads: int) -> dict[str, np.ndarray]:
 
 def nll(e: np.ndarray, C: np.ndarray) -> np.ndarray:
     """e: [N, 3], C: [N, 3, 3] -> [N] Gaussian negative log-likelihood (nats)."""
-    m = np.einsum("ni,nij,nj->n", e, np.linalg.inv(C), e)
-    return 0.5 * (m + np.linalg.slogdet(C)[1] + 3 * np.log(2 * np.pi))
+    return 0.5 * (mahalanobis2(e, C) + np.linalg.slogdet(C)[1] + 3 * np.log(2 * np.pi))
+
+
+def mahalanobis2(e: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """e: [N, 3], C: [N, 3, 3] -> [N] e^T C^-1 e."""
+    return np.einsum("ni,nij,nj->n", e, np.linalg.inv(C), e)
 
 
 def scores(e: np.ndarray, C: np.ndarray) -> dict[str, float]:
-    m = np.einsum("ni,nij,nj->n", e, np.linalg.inv(C), e)
+    m = mahalanobis2(e, C)
     return {"NLL": float(nll(e, C).mean()), "in 95% %": 100.0 * float((m <= CHI2_3_95).mean()),
             "spearman": float(spearmanr(np.sqrt(np.trace(C, axis1=1, axis2=2)), np.linalg.norm(e, axis=1))[0]),
             "median sigma mm": float(np.median(np.sqrt(np.trace(C, axis1=1, axis2=2) / 3)))}
