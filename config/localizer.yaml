@@ -52,6 +52,10 @@
     photometric_weight: 2.0
     # detected rotation: the selected anchor's, turned by the photometric match's roll (false: from the model's fine offset)
     photometric_roll: true
+    # depth match (where the model folder has depth_net.onnx): the network's depth map against each anchor's, -d2 / tau added to the anchor logits (0 = off) [0.0, 1000000.0]
+    depth_match_tau: 30.0
+    # detected rotation: the selected anchor's, turned by the depth match's roll (false: the photometric match's)
+    depth_match_roll: false
     # onnxruntime intra-op threads [1, 64]
     threads: 2
     # image subscription reliability: best_effort (sensor data) or reliable

@@ -15,6 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "prior": ("gabl_core.prior.cli", "build, inspect and draw prior bundles"),
     "simulate": ("gabl_core.sim.cli", "virtual bronchoscopy: video with exact poses, datasets, bags"),
     "train": ("training.train", "train a GABL model (torch; torchrun for several processes)"),
+    "train-depth": ("training.train_depth", "train the monocular depth network of the depth match (torch)"),
     "export": ("training.export", "export a checkpoint to the two ONNX graphs"),
     "import": ("training.import_onnx", "an exported model's ONNX graphs back to a torch checkpoint (to train on)"),
     "evaluate": ("training.evaluate", "accuracy of a model on simulated cases or a recorded bag"),

@@ -20,6 +20,7 @@ import numpy as np
 from gabl_core.errors import GablError
 from gabl_core.runtime.anchor_filter import AnchorFilterConfig
 from gabl_core.runtime.covariance import CovarianceConfig
+from gabl_core.runtime.depth_match import DepthMatchConfig
 from gabl_core.runtime.photometric import PhotometricConfig
 from gabl_core.runtime.fusion import FusionConfig
 
@@ -78,6 +79,11 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
                                                      "(0 = off: the model alone)", (0.0, 100.0)),
     "photometric_roll": (PhotometricConfig.roll, "detected rotation: the selected anchor's, turned by the photometric "
                                                  "match's roll (false: from the model's fine offset)", None),
+    "depth_match_tau": (DepthMatchConfig.tau, "depth match (where the model folder has depth_net.onnx): the network's "
+                                              "depth map against each anchor's, -d2 / tau added to the anchor logits "
+                                              "(0 = off)", (0.0, 1e6)),
+    "depth_match_roll": (DepthMatchConfig.roll, "detected rotation: the selected anchor's, turned by the depth match's "
+                                                "roll (false: the photometric match's)", None),
     "threads": (2, "onnxruntime intra-op threads", (1, 64)),
     "qos_reliability": ("best_effort", "image subscription reliability: best_effort (sensor data) or reliable", None),
     "qos_depth": (5, "image subscription queue depth", (1, 1000)),
@@ -217,7 +223,9 @@ def _load_node_class():
                                                          translation_scale=float(p["covariance_translation_scale"]),
                                                          rotation_scale=float(p["covariance_rotation_scale"])),
                              photometric=PhotometricConfig(weight=float(p["photometric_weight"]),
-                                                           roll=bool(p["photometric_roll"])))
+                                                           roll=bool(p["photometric_roll"])),
+                             depth_match=DepthMatchConfig(tau=float(p["depth_match_tau"]),
+                                                          roll=bool(p["depth_match_roll"])))
 
         def _create_io(self, p):
             from diagnostic_msgs.msg import DiagnosticArray

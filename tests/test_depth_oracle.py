@@ -6,13 +6,13 @@ from scipy.spatial.transform import Rotation
 
 from gabl_core.prior.build import render_depths
 from gabl_core.runtime.metrics import rotation_errors
-from training.depth_oracle import OracleConf, oracle_poses, polar_descriptor, retrieve
+from gabl_core.runtime.depth_match import DepthMatch, DepthMatchConfig
+from training.depth_oracle import oracle_poses, retrieve
 
 
 def _asymmetric(bundle, n: int) -> list[int]:
     """The n anchors whose views vary most around the optical axis (in a straight tube every roll looks alike)."""
-    c = bundle.intrinsics
-    spread = polar_descriptor(bundle.anchor_depths, c.cx, c.cy).std(-1).mean(-1)
+    spread = DepthMatch(bundle.anchor_depths, bundle.intrinsics).descriptor(bundle.anchor_depths).std(-1).mean(-1)
     return [int(k) for k in np.argsort(-spread)[:n]]
 
 
@@ -32,7 +32,7 @@ def test_an_anchor_view_turned_by_a_roll_is_retrieved_with_that_roll(y_prior):
     T = oracle_poses(depth, bundle)
     # the roll is found to within the descriptor's resolution (360 / 64 = 5.6 degrees), or half a turn off
     # where the view is two-fold symmetric (a Y bifurcation's two equal daughters)
-    err, res = rotation_errors(T, T_true), 360 / OracleConf().angles
+    err, res = rotation_errors(T, T_true), 360 / DepthMatchConfig().angles
     assert np.all(np.minimum(err, 180 - err) <= res) and np.sum(err <= res) >= 3, err
     # without the roll the pose would be off by the roll itself: the test sees the sign
     assert rotation_errors(bundle.anchor_poses[picks], T_true)[1:].min() > 40
@@ -42,9 +42,8 @@ def test_the_descriptor_turns_with_the_image(y_prior):
     """A camera roll is a circular shift of the polar descriptor; the ring values do not change."""
     mesh, bundle = y_prior
     T = bundle.anchor_poses[_asymmetric(bundle, 1)[0]]
-    M = OracleConf().angles
+    M = DepthMatchConfig().angles
     d0, d1 = render_depths(mesh, np.stack([T, _rolled(T, 360 / M * 8)]), bundle.intrinsics, progress=False)
-    c = bundle.intrinsics
-    a, b = polar_descriptor(np.stack([d0, d1]), c.cx, c.cy)
+    a, b = DepthMatch(bundle.anchor_depths, bundle.intrinsics).descriptor(np.stack([d0, d1]))
     err = [np.abs(np.roll(b, s, axis=-1) - a).mean() for s in range(M)]
     assert int(np.argmin(err)) in (M - 8, 8) and min(err) < 0.1 * np.median(err)

@@ -10,7 +10,7 @@ from gabl_core.camera import Intrinsics
 from gabl_core.runtime.photometric import PhotometricConfig, PhotometricMatch
 from gabl_core.sim.appearance import sample_appearance
 from gabl_core.sim.scope import VirtualScope
-from training.depth_oracle import polar_descriptor
+from gabl_core.runtime.depth_match import DepthMatch
 
 
 def _rolled(T: np.ndarray, deg: float) -> np.ndarray:
@@ -28,8 +28,7 @@ def shaded(y_airway, y_prior):
     intr = Intrinsics.snrlab().scaled(128)
     match = PhotometricMatch(bundle.anchor_depths, bundle.intrinsics)
     # the anchors whose views vary most around the axis: in a straight tube every roll looks alike
-    c = bundle.intrinsics
-    spread = polar_descriptor(bundle.anchor_depths, c.cx, c.cy).std(-1).mean(-1)
+    spread = DepthMatch(bundle.anchor_depths, bundle.intrinsics).descriptor(bundle.anchor_depths).std(-1).mean(-1)
     picks = [int(k) for k in np.argsort(-spread)[:4]]
     rolls = [0.0, 45.0, -100.0, 170.0]
     poses = np.stack([_rolled(bundle.anchor_poses[k], r) for k, r in zip(picks, rolls)])

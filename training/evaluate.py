@@ -49,11 +49,12 @@ class CaseRun:
 
 
 def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_frames: int | None = None,
-             oracle: bool = False, anchor_filter=None, photometric=None, roll_filter=None) -> CaseRun:
+             oracle: bool = False, anchor_filter=None, photometric=None, roll_filter=None, depth_match=None) -> CaseRun:
     """Run the Localizer over one case's rgb.npy, frame by frame (and, with oracle, the depth-oracle
     reference over its depth.npy)."""
     from gabl_core.prior.bundle import PriorBundle
     from gabl_core.runtime import AnchorFilterConfig, FusionConfig, Localizer, PhotometricConfig, RollFilterConfig, prepare_image
+    from gabl_core.runtime.depth_match import DepthMatchConfig
 
     require_case_files(case, CASE_FILES)
     rgb, T_gt = read_frames(case)
@@ -64,7 +65,7 @@ def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_
     bundle = PriorBundle.load(case / "prior.npz")
     loc = Localizer(model, bundle, threads=threads, fusion=fusion or FusionConfig(),
                     anchor_filter=anchor_filter or AnchorFilterConfig(), photometric=photometric or PhotometricConfig(),
-                    roll_filter=roll_filter or RollFilterConfig())
+                    roll_filter=roll_filter or RollFilterConfig(), depth_match=depth_match or DepthMatchConfig())
     n = len(rgb) if max_frames is None else min(len(rgb), max_frames)
     fused, det, det_model, trk, tracked = [], [], [], [], []
     seconds = 0.0
@@ -209,10 +210,11 @@ def evaluate_bag(bag: Path, pose_topic: str, gt_topic: str, prior: Path | None =
 
 def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     from gabl_core.runtime.anchor_filter import AnchorFilterConfig
+    from gabl_core.runtime.depth_match import DepthMatchConfig
     from gabl_core.runtime.fusion import FusionConfig
     from gabl_core.runtime.photometric import PhotometricConfig
     from gabl_core.runtime.roll_filter import RollFilterConfig
-    d, df, dp, dr = FusionConfig(), AnchorFilterConfig(), PhotometricConfig(), RollFilterConfig()
+    d, df, dp, dr, dd = FusionConfig(), AnchorFilterConfig(), PhotometricConfig(), RollFilterConfig(), DepthMatchConfig()
     p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--data", type=Path, help="a case folder, or a folder of cases (gabl simulate)")
@@ -248,6 +250,12 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
                    help=f"roll filter: random-walk std per frame (deg, default {dr.diffusion_deg})")
     p.add_argument("--roll-odometry", action=argparse.BooleanOptionalAction, default=dr.odometry,
                    help=f"roll filter: carry the belief by the frame-to-frame roll (default {dr.odometry})")
+    p.add_argument("--depth-tau", type=float, default=dd.tau,
+                   help=f"depth match: score -d2 / tau added to the anchor logits, where the model folder has "
+                        f"depth_net.onnx (0: off; default {dd.tau})")
+    p.add_argument("--depth-roll", action=argparse.BooleanOptionalAction, default=dd.roll,
+                   help=f"detected rotation: the selected anchor turned by the depth match's roll, not the "
+                        f"photometric match's (default {dd.roll})")
     p.add_argument("--pose-topic", default="/bronchoscope/pose")
     p.add_argument("--gt-topic", default="/bronchoscope/pose_gt")
     p.add_argument("--prior", type=Path, default=None, help="with --bag: the prior bundle, for branch accuracy")
@@ -280,6 +288,10 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
                                        diffusion_deg=a.roll_diffusion_deg, odometry=a.roll_odometry)
     except ValueError as e:
         raise GablError(str(e), "pass --roll-sharpness > 0 and --roll-diffusion-deg > 0") from None
+    try:
+        depth_match = DepthMatchConfig(tau=a.depth_tau, roll=a.depth_roll)
+    except ValueError as e:
+        raise GablError(str(e), "pass --depth-tau >= 0 (0 turns the depth match off)") from None
     if roll_filter.enabled and not (photometric.weight > 0 and photometric.roll):
         raise GablError("--roll-filter filters the photometric match's roll, which is off here",
                         "drop --no-photometric-roll and --photometric-weight 0, or drop --roll-filter")
@@ -288,7 +300,8 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
         check_folder_writable(a.plots, "--plots")
     runs, rows = [], []
     for case in find_cases(a.data):
-        run = run_case(case, a.model, a.threads, fusion, a.frames, a.oracle, anchor_filter, photometric, roll_filter)
+        run = run_case(case, a.model, a.threads, fusion, a.frames, a.oracle, anchor_filter, photometric, roll_filter,
+                       depth_match)
         runs.append(run)
         rows += case_rows(run)
         if a.plots is not None:
@@ -300,5 +313,6 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     if a.plots is not None:
         print(f"plots: {a.plots}/<case>_trajectory.png, <case>_error.png")
     emit({"model": model, "data": str(a.data), "fusion": asdict(fusion), "anchor_filter": asdict(anchor_filter),
-          "photometric": asdict(photometric), "roll_filter": asdict(roll_filter), "rows": rows}, table(rows, title=title, columns=COLUMNS), a.json)
+          "photometric": asdict(photometric), "roll_filter": asdict(roll_filter), "depth_match": asdict(depth_match),
+          "rows": rows}, table(rows, title=title, columns=COLUMNS), a.json)
     return 0

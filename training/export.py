@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from gabl_core.errors import GablError
+from gabl_core.runtime.onnx_model import DEPTH_NET
 
 GABL_VERSION = "0.1.0"
 ANCHOR_INPUTS = ["anchor_depth", "anchor_pose", "adjacency"]
@@ -63,14 +64,27 @@ def metadata(model) -> dict[str, str]:
             "fine_frame": c.fine_frame, "model_conf": json.dumps(c.to_dict())}
 
 
-def export_model(model, out_dir: Path, opset: int = 17, num_anchors: int = 8) -> Path:
-    """model: a GABL in any mode (exported in eval) -> out_dir with the two graphs."""
+def check_depth_net(path: Path, conf) -> None:
+    """GablError (ModelError) unless `path` is a depth network for this model's frame and depth sizes."""
+    from gabl_core.runtime.onnx_model import load_depth_net
+    if not path.is_file() or path.name != DEPTH_NET:
+        raise GablError(f"--depth {path} is not a {DEPTH_NET} file", f"pass OUT/{DEPTH_NET} of `gabl train-depth`")
+    load_depth_net(path.parent, (conf.input_size,) * 2, (conf.depth_size,) * 2, threads=1)
+
+
+def export_model(model, out_dir: Path, opset: int = 17, num_anchors: int = 8, depth: Path | None = None) -> Path:
+    """model: a GABL in any mode (exported in eval) -> out_dir with the two graphs (and depth: a
+    `gabl train-depth` depth_net.onnx, copied in as the depth match's network, checked first)."""
+    import shutil
+
     import onnx
     import torch
 
     from gabl_core.fileio import atomic_path
 
     check_model_out(out_dir)
+    if depth is not None:
+        check_depth_net(Path(depth), model.conf)
     was_training = model.training
     model = model.eval().cpu()
     c = model.conf
@@ -118,6 +132,8 @@ def export_model(model, out_dir: Path, opset: int = 17, num_anchors: int = 8) ->
                 proto.metadata_props.add(key=k, value=v)
             onnx.checker.check_model(proto)
             onnx.save(proto, str(path))
+        if depth is not None:
+            shutil.copyfile(depth, tmp / DEPTH_NET)
         (tmp / "model.json").write_text(json.dumps({k: (json.loads(v) if k in ("model_conf", "pose_scale",
                                                      "intrinsics", "depth_intrinsics") else v)
                                                     for k, v in meta.items()}, indent=1))
@@ -133,6 +149,9 @@ def main(argv: list[str], prog: str = "gabl export") -> int:
     p.add_argument("--untrained", action="store_true", help="export randomly initialised weights (seeded)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--opset", type=int, default=17)
+    p.add_argument("--depth", type=Path, default=None,
+                   help=f"a {DEPTH_NET} of `gabl train-depth` to include (the runtime's depth match; without it the "
+                        "folder has none, and the match is off)")
     args = p.parse_args(argv)
     import torch
 
@@ -151,9 +170,10 @@ def main(argv: list[str], prog: str = "gabl export") -> int:
     else:
         model, _ = load_trained(args.checkpoint, ", or pass --untrained to export a preset's fresh weights")
     counts = parameter_counts(model)
-    out = export_model(model, args.out, args.opset)
+    out = export_model(model, args.out, args.opset, depth=args.depth)
     sizes = ", ".join(f"{f.name} {f.stat().st_size / 1e6:.1f} MB" for f in sorted(out.glob("*.onnx")))
-    print(f"exported '{model.conf.preset}' ({counts['total'] / 1e6:.2f}M parameters) to {out}: {sizes}")
+    print(f"exported '{model.conf.preset}' ({counts['total'] / 1e6:.2f}M parameters) to {out}: {sizes}"
+          + ("" if args.depth else f" (no depth network: pass --depth OUT/{DEPTH_NET} of `gabl train-depth` for the depth match)"))
     return 0
 
 

@@ -21,10 +21,12 @@ from ..errors import ModelError
 from ..model.posevec import pose_from_offset_vector, pose_vector   # numpy only: the 9-d vectors of the contract
 from ..prior.anchors import fine_frames
 from ..prior.bundle import PriorBundle
+from ..model.depth_conf import depth_from_output
 from .anchor_filter import AnchorFilter, AnchorFilterConfig
 from .covariance import CovarianceConfig, covariance_from_logvar, scale_blocks
 from .fusion import Fusion, FusionConfig
-from .onnx_model import ModelInfo, load_model, zeros_state
+from .depth_match import DepthMatch, DepthMatchConfig
+from .onnx_model import ModelInfo, load_depth_net, load_model, zeros_state
 from .photometric import PhotometricConfig, PhotometricMatch, best_roll
 from .preprocess import ImageError, to_model_input
 from .roll_filter import RollFilter, RollFilterConfig
@@ -58,12 +60,15 @@ class Localizer:
     def __init__(self, model_dir: str | Path | None, bundle: PriorBundle, threads: int = 2,
                  fusion: FusionConfig = FusionConfig(), anchor_filter: AnchorFilterConfig = AnchorFilterConfig(),
                  photometric: PhotometricConfig = PhotometricConfig(),
-                 roll_filter: RollFilterConfig = RollFilterConfig(), covariance: CovarianceConfig = CovarianceConfig()):
+                 roll_filter: RollFilterConfig = RollFilterConfig(), covariance: CovarianceConfig = CovarianceConfig(),
+                 depth_match: DepthMatchConfig = DepthMatchConfig()):
         """model_dir: folder with anchor_encoder.onnx + frame_step.onnx (None: the shipped model);
         anchor_filter: the Bayes filter over the anchor tree (anchor_filter.py; enabled=False: the paper's argmax);
         photometric: the shading-vs-anchor-depth score added to the model's logits (photometric.py);
         roll_filter: the match's roll integrated over frames (roll_filter.py; only with photometric.roll);
-        covariance: what the published covariance holds (covariance.py).
+        covariance: what the published covariance holds (covariance.py);
+        depth_match: the depth network's depth map against the anchors' (depth_match.py; runs where the model
+        folder has depth_net.onnx and tau > 0).
         Raises ModelError (missing / corrupt model) or BundleError (bundle made for another model)."""
         self.anchor_sess, self.frame_sess, self.info = load_model(model_dir, threads)
         info: ModelInfo = self.info
@@ -75,6 +80,11 @@ class Localizer:
                               if anchor_filter.enabled else None)
         self.photometric = (PhotometricMatch(bundle.anchor_depths, bundle.intrinsics, photometric)
                             if photometric.weight > 0 else None)
+        self.depth_config = depth_match   # what was asked (the match runs only where the folder has the network)
+        depth_net = load_depth_net(model_dir, info.input_size, info.depth_size, threads) if depth_match.tau > 0 else None
+        self.depth_sess, self.depth_conf = depth_net if depth_net is not None else (None, None)
+        self.depth_match = (DepthMatch(bundle.anchor_depths, bundle.intrinsics, depth_match)
+                            if depth_net is not None else None)
         self.roll_filter = (RollFilter(photometric.angles, roll_filter)
                             if self.photometric is not None and photometric.roll and roll_filter.enabled else None)
         self._branches = {b.id: b for b in bundle.tree.branches}
@@ -134,12 +144,15 @@ class Localizer:
         if rgb.shape != (*self.input_size, 3) or rgb.dtype != np.uint8:
             raise ImageError(f"step() takes [{self.input_size[0]}, {self.input_size[1]}, 3] uint8 RGB, "
                              f"got {rgb.dtype} {list(rgb.shape)}", "pass prepare_image(img, loc.input_size)")
-        feeds = {"rgb": to_model_input(rgb), "anchor_embedding": self.embedding,
+        x = to_model_input(rgb)
+        feeds = {"rgb": x, "anchor_embedding": self.embedding,
                  "past_key": self.past_key, "past_value": self.past_value,
                  "position": np.array([self.position], np.int64)}
         out = dict(zip([o.name for o in self.frame_sess.get_outputs()], self.frame_sess.run(None, feeds)))
-        bad = [k for k in ("anchor_logits", "fine_pose", "fine_logvar", "track_pose", "track_logvar")
-               if not np.all(np.isfinite(out[k]))]
+        if self.depth_sess is not None:
+            out["log_depth"] = self.depth_sess.run(None, {"rgb": x})[0]
+        bad = [k for k in ("anchor_logits", "fine_pose", "fine_logvar", "track_pose", "track_logvar", "log_depth")
+               if k in out and not np.all(np.isfinite(out[k]))]
         if bad:   # before the state moves on: this frame is lost, the video is not
             raise ModelError(f"the frame step returned non-finite {', '.join(bad)}",
                              "re-export the model from a checkpoint whose training loss stayed finite")
@@ -168,15 +181,20 @@ class Localizer:
             Q, corr = self.photometric.correlate(rgb, info.intrinsics)
             ncc, roll = best_roll(corr)
             logits = logits + self.photometric.conf.weight * ncc
+        if self.depth_match is not None:   # the depth network's depth against the anchors' (depth_match.py)
+            depth_score, depth_roll = self.depth_match.scores(depth_from_output(out["log_depth"][0, 0], self.depth_conf))
+            logits = logits + depth_score
         if self.anchor_filter is not None:
             k = self.anchor_filter.update(logits)
-        else:   # the paper's detector: the argmax (the model's own unless the photometric score moved it)
-            k = k_model if self.photometric is None else int(logits.argmax())
+        else:   # the paper's detector: the argmax (the model's own unless a match's score moved it)
+            k = k_model if self.photometric is None and self.depth_match is None else int(logits.argmax())
         # The regressor's offset is conditioned on the model's anchor (inside the graph), but the filtered
         # anchor is mostly its tree neighbour, and there the same offset measured better than none
         # (validation airways: docs/model.md, "The anchor filter").
         T_detect_model, T_detect = self.fine_frames[k_model] @ fine, self.fine_frames[k] @ fine
-        if self.photometric is not None and self.photometric.conf.roll:
+        if self.depth_match is not None and self.depth_match.conf.roll:
+            T_detect[:3, :3] = self.bundle.anchor_poses[k, :3, :3] @ Rotation.from_rotvec([0.0, 0.0, depth_roll[k]]).as_matrix()
+        elif self.photometric is not None and self.photometric.conf.roll:
             # The match's roll (over time, with the roll filter) replaces the fine rotation; NaN: no shading yet.
             R_k = self.bundle.anchor_poses[k, :3, :3]
             r = roll[k] if self.roll_filter is None else self.roll_filter.update(corr[k], R_k, Q)

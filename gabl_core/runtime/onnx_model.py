@@ -19,6 +19,7 @@ if TYPE_CHECKING:
 
 ANCHOR_ENCODER = "anchor_encoder.onnx"
 FRAME_STEP = "frame_step.onnx"
+DEPTH_NET = "depth_net.onnx"     # optional: the depth match's network (gabl_core/model/depth_net.py)
 REQUIRED_META = ("gabl_version", "preset", "input_size", "depth_size", "intrinsics", "depth_intrinsics",
                  "embed_dim", "window", "num_layers", "kv_heads", "head_dim", "model_hash", "pose_scale")
 ANCHOR_INPUTS = ("anchor_depth", "anchor_pose", "adjacency")
@@ -130,6 +131,28 @@ def load_model(model_dir: str | Path | None, threads: int = 2
         raise ModelError(f"{model_dir}: {ANCHOR_ENCODER} (model {info_a.model_hash}) and {FRAME_STEP} "
                          f"(model {info.model_hash}) come from different exports", "export both again into one folder")
     return anchor, frame, info
+
+
+def load_depth_net(model_dir: str | Path | None, input_size: tuple[int, int], depth_size: tuple[int, int],
+                   threads: int = 2):
+    """model_dir's depth_net.onnx -> (session, DepthNetConf), or None where the folder has none.
+    input_size, depth_size: (h, w) of the model's frames and of its priors' depth maps (ModelInfo's).
+    Raises ModelError when it is corrupt, lacks its names or metadata, or was made for other sizes."""
+    from ..model.depth_conf import DepthNetConf
+    path = (default_model_dir() if model_dir is None else Path(model_dir)) / DEPTH_NET
+    if not path.exists():
+        return None
+    fix = "train and export one with `gabl train-depth`, then `gabl export --depth OUT/depth_net.onnx`"
+    sess = open_session(path, threads)
+    _check_io(sess, path, ("rgb",), ("log_depth",))
+    try:
+        conf = DepthNetConf(**json.loads(sess.get_modelmeta().custom_metadata_map["gabl_depth_net"]))
+    except (KeyError, ValueError, TypeError) as e:
+        raise ModelError(f"{path} has no readable gabl_depth_net metadata ({type(e).__name__}: {e})", fix) from None
+    if (conf.input_size,) * 2 != tuple(input_size) or (conf.depth_size,) * 2 != tuple(depth_size):
+        raise ModelError(f"{path} takes {conf.input_size} px frames and gives {conf.depth_size} px depth maps, but the "
+                         f"model takes {list(input_size)} and its priors hold {list(depth_size)}", fix)
+    return sess, conf
 
 
 def zeros_state(info: ModelInfo) -> tuple[np.ndarray, np.ndarray]:

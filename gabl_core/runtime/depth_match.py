@@ -1,0 +1,83 @@
+"""The depth match: a frame's depth map against every anchor's, at every roll (not in the paper).
+
+Each depth map, the frame's (the depth network's, or the simulator's exact one for the depth-oracle) and
+every anchor's (the prior's), is sampled as log(1 + d / 10 mm) on polar rings around the principal point.
+A frame's distance to anchor k is the squared difference of the two at the best roll (one FFT over the
+angle gives every roll at once):
+
+    d2[k] = min_m  sum_r,a (Q[r, a + m] - A_k[r, a])^2     and     score[k] = -d2[k] / tau
+
+The score is a log likelihood added to the model's anchor logits before the anchor filter. Unlike the
+photometric match (photometric.py), which must drop the shading's unknown offset, this keeps the depth's
+absolute scale, which tells a wide bronchus far away from a narrow one near. Matched against priors with
+view sets (`gabl prior build --views 9`), whose anchors include tilted views, it carries most of the
+position (docs/model.md, "The depth match").
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..camera import Intrinsics
+from .photometric import anchor_spectra, polar_sampler, ring_correlation, ring_radii, roll_of_shift, sample_polar
+
+
+@dataclass(frozen=True)
+class DepthMatchConfig:
+    """Numbers of the depth match (docs/model.md, "The depth match"). tau 0 turns it off."""
+    tau: float = 30.0            # score = -d2 / tau: the likelihood's temperature (chosen on val2's exact depth)
+    roll: bool = False           # the detected rotation: the selected anchor's, turned by this match's roll
+                                 # (False: the photometric match's, as before; chosen on val2)
+    rings: int = 12              # polar rings from 2 px to the edge of the depth map
+    angles: int = 64             # samples per ring: the roll resolution is 360 / angles degrees
+    no_hit_mm: float = 200.0     # a ray that hits nothing counts as this far (beyond the airway's far end)
+    depth_scale_mm: float = 10.0  # log(1 + d / scale), as the depth encoder sees depth
+    chunk: int = 64              # frames per batch in `distances` (memory: chunk x K x angles)
+
+    def __post_init__(self):
+        if not (np.isfinite(self.tau) and self.tau >= 0):
+            raise ValueError(f"DepthMatchConfig.tau must be a finite number >= 0, got {self.tau}")
+        if self.rings < 1 or self.angles < 4 or self.chunk < 1:
+            raise ValueError(f"DepthMatchConfig needs rings >= 1, angles >= 4, chunk >= 1; got "
+                             f"{self.rings}, {self.angles}, {self.chunk}")
+        if not (self.no_hit_mm > 0 and self.depth_scale_mm > 0):
+            raise ValueError("DepthMatchConfig.no_hit_mm and depth_scale_mm must be > 0")
+
+
+class DepthMatch:
+    """Per patient: the anchors' ring descriptors, once. Per frame: `scores(depth)`. Stateless."""
+
+    def __init__(self, anchor_depths: np.ndarray, intrinsics: Intrinsics, conf: DepthMatchConfig = DepthMatchConfig()):
+        """anchor_depths: [K, h, w] mm (0: no hit), at intrinsics (the prior bundle's depth camera)."""
+        self.conf = conf
+        self.intrinsics = intrinsics
+        self._sampler = polar_sampler(intrinsics, ring_radii(intrinsics, conf.rings), conf.angles)
+        A = self.descriptor(anchor_depths)                        # [K, R, M]
+        self._FA = anchor_spectra(A).astype(np.complex64)
+        self._a2 = (A.astype(np.float64) ** 2).sum((1, 2))        # [K]
+
+    def descriptor(self, depth: np.ndarray) -> np.ndarray:
+        """depth: [N, h, w] mm at the match's intrinsics (0, inf or NaN: no hit) -> [N, rings, angles]."""
+        d = np.asarray(depth, np.float32)
+        d = np.where(np.isfinite(d) & (d > 0), np.minimum(d, self.conf.no_hit_mm), self.conf.no_hit_mm)
+        return sample_polar(np.log1p(d / self.conf.depth_scale_mm), self._sampler, self.conf.angles)
+
+    def distances(self, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """depth: [N, h, w] mm -> (d2 [N, K] >= 0 at the best roll, roll [N, K] rad: the camera is anchor k
+        turned by this about its optical axis)."""
+        d2, roll = [], []
+        for s in range(0, len(depth), self.conf.chunk):
+            Q = self.descriptor(depth[s:s + self.conf.chunk])
+            corr = ring_correlation(Q, self._FA, self.conf.angles)               # [n, K, M], every roll
+            m = corr.argmax(-1)                                                  # [n, K]
+            best = np.take_along_axis(corr, m[..., None], -1)[..., 0]
+            q2 = (Q.astype(np.float64) ** 2).sum((1, 2))[:, None]
+            d2.append(np.maximum(q2 + self._a2[None] - 2 * best, 0.0)), roll.append(roll_of_shift(m, self.conf.angles))
+        return np.concatenate(d2), np.concatenate(roll)
+
+    def scores(self, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """depth: [h, w] mm, one frame -> (score [K] = -d2 / tau, the log likelihood added to the logits;
+        roll [K] rad)."""
+        d2, roll = self.distances(np.asarray(depth)[None])
+        return -d2[0] / self.conf.tau, roll[0]

@@ -1,0 +1,205 @@
+"""`gabl train-depth`: train the monocular depth network (gabl_core/model/depth_net.py) on simulated cases.
+
+Each case of `gabl simulate` holds its frames (rgb.npy) and their exact depth maps (depth.npy, at the
+prior's depth size): the supervision is exact and free. Loss: L1 on log(1 + d / 10 mm), the form the
+depth match compares (gabl_core/runtime/depth_match.py). AdamW, linear warmup, cosine to 5%; random
+horizontal flips (with their depth) and a brightness factor exp(0.15 N) per image, because auto-exposure
+is not exact. Seeded. The checkpoint is written every --checkpoint-every steps and at the end,
+atomically; `--resume` goes on from it. At the end the ONNX graph is written next to it
+(OUT/depth_net.onnx); `gabl export --depth OUT/depth_net.onnx` puts it into a model folder.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from gabl_core.errors import GablError
+
+
+@dataclass(frozen=True)
+class DepthTrainConf:
+    steps: int = 2000
+    batch: int = 32                 # frames per step (drawn from all cases at random)
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    warmup: int = 100
+    min_lr_ratio: float = 0.05
+    brightness_std: float = 0.15    # log-normal brightness factor per image
+    checkpoint_every: int = 250
+    log_every: int = 25
+    seed: int = 0
+
+
+def lr_at(step: int, conf: DepthTrainConf) -> float:
+    warm = min(1.0, (step + 1) / conf.warmup)
+    p = step / max(1, conf.steps)
+    return conf.lr * warm * (conf.min_lr_ratio + (1 - conf.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * p)))
+
+
+def load_frames(folders: list[Path], net_conf) -> tuple[np.ndarray, np.ndarray]:
+    """Every case under the folders (a case, or a folder of cases) -> (rgb [N, H, W, 3] uint8,
+    target [N, h, w] float32), refused with the fix when a case lacks depth maps or has other sizes."""
+    from gabl_core.model.depth_conf import depth_target
+    from training.data import find_cases, read_array, read_frames, require_case_files
+    rgb, target = [], []
+    for case in (c for f in folders for c in find_cases(Path(f))):
+        require_case_files(case, ("rgb.npy", "poses.npy", "depth.npy"))
+        r, d = read_frames(case)[0], read_array(case, "depth.npy")
+        want_r, want_d = (net_conf.input_size,) * 2, (net_conf.depth_size,) * 2
+        if r.shape[1:3] != want_r or d.shape[1:] != want_d or len(r) != len(d):
+            raise GablError(f"{case}: frames {list(r.shape[1:3])} and depth maps {list(d.shape[1:])} ({len(r)} / {len(d)}), "
+                            f"but the first case has {list(want_r)} and {list(want_d)}",
+                            "train on cases simulated at one --size (and priors of one depth size)")
+        rgb.append(np.asarray(r)), target.append(depth_target(d, net_conf))
+    if not rgb:
+        raise GablError(f"no cases under {', '.join(map(str, folders))}", "pass folders written by `gabl simulate`")
+    return np.concatenate(rgb), np.concatenate(target)
+
+
+def data_sizes(folders: list[Path]) -> tuple[int, int]:
+    """(frame size, depth map size) of the first case: the network is made for them (square, depth = frame / 2)."""
+    from training.data import find_cases, read_array, read_frames
+    case = find_cases(Path(folders[0]))[0]
+    H, W = read_frames(case)[0].shape[1:3]
+    h, w = read_array(case, "depth.npy", mmap=True).shape[1:] if (case / "depth.npy").is_file() else (H // 2, W // 2)
+    if H != W or h != w or H != 2 * h or H % 16:
+        raise GablError(f"{case}: frames {H}x{W} and depth maps {h}x{w}; the depth network takes square frames, "
+                        "a multiple of 16 px, with depth maps half as large", "simulate with --size 128 (the default model's)")
+    return int(H), int(h)
+
+
+def save(path: Path, net, optim, step: int, conf: DepthTrainConf) -> None:
+    import torch
+
+    from gabl_core.fileio import atomic_path
+    if not all(bool(torch.isfinite(v).all()) for v in net.state_dict().values() if v.is_floating_point()):
+        raise GablError(f"the weights at step {step} are not finite, so {path} was not written",
+                        "resume from the last checkpoint with a lower --lr")
+    with atomic_path(path) as tmp:
+        torch.save({"model": net.state_dict(), "optim": optim.state_dict(), "step": step,
+                    "net_conf": net.conf.to_dict(), "train_conf": asdict(conf)}, tmp)
+
+
+def load_net(path: Path):
+    """A `gabl train-depth` checkpoint -> DepthNet in eval mode."""
+    import torch
+
+    from gabl_core.model.depth_conf import DepthNetConf
+    from gabl_core.model.depth_net import DepthNet
+    if not Path(path).is_file():
+        raise GablError(f"{path} does not exist", "pass OUT/checkpoint.pt of `gabl train-depth`")
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(state, dict) or not {"model", "net_conf"} <= set(state):
+        raise GablError(f"{path} is not a `gabl train-depth` checkpoint", "pass OUT/checkpoint.pt of `gabl train-depth`")
+    net = DepthNet(DepthNetConf(**state["net_conf"]))
+    net.load_state_dict(state["model"])
+    return net.eval()
+
+
+def train(folders: list[Path], out: Path, conf: DepthTrainConf, net_conf, resume: bool = False,
+          progress: bool = True) -> Path:
+    """-> OUT/depth_net.onnx, after conf.steps steps (from OUT/checkpoint.pt with resume)."""
+    import torch
+    from tqdm import tqdm
+
+    from gabl_core.model.depth_net import DepthNet
+    rgb, target = load_frames(folders, net_conf)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt, log_path = out / "checkpoint.pt", out / "log.csv"
+    torch.manual_seed(conf.seed)
+    net = DepthNet(net_conf).train()
+    optim = torch.optim.AdamW(net.parameters(), lr=conf.lr, weight_decay=conf.weight_decay)
+    start = 0
+    if resume and ckpt.is_file():
+        state = torch.load(ckpt, map_location="cpu", weights_only=False)
+        net.load_state_dict(state["model"]), optim.load_state_dict(state["optim"])
+        start = int(state["step"])
+    elif not resume and ckpt.exists():
+        raise GablError(f"{ckpt} exists", "pass --resume to go on from it, or choose another --out")
+    if start == 0:
+        with open(log_path, "w", newline="") as f:
+            csv.writer(f).writerow(["step", "loss_l1", "lr", "seconds"])
+    t0, run = time.time(), None
+    bar = tqdm(range(start, conf.steps), initial=start, total=conf.steps, disable=not progress, desc="train-depth")
+    for step in bar:
+        rng = np.random.default_rng([conf.seed, step])   # step n draws the same batch after a resume
+        for g in optim.param_groups:
+            g["lr"] = lr_at(step, conf)
+        i = rng.integers(0, len(rgb), conf.batch)
+        x = torch.from_numpy(rgb[i]).permute(0, 3, 1, 2).float() / 255
+        y = torch.from_numpy(target[i])[:, None]
+        if rng.random() < 0.5:
+            x, y = x.flip(-1), y.flip(-1)
+        x = x * torch.from_numpy(np.exp(conf.brightness_std * rng.standard_normal((conf.batch, 1, 1, 1))).astype(np.float32))
+        loss = (net(x) - y).abs().mean()
+        if not torch.isfinite(loss):
+            raise GablError(f"the loss at step {step} is not finite", "resume from the last checkpoint with a lower --lr")
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        optim.step()
+        run = loss.item() if run is None else 0.98 * run + 0.02 * loss.item()
+        bar.set_postfix(l1=f"{run:.4f}")
+        if (step + 1) % conf.log_every == 0 or step + 1 == conf.steps:
+            with open(log_path, "a", newline="") as f:
+                csv.writer(f).writerow([step + 1, f"{run:.5f}", f"{lr_at(step, conf):.3e}", f"{time.time() - t0:.1f}"])
+        if (step + 1) % conf.checkpoint_every == 0 or step + 1 == conf.steps:
+            save(ckpt, net, optim, step + 1, conf)
+    return export_depth(net.eval(), out / "depth_net.onnx")
+
+
+DEPTH_INPUTS, DEPTH_OUTPUTS = ["rgb"], ["log_depth"]
+
+
+def export_depth(net, path: Path) -> Path:
+    """DepthNet -> ONNX at `path` (atomic), with its numbers as metadata_props (depth_match reads them)."""
+    import json
+
+    import onnx
+    import torch
+
+    from gabl_core.fileio import atomic_path
+    c = net.conf
+    x = torch.zeros(1, 3, c.input_size, c.input_size)
+    with atomic_path(path) as tmp:
+        torch.onnx.export(net.eval(), (x,), str(tmp), input_names=DEPTH_INPUTS, output_names=DEPTH_OUTPUTS,
+                          opset_version=17, dynamo=False)
+        m = onnx.load(str(tmp))
+        for k, v in {"gabl_depth_net": json.dumps(c.to_dict())}.items():
+            m.metadata_props.add(key=k, value=v)
+        onnx.save(m, str(tmp))
+    return path
+
+
+def main(argv: list[str], prog: str = "gabl train-depth") -> int:
+    from gabl_core.model.depth_conf import DepthNetConf
+    d, n = DepthTrainConf(), DepthNetConf()
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", action="append", required=True, help="a `gabl simulate` folder (repeat for more)")
+    p.add_argument("--out", required=True, help="run folder: checkpoint.pt, log.csv, depth_net.onnx")
+    p.add_argument("--steps", type=int, default=d.steps)
+    p.add_argument("--batch", type=int, default=d.batch)
+    p.add_argument("--lr", type=float, default=d.lr)
+    p.add_argument("--width", type=int, default=n.width, help=f"channels of the first stage (default {n.width})")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    p.add_argument("--resume", action="store_true", help="go on from OUT/checkpoint.pt")
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+    if min(a.steps, a.batch, a.width) < 1 or not (a.lr > 0) or a.threads < 0:
+        raise GablError("--steps, --batch and --width must be >= 1, --lr > 0, --threads >= 0", "pass positive numbers")
+    import torch
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    conf = replace(d, steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed, warmup=min(d.warmup, a.steps))
+    folders = [Path(x) for x in a.data]
+    size, depth_size = data_sizes(folders)
+    net_conf = replace(n, width=a.width, input_size=size, depth_size=depth_size)
+    path = train(folders, Path(a.out), conf, net_conf, a.resume, not a.no_progress)
+    print(f"depth network: {path}")
+    return 0
