@@ -170,3 +170,11 @@ def test_export_copies_the_depth_network_after_checking_it(depth_run, tmp_path):
     assert (path / DEPTH_NET).read_bytes() == (out / DEPTH_NET).read_bytes()
     with pytest.raises(GablError, match="is not a depth_net.onnx"):
         check_depth_net(out / "checkpoint.pt", model.conf)
+
+
+def test_bench_model_times_the_depth_network_and_the_match():
+    from training.bench_model import bench_depth
+    net, match = bench_depth((32, 32), (16, 16), anchors=16, threads=1, n=3)
+    assert net["step"] == "depth network 32x32 -> 16x16 (onnxruntime, 1 threads)"
+    assert match["step"] == "depth match vs K=16 anchors at 16x16"
+    assert all(0 < r["p50_ms"] <= r["p99_ms"] for r in (net, match))

@@ -108,6 +108,39 @@ def bench_photometric(input_size: tuple[int, int], depth_size: tuple[int, int], 
             "p99_ms": float(np.percentile(t, 99))}
 
 
+def bench_depth(input_size: tuple[int, int], depth_size: tuple[int, int], anchors: int, threads: int,
+                n: int = 200) -> list[dict]:
+    """The depth match's two parts per frame: the depth network (untrained, onnxruntime, `threads` threads) and
+    the match of its depth map against K anchors (gabl_core/runtime/depth_match.py, numpy)."""
+    import torch
+
+    from gabl_core.camera import Intrinsics
+    from gabl_core.model.depth_conf import DepthNetConf
+    from gabl_core.model.depth_net import DepthNet
+    from gabl_core.runtime.depth_match import DepthMatch
+    from gabl_core.runtime.onnx_model import DEPTH_NET, open_session
+
+    from .train_depth import export_depth
+    (H, W), (h, w) = input_size, depth_size
+    rng = np.random.default_rng(0)
+    torch.manual_seed(0)
+    with tempfile.TemporaryDirectory(prefix="gabl-bench-depth-") as tmp:
+        sess = open_session(export_depth(DepthNet(DepthNetConf(input_size=H, depth_size=h)), Path(tmp) / DEPTH_NET), threads)
+    match = DepthMatch(rng.uniform(1, 60, (anchors, h, w)).astype(np.float32), Intrinsics.snrlab().scaled(w, h))
+    x, depth = rng.random((1, 3, H, W), np.float32), rng.uniform(1, 60, (h, w)).astype(np.float32)
+    rows = []
+    for label, f in ((f"depth network {W}x{H} -> {w}x{h} (onnxruntime, {threads} threads)", lambda: sess.run(None, {"rgb": x})),
+                     (f"depth match vs K={anchors} anchors at {w}x{h}", lambda: match.scores(depth))):
+        f()
+        t = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            f()
+            t.append(1e3 * (time.perf_counter() - t0))
+        rows.append({"step": label, "p50_ms": float(np.median(t)), "p99_ms": float(np.percentile(t, 99))})
+    return rows
+
+
 def main(argv: list[str], prog: str = "gabl bench model") -> int:
     d = BenchConf()
     p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
@@ -142,12 +175,13 @@ def main(argv: list[str], prog: str = "gabl bench model") -> int:
     size = (lambda key: tuple(int(v) for v in first[key].split("x"))[::-1] if first else None)   # noqa: E731
     prep = bench_prepare(size("input") or (128, 128))
     match = bench_photometric(size("input") or (128, 128), size("depth") or (64, 64), conf.anchors)
+    depth = bench_depth(size("input") or (128, 128), size("depth") or (64, 64), conf.anchors, conf.threads)
     from gabl_core.report import emit, table
     text = table(rows, title=f"frame step, onnxruntime, {conf.threads} threads, batch 1, KV state carried "
                               f"(anchor encoder: K={conf.anchors}, once per patient)")
-    text += "\n\n" + table([prep, match], title="per frame, beside the model (numpy, one thread)")
+    text += "\n\n" + table([prep, match, *depth], title="per frame, beside the model (numpy, one thread, unless said)")
     if rt:
         ok = rt["step_p50_ms"] <= conf.target_ms
         text += f"\n\nrealtime target <= {conf.target_ms:g} ms per frame: p50 {rt['step_p50_ms']:.1f} ms -> {'met' if ok else 'NOT met'}"
-    emit({"conf": asdict(conf), "rows": rows, "prepare": prep, "photometric": match}, text, a.json)
+    emit({"conf": asdict(conf), "rows": rows, "prepare": prep, "photometric": match, "depth": depth}, text, a.json)
     return 0

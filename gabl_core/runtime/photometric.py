@@ -93,17 +93,23 @@ def _normalise(d: np.ndarray, flat: float = 1e-6) -> np.ndarray:
 
 
 def anchor_spectra(A: np.ndarray) -> np.ndarray:
-    """A: [K, R, M] ring descriptors -> [K, R, M/2 + 1] the conjugate spectra ring_correlation takes."""
-    return np.conj(np.fft.rfft(A, axis=-1))
+    """A: [K, R, M] ring descriptors -> [M/2 + 1, R, K] the conjugate spectra ring_correlation takes
+    (frequency first, contiguous: the layout both of its products read fastest)."""
+    return np.ascontiguousarray(np.conj(np.fft.rfft(A, axis=-1)).transpose(2, 1, 0))
 
 
 def ring_correlation(Q: np.ndarray, FA: np.ndarray, angles: int) -> np.ndarray:
-    """Q: [N, R, M] frame descriptors, FA: anchor_spectra [K, R, M/2 + 1] -> corr [N, K, M] with
+    """Q: [N, R, M] frame descriptors, FA: anchor_spectra [M/2 + 1, R, K] -> corr [N, K, M] with
     corr[q, k, m] = sum_r,a Q[q, r, a + m] A[k, r, a]: every roll of every anchor at once (FFT over the angle)."""
-    FQ = np.fft.rfft(Q, axis=-1)
-    # One [N, R] x [R, K] product per frequency (a batched matmul: faster than einsum, and no [N, K, R, .] array).
-    F = np.matmul(FQ.transpose(2, 0, 1), FA.transpose(2, 1, 0)).transpose(1, 2, 0)
-    return np.fft.irfft(F, angles, axis=-1)
+    FQ = np.fft.rfft(Q, axis=-1).transpose(2, 0, 1)                               # [F, N, R]
+    if len(Q) == 1:
+        # One frame (the runtime): a broadcast product summed over the rings. numpy's matmul hands this to the
+        # BLAS thread pool, which spin-waits against onnxruntime's threads and any other busy process (on this
+        # 2-core machine, 4,608 anchors: 2.4 ms this way, 260 ms by matmul while another job ran).
+        F = (FQ[:, 0, :, None] * FA).sum(1)[:, None]                              # [F, 1, K]
+    else:   # one [N, R] x [R, K] product per frequency (a batched matmul: no [N, K, R, F] array)
+        F = np.matmul(FQ, FA)                                                     # [F, N, K]
+    return np.fft.irfft(F.transpose(1, 2, 0), angles, axis=-1)
 
 
 def roll_of_shift(m: np.ndarray, angles: int) -> np.ndarray:
@@ -125,7 +131,7 @@ class PhotometricMatch:
         d = np.asarray(anchor_depths, np.float32)
         log_d = np.log(np.where(np.isfinite(d) & (d > 0), d, conf.no_hit_mm))   # no hit (0, inf, NaN): far
         A = _normalise(sample_polar(log_d, polar_sampler(depth_intrinsics, self.radii, conf.angles), conf.angles))
-        self._FA = anchor_spectra(A).astype(np.complex64)                          # [K, R, A/2+1]
+        self._FA = anchor_spectra(A).astype(np.complex64)                          # [A/2+1, R, K]
         self._frame_sampler: tuple[Intrinsics, csr_matrix] | None = None           # for the last frame camera
 
     def descriptor(self, rgb: np.ndarray, intr: Intrinsics) -> np.ndarray:
@@ -150,7 +156,7 @@ class PhotometricMatch:
         without shading)."""
         Q = self.descriptor(rgb, intr)
         if not Q.any():
-            return Q, np.zeros((len(self._FA), self.conf.angles))
+            return Q, np.zeros((self._FA.shape[-1], self.conf.angles))
         return Q, ring_correlation(Q[None].astype(np.float32), self._FA, self.conf.angles)[0]
 
     def scores(self, rgb: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
