@@ -11,26 +11,33 @@ import model_data  # noqa: E402
 import runtime_fixtures as fx  # noqa: E402
 
 from gabl_core.errors import GablError, ModelError  # noqa: E402
-from gabl_core.model.depth_conf import DepthNetConf, depth_from_output, depth_target  # noqa: E402
+from gabl_core.model.depth_conf import DepthNetConf, depth_target  # noqa: E402
 from gabl_core.runtime import AnchorFilterConfig, Localizer, PhotometricConfig, prepare_image  # noqa: E402
 from gabl_core.runtime.depth_match import DepthMatch, DepthMatchConfig  # noqa: E402
 from gabl_core.runtime.onnx_model import DEPTH_NET  # noqa: E402
+from gabl_core.runtime.preprocess import to_model_input  # noqa: E402
 
 TINY = DepthNetConf(input_size=fx.INPUT, depth_size=fx.DEPTH, width=4)
 
 
-def test_distances_are_zero_for_an_anchors_own_map_at_any_roll_and_grow_with_scale():
-    """d2 is the squared ring difference at the best roll: an anchor's own map, turned by whole bins, is at
-    distance 0 with that roll; the same map twice as deep is not (the scale is kept, unlike an NCC)."""
+def test_distances_are_zero_for_an_anchors_own_map_and_grow_with_scale():
+    """d2 is the squared ring difference at the best roll: an anchor's own map is at distance 0 (roll 0);
+    the same map twice as deep is not (the scale is kept, unlike an NCC). The roll's sign on rendered
+    views: tests/test_depth_oracle.py."""
     bundle = fx.make_bundle()
     match = DepthMatch(bundle.anchor_depths, bundle.intrinsics)
     d2, roll = match.distances(bundle.anchor_depths[:3])
     assert d2.shape == roll.shape == (3, len(bundle.anchor_depths)) and np.all(d2 >= 0)
     assert list(d2.argmin(1)) == [0, 1, 2] and np.allclose(d2[[0, 1, 2], [0, 1, 2]], 0, atol=1e-3)
+    assert np.allclose(roll[[0, 1, 2], [0, 1, 2]], 0)
     deeper, _ = match.distances(2 * bundle.anchor_depths[:1])
     assert deeper[0, 0] > 1.0
-    score, r = match.scores(bundle.anchor_depths[0])
-    assert np.allclose(score, -d2[0] / DepthMatchConfig().tau) and np.allclose(r, roll[0])
+    score, r = match.scores(depth_target(bundle.anchor_depths[0]))     # the network's form: log(1 + d / 10)
+    assert np.allclose(score, -d2[0] / DepthMatchConfig().tau, atol=1e-4) and np.allclose(r, roll[0])
+    with pytest.raises(ValueError, match="tau > 0"):
+        DepthMatch(bundle.anchor_depths, bundle.intrinsics, DepthMatchConfig(tau=0)).scores(depth_target(bundle.anchor_depths[0]))
+    with pytest.raises(ValueError, match=r"takes \[N, 16, 16\]"):
+        match.distances(np.ones((1, 8, 8)))
 
 
 def test_no_hit_and_bad_numbers_read_as_far():
@@ -43,10 +50,16 @@ def test_no_hit_and_bad_numbers_read_as_far():
         DepthMatchConfig(tau=-1)
 
 
-def test_the_target_and_its_inverse():
-    d = np.array([[0.0, 5.0, 50.0, 1e4]], np.float32)
-    t = depth_target(d)
-    assert np.allclose(depth_from_output(t), [[200.0, 5.0, 50.0, 200.0]], rtol=1e-5)
+def test_the_target_reads_no_hit_as_far_and_caps_it():
+    d = np.array([[0.0, 5.0, 50.0, 1e4, np.inf, np.nan]], np.float32)
+    assert np.allclose(depth_target(d), np.log1p(np.array([[200.0, 5.0, 50.0, 200.0, 200.0, 200.0]]) / 10), rtol=1e-6)
+    bundle = fx.make_bundle()
+    match = DepthMatch(bundle.anchor_depths, bundle.intrinsics)
+    log_d = depth_target(bundle.anchor_depths[:2])
+    assert np.allclose(match.descriptor_log(log_d), match.descriptor(bundle.anchor_depths[:2]), atol=1e-5)
+    # below 0 (nearer than the lens) and NaN (no answer) read as touching and as no hit
+    assert np.allclose(match.descriptor_log(np.full((1, 16, 16), -1.0)), 0)
+    assert np.allclose(match.descriptor_log(np.full((1, 16, 16), np.nan)), np.log1p(20))
 
 
 @pytest.fixture(scope="module")
@@ -79,16 +92,46 @@ def test_train_depth_writes_checkpoint_log_and_an_onnx_graph_that_agrees_with_to
     assert got.shape == (2, 1, fx.DEPTH, fx.DEPTH) and np.allclose(got, ref, atol=1e-4)
 
 
-def test_train_depth_resumes_and_refuses_to_overwrite(depth_run, tmp_path):
-    from gabl_core.cli import main
-    from training.train_depth import DepthTrainConf, train
-    data, out = depth_run
+def test_an_interrupted_run_resumed_is_the_run_uninterrupted(depth_run, tmp_path, monkeypatch):
+    """Killed after its checkpoint at step 4 of 6 and resumed, the run ends with the weights and the log of
+    one that was never stopped; other settings on resume, or an existing run without --resume, are refused."""
+    import torch
+
+    import training.train_depth as td
+    data, _ = depth_run
+    conf = td.DepthTrainConf(steps=6, batch=4, checkpoint_every=2, log_every=1)
+    td.train([data], tmp_path / "whole", conf, TINY, progress=False)
+    real_save = td.save
+
+    def save_then_die(path, net, optim, step, *a):
+        real_save(path, net, optim, step, *a)
+        if step == 4:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(td, "save", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        td.train([data], tmp_path / "cut", conf, TINY, progress=False)
+    monkeypatch.setattr(td, "save", real_save)
+    with open(tmp_path / "cut" / "log.csv", "a") as f:   # rows after the checkpoint, as a killed run leaves them
+        f.write("5,9.9,0,0\n")
     with pytest.raises(GablError, match="--resume"):
-        train([data], out, DepthTrainConf(steps=4, batch=4), TINY, progress=False)
-    train([data], out, DepthTrainConf(steps=6, batch=4), TINY, resume=True, progress=False)
-    assert (out / "log.csv").read_text().splitlines()[-1].startswith("6,")
-    bad = model_data.make_case(tmp_path / "big" / "case_0000", seed=0, size=48, depth_size=16)
-    assert main(["train-depth", "--data", str(bad.parent), "--out", str(tmp_path / "r"), "--width", "4"]) == 2
+        td.train([data], tmp_path / "cut", conf, TINY, progress=False)
+    with pytest.raises(GablError, match="batch 4 now 2"):
+        td.train([data], tmp_path / "cut", td.DepthTrainConf(steps=6, batch=2, checkpoint_every=2, log_every=1), TINY,
+                 resume=True, progress=False)
+    td.train([data], tmp_path / "cut", conf, TINY, resume=True, progress=False)
+    a, b = (torch.load(tmp_path / r / "checkpoint.pt", weights_only=False)["model"] for r in ("whole", "cut"))
+    assert all(torch.allclose(a[k].float(), b[k].float(), atol=1e-5) for k in a)
+    steps = lambda r: [line.split(",")[:2] for line in (tmp_path / r / "log.csv").read_text().splitlines()]  # noqa: E731
+    assert steps("cut") == steps("whole") and len(steps("whole")) == 7
+
+
+def test_train_depth_refuses_cases_of_other_sizes(depth_run, tmp_path):
+    from gabl_core.cli import main
+    data, _ = depth_run
+    other = model_data.make_case(tmp_path / "big" / "case_0000", seed=0, size=64, depth_size=32)
+    assert main(["train-depth", "--data", str(data), "--data", str(other.parent), "--out", str(tmp_path / "r"),
+                 "--width", "4", "--steps", "1"]) == 2
 
 
 @pytest.fixture(scope="module")
@@ -122,8 +165,7 @@ def test_the_localizer_adds_the_depth_score_and_can_be_switched_off(depth_model)
     for rgb in frames(6, seed=3):
         a, b = on.step(rgb), alone.step(rgb)
         assert a.anchor_model == b.anchor_model == b.anchor
-        x = rgb.transpose(2, 0, 1)[None].astype(np.float32) / 255
-        d2, _ = match.distances(depth_from_output(sess.run(None, {"rgb": x})[0][:, 0], TINY))
+        d2, _ = match.distances_log(sess.run(None, {"rgb": to_model_input(rgb)})[0][:, 0])
         assert a.anchor == int(d2[0].argmin())
         moved += a.anchor != b.anchor
     assert moved >= 1
@@ -137,8 +179,8 @@ def test_the_depth_roll_turns_the_selected_anchor_when_asked(depth_model):
     for rgb in frames(3, seed=6):
         r, p = rolled.step(rgb), plain.step(rgb)
         assert r.anchor == p.anchor and np.allclose(r.T_detect[:3, 3], p.T_detect[:3, 3])
-        depth = depth_from_output(rolled.depth_sess.run(None, {"rgb": rgb.transpose(2, 0, 1)[None].astype(np.float32) / 255})[0][0, 0], TINY)
-        turn = Rotation.from_rotvec([0, 0, rolled.depth_match.scores(depth)[1][r.anchor]]).as_matrix()
+        log_depth = rolled.depth_sess.run(None, {"rgb": to_model_input(rgb)})[0][0, 0]
+        turn = Rotation.from_rotvec([0, 0, rolled.depth_match.scores(log_depth)[1][r.anchor]]).as_matrix()
         assert np.allclose(r.T_detect[:3, :3], bundle.anchor_poses[r.anchor, :3, :3] @ turn)
 
 
@@ -148,7 +190,7 @@ def test_a_broken_or_mismatched_depth_network_is_a_model_error(depth_model, dept
     bad = tmp_path / "bad"
     shutil.copytree(depth_model, bad)
     (bad / DEPTH_NET).write_bytes(b"not onnx")
-    with pytest.raises(ModelError, match=DEPTH_NET):
+    with pytest.raises(ModelError, match="depth_match_tau:=0"):
         Localizer(bad, bundle)
     assert Localizer(bad, bundle, depth_match=DepthMatchConfig(tau=0)).depth_match is None   # off: not read
     other = tmp_path / "other"
@@ -178,3 +220,40 @@ def test_bench_model_times_the_depth_network_and_the_match():
     assert net["step"] == "depth network 32x32 -> 16x16 (onnxruntime, 1 threads)"
     assert match["step"] == "depth match vs K=16 anchors at 16x16"
     assert all(0 < r["p50_ms"] <= r["p99_ms"] for r in (net, match))
+
+
+def test_a_non_finite_depth_is_a_model_error_and_loses_only_that_frame(tmp_path):
+    import torch
+
+    from gabl_core.model.depth_net import DepthNet
+    from training.train_depth import export_depth
+    model = fx.export_tiny_model(tmp_path / "tiny")
+    net = DepthNet(TINY)
+    with torch.no_grad():
+        net.head.bias.fill_(float("nan"))
+    export_depth(net, model / DEPTH_NET)
+    loc = Localizer(model, fx.make_bundle())
+    rgb = frames(1)[0]
+    with pytest.raises(ModelError, match="depth network .* non-finite"):
+        loc.step(rgb)
+    assert loc.position == 0 and loc.anchor_filter.belief is None     # nothing moved on
+
+
+def test_evaluate_passes_the_depth_flags_and_refuses_bad_ones(depth_model, tmp_path, capsys):
+    """--depth-tau and --depth-roll reach the Localizer; the JSON says whether the match ran."""
+    import json
+
+    from gabl_core.cli import main
+    case = model_data.make_case(tmp_path / "case_0000", seed=1, num_frames=6, size=fx.INPUT, depth_size=fx.DEPTH)
+    runs = {}
+    for args in ([], ["--depth-roll"], ["--depth-tau", "0"]):
+        assert main(["evaluate", "--model", str(depth_model), "--data", str(case), "--json", *args]) == 0
+        runs[" ".join(args)] = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert runs[""]["depth_match"]["active"] and runs[""]["depth_match"]["tau"] == 30.0
+    assert runs["--depth-roll"]["depth_match"]["roll"] and not runs["--depth-tau 0"]["depth_match"]["active"]
+    rot = {k: [r["ATE_rot"] for r in v["rows"] if r["estimate"] == "detect"][0] for k, v in runs.items()}
+    pos = {k: [r["ATE_trans"] for r in v["rows"] if r["estimate"] == "detect"][0] for k, v in runs.items()}
+    assert rot[""] != rot["--depth-roll"] and pos[""] == pos["--depth-roll"]
+    assert main(["evaluate", "--model", str(depth_model), "--data", str(case), "--depth-tau", "-1"]) == 2
+    assert main(["evaluate", "--model", str(depth_model), "--data", str(case), "--depth-roll", "--roll-filter"]) == 2
+    assert "--roll-filter filters the photometric match's roll" in capsys.readouterr().err

@@ -153,6 +153,7 @@ def test_ring_correlation_is_every_roll_of_every_anchor():
     Q, A = rng.normal(size=(3, 4, 16)), rng.normal(size=(5, 4, 16))
     want = np.array([[[(np.roll(q, -m, axis=-1) * k).sum() for m in range(16)] for k in A] for q in Q])
     assert np.allclose(ring_correlation(Q, anchor_spectra(A), 16), want)
+    assert np.allclose(ring_correlation(Q[1:2], anchor_spectra(A), 16), want[1:2])   # one frame: the runtime's path
 
 
 def test_bench_model_times_the_match():

@@ -46,6 +46,7 @@ class CaseRun:
     seconds: float            # prepare_image + step, all frames
     bundle: object            # the case's PriorBundle
     T_oracle: np.ndarray | None = None   # the depth-oracle reference (--oracle)
+    depth_active: bool = False           # the depth match ran (the model folder has its network, tau > 0)
 
 
 def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_frames: int | None = None,
@@ -81,7 +82,8 @@ def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_
         branch_gt = bundle.tree.nearest_branch(T_gt[:, :3, 3])
     return CaseRun(case.name, T_gt[:n], np.stack(fused), np.stack(det), np.stack(det_model), np.stack(trk),
                    np.asarray(tracked),
-                   np.asarray(branch_gt[:n]), seconds, bundle, _oracle(case, bundle, n) if oracle else None)
+                   np.asarray(branch_gt[:n]), seconds, bundle, _oracle(case, bundle, n) if oracle else None,
+                   loc.depth_match is not None)
 
 
 def _oracle(case: Path, bundle, n: int) -> np.ndarray:
@@ -292,9 +294,10 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
         depth_match = DepthMatchConfig(tau=a.depth_tau, roll=a.depth_roll)
     except ValueError as e:
         raise GablError(str(e), "pass --depth-tau >= 0 (0 turns the depth match off)") from None
-    if roll_filter.enabled and not (photometric.weight > 0 and photometric.roll):
-        raise GablError("--roll-filter filters the photometric match's roll, which is off here",
-                        "drop --no-photometric-roll and --photometric-weight 0, or drop --roll-filter")
+    if roll_filter.enabled and not (photometric.weight > 0 and photometric.roll) or roll_filter.enabled and depth_match.roll:
+        raise GablError("--roll-filter filters the photometric match's roll, which is off here (or replaced by "
+                        "--depth-roll)", "drop --no-photometric-roll, --photometric-weight 0 and --depth-roll, or "
+                        "drop --roll-filter")
     if a.plots is not None:   # before the first case runs, not after it
         from gabl_core.fileio import check_folder_writable
         check_folder_writable(a.plots, "--plots")
@@ -313,6 +316,6 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     if a.plots is not None:
         print(f"plots: {a.plots}/<case>_trajectory.png, <case>_error.png")
     emit({"model": model, "data": str(a.data), "fusion": asdict(fusion), "anchor_filter": asdict(anchor_filter),
-          "photometric": asdict(photometric), "roll_filter": asdict(roll_filter), "depth_match": asdict(depth_match),
+          "photometric": asdict(photometric), "roll_filter": asdict(roll_filter), "depth_match": {**asdict(depth_match), "active": bool(runs) and all(r.depth_active for r in runs)},
           "rows": rows}, table(rows, title=title, columns=COLUMNS), a.json)
     return 0

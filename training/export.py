@@ -170,10 +170,14 @@ def main(argv: list[str], prog: str = "gabl export") -> int:
     else:
         model, _ = load_trained(args.checkpoint, ", or pass --untrained to export a preset's fresh weights")
     counts = parameter_counts(model)
+    dropped = args.depth is None and (Path(args.out) / DEPTH_NET).is_file()
     out = export_model(model, args.out, args.opset, depth=args.depth)
     sizes = ", ".join(f"{f.name} {f.stat().st_size / 1e6:.1f} MB" for f in sorted(out.glob("*.onnx")))
     print(f"exported '{model.conf.preset}' ({counts['total'] / 1e6:.2f}M parameters) to {out}: {sizes}"
           + ("" if args.depth else f" (no depth network: pass --depth OUT/{DEPTH_NET} of `gabl train-depth` for the depth match)"))
+    if dropped:
+        print(f"warning: the folder's previous {DEPTH_NET} is gone with the old export (the folder is replaced whole); "
+              f"export again with --depth PATH/{DEPTH_NET} to keep the depth match", file=sys.stderr)
     return 0
 
 

@@ -74,7 +74,19 @@ def data_sizes(folders: list[Path]) -> tuple[int, int]:
     return int(H), int(h)
 
 
-def save(path: Path, net, optim, step: int, conf: DepthTrainConf) -> None:
+def _rewrite_log(path: Path, upto: int) -> None:
+    """log.csv with its header and the rows of steps <= upto (a resumed run logs the later ones again)."""
+    from gabl_core.fileio import atomic_path
+    rows = []
+    if upto > 0 and path.is_file():
+        with open(path, newline="") as f:
+            rows = [r for r in list(csv.reader(f))[1:] if r and r[0].isdigit() and int(r[0]) <= upto]
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
+        csv.writer(f).writerows([["step", "loss_l1", "lr", "seconds"], *rows])
+
+
+def save(path: Path, net, optim, step: int, conf: DepthTrainConf, run: float | None = None,
+         elapsed: float = 0.0) -> None:
     import torch
 
     from gabl_core.fileio import atomic_path
@@ -82,8 +94,8 @@ def save(path: Path, net, optim, step: int, conf: DepthTrainConf) -> None:
         raise GablError(f"the weights at step {step} are not finite, so {path} was not written",
                         "resume from the last checkpoint with a lower --lr")
     with atomic_path(path) as tmp:
-        torch.save({"model": net.state_dict(), "optim": optim.state_dict(), "step": step,
-                    "net_conf": net.conf.to_dict(), "train_conf": asdict(conf)}, tmp)
+        torch.save({"model": net.state_dict(), "optim": optim.state_dict(), "step": step, "run": run,
+                    "elapsed": elapsed, "net_conf": net.conf.to_dict(), "train_conf": asdict(conf)}, tmp)
 
 
 def load_net(path: Path):
@@ -109,23 +121,34 @@ def train(folders: list[Path], out: Path, conf: DepthTrainConf, net_conf, resume
     from tqdm import tqdm
 
     from gabl_core.model.depth_net import DepthNet
+    ckpt, log_path = out / "checkpoint.pt", out / "log.csv"
+    if not resume and ckpt.exists():   # before the frames are read (gigabytes)
+        raise GablError(f"{ckpt} exists", "pass --resume to go on from it, or choose another --out")
+    state = None
+    if resume and ckpt.is_file():
+        try:
+            state = torch.load(ckpt, map_location="cpu", weights_only=False)
+        except Exception as e:  # noqa: BLE001 - torch raises several types for a damaged file
+            raise GablError(f"{ckpt} is not a readable checkpoint ({type(e).__name__})",
+                            "delete it to start again, or choose another --out") from None
+    if state is not None:
+        saved = {**state.get("net_conf", {}), **state.get("train_conf", {})}
+        asked = {**net_conf.to_dict(), **asdict(conf)}
+        if differ := sorted(k for k in asked if saved.get(k) != asked[k]):
+            raise GablError(f"{ckpt} was trained with other settings ({', '.join(f'{k} {saved.get(k)} now {asked[k]}' for k in differ)}), "
+                            "so a resumed run would not be the run it continues",
+                            "resume with the run's own options, or start a new --out")
     rgb, target = load_frames(folders, net_conf)
     out.mkdir(parents=True, exist_ok=True)
-    ckpt, log_path = out / "checkpoint.pt", out / "log.csv"
     torch.manual_seed(conf.seed)
     net = DepthNet(net_conf).train()
     optim = torch.optim.AdamW(net.parameters(), lr=conf.lr, weight_decay=conf.weight_decay)
-    start = 0
-    if resume and ckpt.is_file():
-        state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    start, run, elapsed = 0, None, 0.0
+    if state is not None:
         net.load_state_dict(state["model"]), optim.load_state_dict(state["optim"])
-        start = int(state["step"])
-    elif not resume and ckpt.exists():
-        raise GablError(f"{ckpt} exists", "pass --resume to go on from it, or choose another --out")
-    if start == 0:
-        with open(log_path, "w", newline="") as f:
-            csv.writer(f).writerow(["step", "loss_l1", "lr", "seconds"])
-    t0, run = time.time(), None
+        start, run, elapsed = int(state["step"]), state.get("run"), float(state.get("elapsed", 0.0))
+    _rewrite_log(log_path, start)
+    t0 = time.time() - elapsed
     bar = tqdm(range(start, conf.steps), initial=start, total=conf.steps, disable=not progress, desc="train-depth")
     for step in bar:
         rng = np.random.default_rng([conf.seed, step])   # step n draws the same batch after a resume
@@ -149,7 +172,7 @@ def train(folders: list[Path], out: Path, conf: DepthTrainConf, net_conf, resume
             with open(log_path, "a", newline="") as f:
                 csv.writer(f).writerow([step + 1, f"{run:.5f}", f"{lr_at(step, conf):.3e}", f"{time.time() - t0:.1f}"])
         if (step + 1) % conf.checkpoint_every == 0 or step + 1 == conf.steps:
-            save(ckpt, net, optim, step + 1, conf)
+            save(ckpt, net, optim, step + 1, conf, run, time.time() - t0)
     return export_depth(net.eval(), out / "depth_net.onnx")
 
 

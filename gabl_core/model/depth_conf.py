@@ -19,14 +19,15 @@ class DepthNetConf:
         return asdict(self)
 
 
-def depth_target(depth_mm: np.ndarray, conf: DepthNetConf = DepthNetConf()) -> np.ndarray:
-    """depth_mm: [..., h, w] mm, 0 = no hit -> [..., h, w] float32 log(1 + min(d, no_hit) / scale), the
-    network's target (no hit = no_hit_mm: beyond the airway's far end)."""
+def encode_depth(depth_mm: np.ndarray, scale_mm: float, no_hit_mm: float) -> np.ndarray:
+    """depth_mm: [..., h, w] mm (0, inf or NaN: no hit) -> [..., h, w] float32 log(1 + min(d, no_hit) / scale):
+    the one form in which depth is learned and matched (the network's target, the depth match's rings).
+    No hit counts as no_hit_mm: beyond the airway's far end."""
     d = np.asarray(depth_mm, np.float32)
-    d = np.where(d > 0, np.minimum(d, conf.no_hit_mm), conf.no_hit_mm)
-    return np.log1p(d / conf.depth_scale_mm).astype(np.float32)
+    d = np.where(np.isfinite(d) & (d > 0), np.minimum(d, no_hit_mm), no_hit_mm)
+    return np.log1p(d / scale_mm).astype(np.float32)
 
 
-def depth_from_output(out: np.ndarray, conf: DepthNetConf = DepthNetConf()) -> np.ndarray:
-    """The network's output (log(1 + d / scale)) -> depth in mm, >= 0."""
-    return conf.depth_scale_mm * np.expm1(np.maximum(np.asarray(out, np.float64), 0.0))
+def depth_target(depth_mm: np.ndarray, conf: DepthNetConf = DepthNetConf()) -> np.ndarray:
+    """depth_mm: [..., h, w] mm, 0 = no hit -> the network's target, encode_depth with its numbers."""
+    return encode_depth(depth_mm, conf.depth_scale_mm, conf.no_hit_mm)

@@ -11,7 +11,8 @@ The score is a log likelihood added to the model's anchor logits before the anch
 photometric match (photometric.py), which must drop the shading's unknown offset, this keeps the depth's
 absolute scale, which tells a wide bronchus far away from a narrow one near. Matched against priors with
 view sets (`gabl prior build --views 9`), whose anchors include tilted views, it carries most of the
-position (docs/model.md, "The depth match").
+position where the depth is exact (docs/model.md, "The depth match", which also says how far the depth
+network's own depth gets).
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera import Intrinsics
+from ..model.depth_conf import encode_depth
 from .photometric import anchor_spectra, polar_sampler, ring_correlation, ring_radii, roll_of_shift, sample_polar
 
 
@@ -28,7 +30,7 @@ class DepthMatchConfig:
     """Numbers of the depth match (docs/model.md, "The depth match"). tau 0 turns it off."""
     tau: float = 30.0            # score = -d2 / tau: the likelihood's temperature (chosen on val2's exact depth)
     roll: bool = False           # the detected rotation: the selected anchor's, turned by this match's roll
-                                 # (False: the photometric match's, as before; chosen on val2)
+                                 # (False: the photometric match's, as before)
     rings: int = 12              # polar rings from 2 px to the edge of the depth map
     angles: int = 64             # samples per ring: the roll resolution is 360 / angles degrees
     no_hit_mm: float = 200.0     # a ray that hits nothing counts as this far (beyond the airway's far end)
@@ -42,7 +44,8 @@ class DepthMatchConfig:
             raise ValueError(f"DepthMatchConfig needs rings >= 1, angles >= 4, chunk >= 1; got "
                              f"{self.rings}, {self.angles}, {self.chunk}")
         if not (self.no_hit_mm > 0 and self.depth_scale_mm > 0):
-            raise ValueError("DepthMatchConfig.no_hit_mm and depth_scale_mm must be > 0")
+            raise ValueError(f"DepthMatchConfig.no_hit_mm and depth_scale_mm must be > 0, got {self.no_hit_mm}, "
+                             f"{self.depth_scale_mm}")
 
 
 class DepthMatch:
@@ -59,16 +62,32 @@ class DepthMatch:
 
     def descriptor(self, depth: np.ndarray) -> np.ndarray:
         """depth: [N, h, w] mm at the match's intrinsics (0, inf or NaN: no hit) -> [N, rings, angles]."""
-        d = np.asarray(depth, np.float32)
-        d = np.where(np.isfinite(d) & (d > 0), np.minimum(d, self.conf.no_hit_mm), self.conf.no_hit_mm)
-        return sample_polar(np.log1p(d / self.conf.depth_scale_mm), self._sampler, self.conf.angles)
+        return self.descriptor_log(encode_depth(depth, self.conf.depth_scale_mm, self.conf.no_hit_mm))
+
+    def descriptor_log(self, log_depth: np.ndarray) -> np.ndarray:
+        """log_depth: [N, h, w] log(1 + d / scale) (the depth network's output), clipped to [0, that of
+        no_hit_mm] (NaN: no hit) -> [N, rings, angles]."""
+        x = np.asarray(log_depth, np.float32)
+        h, w = self.intrinsics.height, self.intrinsics.width
+        if x.ndim != 3 or x.shape[1:] != (h, w):
+            raise ValueError(f"DepthMatch takes [N, {h}, {w}] depth maps (its intrinsics'), got {list(x.shape)}")
+        top = np.float32(np.log1p(self.conf.no_hit_mm / self.conf.depth_scale_mm))
+        x = np.clip(np.where(np.isnan(x), top, x), 0.0, top)
+        return sample_polar(x, self._sampler, self.conf.angles)
 
     def distances(self, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """depth: [N, h, w] mm -> (d2 [N, K] >= 0 at the best roll, roll [N, K] rad: the camera is anchor k
         turned by this about its optical axis)."""
+        return self._distances(self.descriptor(depth))
+
+    def distances_log(self, log_depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """log_depth: [N, h, w] the depth network's output -> distances' (d2 [N, K], roll [N, K])."""
+        return self._distances(self.descriptor_log(log_depth))
+
+    def _distances(self, Q_all: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         d2, roll = [], []
-        for s in range(0, len(depth), self.conf.chunk):
-            Q = self.descriptor(depth[s:s + self.conf.chunk])
+        for s in range(0, len(Q_all), self.conf.chunk):
+            Q = Q_all[s:s + self.conf.chunk]
             corr = ring_correlation(Q, self._FA, self.conf.angles)               # [n, K, M], every roll
             m = corr.argmax(-1)                                                  # [n, K]
             best = np.take_along_axis(corr, m[..., None], -1)[..., 0]
@@ -76,8 +95,10 @@ class DepthMatch:
             d2.append(np.maximum(q2 + self._a2[None] - 2 * best, 0.0)), roll.append(roll_of_shift(m, self.conf.angles))
         return np.concatenate(d2), np.concatenate(roll)
 
-    def scores(self, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """depth: [h, w] mm, one frame -> (score [K] = -d2 / tau, the log likelihood added to the logits;
-        roll [K] rad)."""
-        d2, roll = self.distances(np.asarray(depth)[None])
+    def scores(self, log_depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """log_depth: [h, w] the depth network's output for one frame, log(1 + d / scale) -> (score [K] =
+        -d2 / tau, the log likelihood added to the logits; roll [K] rad)."""
+        if self.conf.tau <= 0:
+            raise ValueError("DepthMatch.scores needs tau > 0 (tau 0 means the match is off: do not run it)")
+        d2, roll = self.distances_log(np.asarray(log_depth)[None])
         return -d2[0] / self.conf.tau, roll[0]

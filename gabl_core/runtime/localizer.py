@@ -9,7 +9,7 @@ Used by the ROS node and by `gabl evaluate`. numpy + onnxruntime only (no torch)
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -21,12 +21,11 @@ from ..errors import ModelError
 from ..model.posevec import pose_from_offset_vector, pose_vector   # numpy only: the 9-d vectors of the contract
 from ..prior.anchors import fine_frames
 from ..prior.bundle import PriorBundle
-from ..model.depth_conf import depth_from_output
 from .anchor_filter import AnchorFilter, AnchorFilterConfig
 from .covariance import CovarianceConfig, covariance_from_logvar, scale_blocks
-from .fusion import Fusion, FusionConfig
 from .depth_match import DepthMatch, DepthMatchConfig
-from .onnx_model import ModelInfo, load_depth_net, load_model, zeros_state
+from .fusion import Fusion, FusionConfig
+from .onnx_model import DEPTH_FIX, DEPTH_NET, ModelInfo, load_depth_net, load_model, zeros_state
 from .photometric import PhotometricConfig, PhotometricMatch, best_roll
 from .preprocess import ImageError, to_model_input
 from .roll_filter import RollFilter, RollFilterConfig
@@ -83,7 +82,10 @@ class Localizer:
         self.depth_config = depth_match   # what was asked (the match runs only where the folder has the network)
         depth_net = load_depth_net(model_dir, info.input_size, info.depth_size, threads) if depth_match.tau > 0 else None
         self.depth_sess, self.depth_conf = depth_net if depth_net is not None else (None, None)
-        self.depth_match = (DepthMatch(bundle.anchor_depths, bundle.intrinsics, depth_match)
+        # The network's encoding of depth (scale, no-hit depth) is the one the match compares.
+        self.depth_match = (DepthMatch(bundle.anchor_depths, bundle.intrinsics,
+                                       replace(depth_match, depth_scale_mm=self.depth_conf.depth_scale_mm,
+                                               no_hit_mm=self.depth_conf.no_hit_mm))
                             if depth_net is not None else None)
         self.roll_filter = (RollFilter(photometric.angles, roll_filter)
                             if self.photometric is not None and photometric.roll and roll_filter.enabled else None)
@@ -149,13 +151,16 @@ class Localizer:
                  "past_key": self.past_key, "past_value": self.past_value,
                  "position": np.array([self.position], np.int64)}
         out = dict(zip([o.name for o in self.frame_sess.get_outputs()], self.frame_sess.run(None, feeds)))
-        if self.depth_sess is not None:
-            out["log_depth"] = self.depth_sess.run(None, {"rgb": x})[0]
-        bad = [k for k in ("anchor_logits", "fine_pose", "fine_logvar", "track_pose", "track_logvar", "log_depth")
-               if k in out and not np.all(np.isfinite(out[k]))]
+        bad = [k for k in ("anchor_logits", "fine_pose", "fine_logvar", "track_pose", "track_logvar")
+               if not np.all(np.isfinite(out[k]))]
         if bad:   # before the state moves on: this frame is lost, the video is not
             raise ModelError(f"the frame step returned non-finite {', '.join(bad)}",
                              "re-export the model from a checkpoint whose training loss stayed finite")
+        if self.depth_sess is not None:
+            out["log_depth"] = self.depth_sess.run(["log_depth"], {"rgb": x})[0]
+            if not np.all(np.isfinite(out["log_depth"])):
+                raise ModelError(f"the depth network ({DEPTH_NET}) returned non-finite depth",
+                                 DEPTH_FIX)
         position = self.position
         # The filter and the fusion move on inside; put them back if the frame fails before its end.
         saved = (None if self.anchor_filter is None else self.anchor_filter.belief,
@@ -182,7 +187,7 @@ class Localizer:
             ncc, roll = best_roll(corr)
             logits = logits + self.photometric.conf.weight * ncc
         if self.depth_match is not None:   # the depth network's depth against the anchors' (depth_match.py)
-            depth_score, depth_roll = self.depth_match.scores(depth_from_output(out["log_depth"][0, 0], self.depth_conf))
+            depth_score, depth_roll = self.depth_match.scores(out["log_depth"][0, 0])
             logits = logits + depth_score
         if self.anchor_filter is not None:
             k = self.anchor_filter.update(logits)
@@ -192,11 +197,11 @@ class Localizer:
         # anchor is mostly its tree neighbour, and there the same offset measured better than none
         # (validation airways: docs/model.md, "The anchor filter").
         T_detect_model, T_detect = self.fine_frames[k_model] @ fine, self.fine_frames[k] @ fine
+        R_k = self.bundle.anchor_poses[k, :3, :3]
         if self.depth_match is not None and self.depth_match.conf.roll:
-            T_detect[:3, :3] = self.bundle.anchor_poses[k, :3, :3] @ Rotation.from_rotvec([0.0, 0.0, depth_roll[k]]).as_matrix()
+            T_detect[:3, :3] = R_k @ Rotation.from_rotvec([0.0, 0.0, depth_roll[k]]).as_matrix()
         elif self.photometric is not None and self.photometric.conf.roll:
             # The match's roll (over time, with the roll filter) replaces the fine rotation; NaN: no shading yet.
-            R_k = self.bundle.anchor_poses[k, :3, :3]
             r = roll[k] if self.roll_filter is None else self.roll_filter.update(corr[k], R_k, Q)
             if np.isfinite(r):
                 T_detect[:3, :3] = R_k @ Rotation.from_rotvec([0.0, 0.0, r]).as_matrix()

@@ -20,6 +20,9 @@ if TYPE_CHECKING:
 ANCHOR_ENCODER = "anchor_encoder.onnx"
 FRAME_STEP = "frame_step.onnx"
 DEPTH_NET = "depth_net.onnx"     # optional: the depth match's network (gabl_core/model/depth_net.py)
+DEPTH_FIX = (f"train one with `gabl train-depth` and put it in with `gabl export --depth OUT/{DEPTH_NET}`, or "
+             f"remove {DEPTH_NET} from the model folder, or turn the match off (the node's depth_match_tau:=0, "
+             "gabl evaluate --depth-tau 0)")
 REQUIRED_META = ("gabl_version", "preset", "input_size", "depth_size", "intrinsics", "depth_intrinsics",
                  "embed_dim", "window", "num_layers", "kv_heads", "head_dim", "model_hash", "pose_scale")
 ANCHOR_INPUTS = ("anchor_depth", "anchor_pose", "adjacency")
@@ -142,9 +145,12 @@ def load_depth_net(model_dir: str | Path | None, input_size: tuple[int, int], de
     path = (default_model_dir() if model_dir is None else Path(model_dir)) / DEPTH_NET
     if not path.exists():
         return None
-    fix = "train and export one with `gabl train-depth`, then `gabl export --depth OUT/depth_net.onnx`"
-    sess = open_session(path, threads)
-    _check_io(sess, path, ("rgb",), ("log_depth",))
+    fix = DEPTH_FIX
+    try:
+        sess = open_session(path, threads)
+        _check_io(sess, path, ("rgb",), ("log_depth",))
+    except ModelError as e:   # their fix names the two main graphs' export
+        raise ModelError(e.problem, fix) from None
     try:
         conf = DepthNetConf(**json.loads(sess.get_modelmeta().custom_metadata_map["gabl_depth_net"]))
     except (KeyError, ValueError, TypeError) as e:

@@ -15,7 +15,7 @@ Alone it places the scope badly (about 52 mm on the val2 airways: without the un
 bronchus far away looks like a narrow one near), but it errs where the model does not: with the model's
 logits it took 2.7 mm and 3.7 points of SR-10 off the filtered anchor there (docs/model.md,
 "The photometric match"; rule and figures in docs/results/selection_val2.md). Cost per frame: one sparse
-product (the ring sampler) and one [K, rings, angles/2 + 1] complex product, about 1 ms for 512 anchors.
+product (the ring sampler) and one [angles/2 + 1, rings, K] complex product, about 1 ms for 512 anchors.
 """
 from __future__ import annotations
 

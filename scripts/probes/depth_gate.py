@@ -6,7 +6,7 @@ logits -d2 / tau; prints the anchor centre's error against the true camera centr
 import sys, numpy as np, torch
 from pathlib import Path
 from training.train_depth import load_net
-from gabl_core.model.depth_conf import depth_from_output, depth_target
+from gabl_core.model.depth_conf import depth_target
 from gabl_core.prior.bundle import PriorBundle
 from gabl_core.runtime.anchor_filter import AnchorFilter, AnchorFilterConfig
 from gabl_core.runtime.depth_match import DepthMatch
@@ -21,7 +21,7 @@ for d in sys.argv[1].split(","):
     with torch.no_grad():
         out = torch.cat([net(torch.from_numpy(rgb[s:s+64]).permute(0, 3, 1, 2).float() / 255) for s in range(0, len(rgb), 64)])[:, 0].numpy()
     derr.append(np.abs(out - depth_target(np.load(case / "depth.npy").astype(np.float32), net.conf)).mean())
-    d2 = DepthMatch(b.anchor_depths, b.intrinsics).distances(depth_from_output(out, net.conf))[0]
+    d2 = DepthMatch(b.anchor_depths, b.intrinsics).distances_log(out)[0]
     V, K = b.view_sets, b.anchors_per_view
     d2 = d2.reshape(len(d2), V, K).min(1)
     P, edges = b.anchor_positions[:K], b.anchor_edges[:K - 1]
