@@ -56,6 +56,8 @@
     depth_match_tau: 30.0
     # detected rotation: the selected anchor's, turned by the depth match's roll (false: the photometric match's)
     depth_match_roll: false
+    # depth match: only on a prior with view sets (`gabl prior build --views`)
+    depth_match_views_only: true
     # onnxruntime intra-op threads [1, 64]
     threads: 2
     # image subscription reliability: best_effort (sensor data) or reliable

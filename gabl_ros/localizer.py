@@ -84,6 +84,8 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
                                               "(0 = off)", (0.0, 1e6)),
     "depth_match_roll": (DepthMatchConfig.roll, "detected rotation: the selected anchor's, turned by the depth match's "
                                                 "roll (false: the photometric match's)", None),
+    "depth_match_views_only": (DepthMatchConfig.views_only, "depth match: only on a prior with view sets "
+                                                            "(`gabl prior build --views`)", None),
     "threads": (2, "onnxruntime intra-op threads", (1, 64)),
     "qos_reliability": ("best_effort", "image subscription reliability: best_effort (sensor data) or reliable", None),
     "qos_depth": (5, "image subscription queue depth", (1, 1000)),
@@ -225,7 +227,8 @@ def _load_node_class():
                              photometric=PhotometricConfig(weight=float(p["photometric_weight"]),
                                                            roll=bool(p["photometric_roll"])),
                              depth_match=DepthMatchConfig(tau=float(p["depth_match_tau"]),
-                                                          roll=bool(p["depth_match_roll"])))
+                                                          roll=bool(p["depth_match_roll"]),
+                                                          views_only=bool(p["depth_match_views_only"])))
 
         def _create_io(self, p):
             from diagnostic_msgs.msg import DiagnosticArray

@@ -18,6 +18,7 @@ from gabl_core.runtime.onnx_model import DEPTH_NET  # noqa: E402
 from gabl_core.runtime.preprocess import to_model_input  # noqa: E402
 
 TINY = DepthNetConf(input_size=fx.INPUT, depth_size=fx.DEPTH, width=4)
+ANY = DepthMatchConfig(views_only=False)   # the test bundles have no view sets
 
 
 def test_distances_are_zero_for_an_anchors_own_map_and_grow_with_scale():
@@ -89,7 +90,24 @@ def test_train_depth_writes_checkpoint_log_and_an_onnx_graph_that_agrees_with_to
     with torch.no_grad():
         ref = net(torch.from_numpy(x)).numpy()
     got = np.concatenate([sess.run(None, {"rgb": x[i:i + 1]})[0] for i in range(2)])
-    assert got.shape == (2, 1, fx.DEPTH, fx.DEPTH) and np.allclose(got, ref, atol=1e-4)
+    # weights stored as float16 (train_depth.half_weights), arithmetic in float32
+    assert got.shape == (2, 1, fx.DEPTH, fx.DEPTH) and np.allclose(got, ref, atol=5e-3)
+
+
+def test_half_weights_halve_the_file_and_keep_the_output(depth_run, tmp_path):
+    import onnxruntime as ort
+    import torch
+
+    from training.train_depth import export_depth, load_net
+    _, out = depth_run
+    net = load_net(out / "checkpoint.pt")
+    full, half = export_depth(net, tmp_path / "a.onnx", fp16_weights=False), export_depth(net, tmp_path / "b.onnx")
+    assert half.stat().st_size < 0.6 * full.stat().st_size
+    x = np.random.default_rng(1).random((1, 3, fx.INPUT, fx.INPUT), np.float32)
+    with torch.no_grad():
+        ref = net(torch.from_numpy(x)).numpy()
+    a, b = (ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]).run(None, {"rgb": x})[0] for p in (full, half))
+    assert np.allclose(a, ref, atol=1e-5) and np.allclose(b, ref, atol=5e-3) and not np.array_equal(a, b)
 
 
 def test_an_interrupted_run_resumed_is_the_run_uninterrupted(depth_run, tmp_path, monkeypatch):
@@ -156,9 +174,11 @@ def test_the_localizer_adds_the_depth_score_and_can_be_switched_off(depth_model)
     import onnxruntime as ort
     bundle = fx.make_bundle()
     off, nophoto = AnchorFilterConfig(enabled=False), PhotometricConfig(weight=0.0)
-    on = Localizer(depth_model, bundle, anchor_filter=off, photometric=nophoto, depth_match=DepthMatchConfig(tau=1e-3))
-    alone = Localizer(depth_model, bundle, anchor_filter=off, photometric=nophoto, depth_match=DepthMatchConfig(tau=0))
+    on = Localizer(depth_model, bundle, anchor_filter=off, photometric=nophoto, depth_match=DepthMatchConfig(tau=1e-3, views_only=False))
+    alone = Localizer(depth_model, bundle, anchor_filter=off, photometric=nophoto, depth_match=DepthMatchConfig(tau=0, views_only=False))
     assert on.depth_match is not None and alone.depth_match is None
+    # by default only on a prior with view sets: this one has none
+    assert Localizer(depth_model, bundle).depth_match is None
     sess = ort.InferenceSession(str(depth_model / DEPTH_NET), providers=["CPUExecutionProvider"])
     match = DepthMatch(bundle.anchor_depths, bundle.intrinsics)
     moved = 0
@@ -174,8 +194,8 @@ def test_the_localizer_adds_the_depth_score_and_can_be_switched_off(depth_model)
 def test_the_depth_roll_turns_the_selected_anchor_when_asked(depth_model):
     from scipy.spatial.transform import Rotation
     bundle = fx.make_bundle()
-    rolled = Localizer(depth_model, bundle, depth_match=DepthMatchConfig(roll=True))
-    plain = Localizer(depth_model, bundle, depth_match=DepthMatchConfig(roll=False))
+    rolled = Localizer(depth_model, bundle, depth_match=DepthMatchConfig(roll=True, views_only=False))
+    plain = Localizer(depth_model, bundle, depth_match=DepthMatchConfig(roll=False, views_only=False))
     for rgb in frames(3, seed=6):
         r, p = rolled.step(rgb), plain.step(rgb)
         assert r.anchor == p.anchor and np.allclose(r.T_detect[:3, 3], p.T_detect[:3, 3])
@@ -191,7 +211,7 @@ def test_a_broken_or_mismatched_depth_network_is_a_model_error(depth_model, dept
     shutil.copytree(depth_model, bad)
     (bad / DEPTH_NET).write_bytes(b"not onnx")
     with pytest.raises(ModelError, match="depth_match_tau:=0"):
-        Localizer(bad, bundle)
+        Localizer(bad, bundle, depth_match=ANY)
     assert Localizer(bad, bundle, depth_match=DepthMatchConfig(tau=0)).depth_match is None   # off: not read
     other = tmp_path / "other"
     shutil.copytree(depth_model, other)
@@ -199,7 +219,7 @@ def test_a_broken_or_mismatched_depth_network_is_a_model_error(depth_model, dept
     from training.train_depth import export_depth
     export_depth(DepthNet(DepthNetConf(input_size=64, depth_size=32, width=4)), other / DEPTH_NET)
     with pytest.raises(ModelError, match="64 px frames"):
-        Localizer(other, bundle)
+        Localizer(other, bundle, depth_match=ANY)
 
 
 def test_export_copies_the_depth_network_after_checking_it(depth_run, tmp_path):
@@ -232,7 +252,7 @@ def test_a_non_finite_depth_is_a_model_error_and_loses_only_that_frame(tmp_path)
     with torch.no_grad():
         net.head.bias.fill_(float("nan"))
     export_depth(net, model / DEPTH_NET)
-    loc = Localizer(model, fx.make_bundle())
+    loc = Localizer(model, fx.make_bundle(), depth_match=ANY)
     rgb = frames(1)[0]
     with pytest.raises(ModelError, match="depth network .* non-finite"):
         loc.step(rgb)
@@ -247,7 +267,8 @@ def test_evaluate_passes_the_depth_flags_and_refuses_bad_ones(depth_model, tmp_p
     case = model_data.make_case(tmp_path / "case_0000", seed=1, num_frames=6, size=fx.INPUT, depth_size=fx.DEPTH)
     runs = {}
     for args in ([], ["--depth-roll"], ["--depth-tau", "0"]):
-        assert main(["evaluate", "--model", str(depth_model), "--data", str(case), "--json", *args]) == 0
+        assert main(["evaluate", "--model", str(depth_model), "--data", str(case), "--json", "--no-depth-views-only",
+                     *args]) == 0
         runs[" ".join(args)] = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert runs[""]["depth_match"]["active"] and runs[""]["depth_match"]["tau"] == 30.0
     assert runs["--depth-roll"]["depth_match"]["roll"] and not runs["--depth-tau 0"]["depth_match"]["active"]
@@ -257,3 +278,13 @@ def test_evaluate_passes_the_depth_flags_and_refuses_bad_ones(depth_model, tmp_p
     assert main(["evaluate", "--model", str(depth_model), "--data", str(case), "--depth-tau", "-1"]) == 2
     assert main(["evaluate", "--model", str(depth_model), "--data", str(case), "--depth-roll", "--roll-filter"]) == 2
     assert "--roll-filter filters the photometric match's roll" in capsys.readouterr().err
+
+
+def test_by_default_the_match_runs_on_a_prior_with_view_sets(depth_model):
+    from test_view_sets import _view_bundle
+    views = _view_bundle(fx.make_bundle())
+    assert views.view_sets > 1
+    loc = Localizer(depth_model, views)
+    assert loc.depth_match is not None and loc.depth_match._FA.shape[-1] == views.num_anchors
+    out = loc.step(frames(1)[0])
+    assert 0 <= out.anchor < views.num_anchors

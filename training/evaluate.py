@@ -258,6 +258,8 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     p.add_argument("--depth-roll", action=argparse.BooleanOptionalAction, default=dd.roll,
                    help=f"detected rotation: the selected anchor turned by the depth match's roll, not the "
                         f"photometric match's (default {dd.roll})")
+    p.add_argument("--depth-views-only", action=argparse.BooleanOptionalAction, default=dd.views_only,
+                   help=f"depth match: only on priors with view sets (default {dd.views_only})")
     p.add_argument("--pose-topic", default="/bronchoscope/pose")
     p.add_argument("--gt-topic", default="/bronchoscope/pose_gt")
     p.add_argument("--prior", type=Path, default=None, help="with --bag: the prior bundle, for branch accuracy")
@@ -291,7 +293,7 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     except ValueError as e:
         raise GablError(str(e), "pass --roll-sharpness > 0 and --roll-diffusion-deg > 0") from None
     try:
-        depth_match = DepthMatchConfig(tau=a.depth_tau, roll=a.depth_roll)
+        depth_match = DepthMatchConfig(tau=a.depth_tau, roll=a.depth_roll, views_only=a.depth_views_only)
     except ValueError as e:
         raise GablError(str(e), "pass --depth-tau >= 0 (0 turns the depth match off)") from None
     if roll_filter.enabled and not (photometric.weight > 0 and photometric.roll) or roll_filter.enabled and depth_match.roll:

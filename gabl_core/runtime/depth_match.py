@@ -31,6 +31,8 @@ class DepthMatchConfig:
     tau: float = 30.0            # score = -d2 / tau: the likelihood's temperature (chosen on val2's exact depth)
     roll: bool = False           # the detected rotation: the selected anchor's, turned by this match's roll
                                  # (False: the photometric match's, as before)
+    views_only: bool = True      # run only on priors with view sets (`gabl prior build --views`), where it was
+                                 # measured to help (docs/model.md, "The depth match")
     rings: int = 12              # polar rings from 2 px to the edge of the depth map
     angles: int = 64             # samples per ring: the roll resolution is 360 / angles degrees
     no_hit_mm: float = 200.0     # a ray that hits nothing counts as this far (beyond the airway's far end)

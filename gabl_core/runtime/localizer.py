@@ -67,7 +67,7 @@ class Localizer:
         roll_filter: the match's roll integrated over frames (roll_filter.py; only with photometric.roll);
         covariance: what the published covariance holds (covariance.py);
         depth_match: the depth network's depth map against the anchors' (depth_match.py; runs where the model
-        folder has depth_net.onnx and tau > 0).
+        folder has depth_net.onnx and tau > 0, and with views_only only on a prior with view sets).
         Raises ModelError (missing / corrupt model) or BundleError (bundle made for another model)."""
         self.anchor_sess, self.frame_sess, self.info = load_model(model_dir, threads)
         info: ModelInfo = self.info
@@ -80,7 +80,8 @@ class Localizer:
         self.photometric = (PhotometricMatch(bundle.anchor_depths, bundle.intrinsics, photometric)
                             if photometric.weight > 0 else None)
         self.depth_config = depth_match   # what was asked (the match runs only where the folder has the network)
-        depth_net = load_depth_net(model_dir, info.input_size, info.depth_size, threads) if depth_match.tau > 0 else None
+        wanted = depth_match.tau > 0 and (bundle.view_sets > 1 or not depth_match.views_only)
+        depth_net = load_depth_net(model_dir, info.input_size, info.depth_size, threads) if wanted else None
         self.depth_sess, self.depth_conf = depth_net if depth_net is not None else (None, None)
         # The network's encoding of depth (scale, no-hit depth) is the one the match compares.
         self.depth_match = (DepthMatch(bundle.anchor_depths, bundle.intrinsics,
