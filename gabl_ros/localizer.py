@@ -176,7 +176,7 @@ def _load_node_class():
             self.get_logger().info(
                 f"localizing on {topics} with model "
                 f"{self.loc.info.preset} ({w}x{h}), prior {p['prior']} ({self.loc.bundle.num_anchors} anchors); "
-                f"poses on {p['pose_topic']} in frame '{p['frame_id']}'")
+                f"poses on {p['pose_topic']} in frame '{p['frame_id']}'; {self.loc.depth_match_status()}")
 
         # --- setup ---------------------------------------------------------------------
         def _declare(self, name: str, default, desc: str, rng) -> None:

@@ -177,8 +177,12 @@ def test_the_localizer_adds_the_depth_score_and_can_be_switched_off(depth_model)
     on = Localizer(depth_model, bundle, anchor_filter=off, photometric=nophoto, depth_match=DepthMatchConfig(tau=1e-3, views_only=False))
     alone = Localizer(depth_model, bundle, anchor_filter=off, photometric=nophoto, depth_match=DepthMatchConfig(tau=0, views_only=False))
     assert on.depth_match is not None and alone.depth_match is None
-    # by default only on a prior with view sets: this one has none
-    assert Localizer(depth_model, bundle).depth_match is None
+    # by default only on a prior with view sets: this one has none, and the status says how to get one
+    plain = Localizer(depth_model, bundle)
+    assert plain.depth_match is None and "--views 12x4,24x4" in plain.depth_match_status()
+    assert on.depth_match_status() == "depth match on (tau 0.001)" and "tau 0" in alone.depth_match_status()
+    assert "no depth_net.onnx" in Localizer(fx.export_tiny_model(depth_model.parent / "bare"), bundle,
+                                            depth_match=ANY).depth_match_status()
     sess = ort.InferenceSession(str(depth_model / DEPTH_NET), providers=["CPUExecutionProvider"])
     match = DepthMatch(bundle.anchor_depths, bundle.intrinsics)
     moved = 0

@@ -98,6 +98,18 @@ class Localizer:
         self.embedding = self._anchor_embedding()
         self.reset()
 
+    def depth_match_status(self) -> str:
+        """Whether the depth match runs, and if not, why (for the node's start-up line)."""
+        c = self.depth_config
+        if self.depth_match is not None:
+            return f"depth match on (tau {c.tau:g})"
+        if c.tau <= 0:
+            return "depth match off (tau 0)"
+        if c.views_only and self.bundle.view_sets == 1:
+            return ("depth match off: the prior has no view sets (rebuild it with `gabl prior build --views 12x4,24x4`, "
+                    "or set depth_match_views_only:=false)")
+        return f"depth match off: the model folder has no {DEPTH_NET}"
+
     @property
     def input_size(self) -> tuple[int, int]:
         """(H, W) of the RGB frames step() takes."""
