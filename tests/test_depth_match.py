@@ -238,6 +238,19 @@ def test_export_copies_the_depth_network_after_checking_it(depth_run, tmp_path):
         check_depth_net(out / "checkpoint.pt", model.conf)
 
 
+def test_a_re_export_without_depth_says_it_dropped_the_network(depth_run, tmp_path, capsys):
+    from gabl_core.cli import main
+    _, out = depth_run
+    model = tmp_path / "model"
+    base = ["export", "--untrained", "--preset", "tiny", "--out", str(model)]
+    assert main(base + ["--depth", str(out / DEPTH_NET)]) == 0 and (model / DEPTH_NET).is_file()
+    capsys.readouterr()
+    assert main(base) == 0 and not (model / DEPTH_NET).exists()
+    assert f"previous {DEPTH_NET} is gone" in capsys.readouterr().err
+    assert main(base) == 0 and "is gone" not in capsys.readouterr().err        # nothing to drop the second time
+    assert main(["train-depth", "--data", str(out), "--out", str(out / "log.csv")]) == 2   # --out a file
+
+
 def test_bench_model_times_the_depth_network_and_the_match():
     from training.bench_model import bench_depth
     net, match = bench_depth((32, 32), (16, 16), anchors=16, threads=1, n=3)

@@ -75,18 +75,22 @@ def bench_dir(model_dir: Path, label: str, frames: int, conf: BenchConf) -> dict
             "anchor_encoder_ms": float(np.median(anchor_ms)), "onnx_MB": size}
 
 
+def time_call(label: str, f, n: int) -> dict:
+    """f() once untimed, then n times -> {"step": label, "p50_ms", "p99_ms"}."""
+    f()
+    t = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        f()
+        t.append(1e3 * (time.perf_counter() - t0))
+    return {"step": label, "p50_ms": float(np.median(t)), "p99_ms": float(np.percentile(t, 99))}
+
+
 def bench_prepare(input_size: tuple[int, int], n: int = 100) -> dict:
     """prepare_image of a 1280x720 RGB frame (crop, INTER_AREA resize, FoV mask)."""
     from gabl_core.runtime.preprocess import prepare_image
     img = np.random.default_rng(0).integers(0, 256, (720, 1280, 3), dtype=np.uint8)
-    prepare_image(img, input_size)
-    t = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        prepare_image(img, input_size)
-        t.append(1e3 * (time.perf_counter() - t0))
-    return {"step": f"prepare_image 1280x720 -> {input_size[1]}x{input_size[0]}", "p50_ms": float(np.median(t)),
-            "p99_ms": float(np.percentile(t, 99))}
+    return time_call(f"prepare_image 1280x720 -> {input_size[1]}x{input_size[0]}", lambda: prepare_image(img, input_size), n)
 
 
 def bench_photometric(input_size: tuple[int, int], depth_size: tuple[int, int], anchors: int, n: int = 200) -> dict:
@@ -98,14 +102,7 @@ def bench_photometric(input_size: tuple[int, int], depth_size: tuple[int, int], 
     cam = Intrinsics.snrlab()
     match = PhotometricMatch(rng.uniform(1, 60, (anchors, h, w)).astype(np.float32), cam.scaled(w, h))
     img, intr = rng.integers(0, 256, (H, W, 3), dtype=np.uint8), cam.scaled(W, H)
-    match.scores(img, intr)
-    t = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        match.scores(img, intr)
-        t.append(1e3 * (time.perf_counter() - t0))
-    return {"step": f"photometric match {W}x{H} vs K={anchors} anchors at {w}x{h}", "p50_ms": float(np.median(t)),
-            "p99_ms": float(np.percentile(t, 99))}
+    return time_call(f"photometric match {W}x{H} vs K={anchors} anchors at {w}x{h}", lambda: match.scores(img, intr), n)
 
 
 def bench_depth(input_size: tuple[int, int], depth_size: tuple[int, int], anchors: int, threads: int,
@@ -127,18 +124,10 @@ def bench_depth(input_size: tuple[int, int], depth_size: tuple[int, int], anchor
     with tempfile.TemporaryDirectory(prefix="gabl-bench-depth-") as tmp:
         sess = open_session(export_depth(DepthNet(DepthNetConf(input_size=H, depth_size=h)), Path(tmp) / DEPTH_NET), threads)
     match = DepthMatch(rng.uniform(1, 60, (anchors, h, w)).astype(np.float32), Intrinsics.snrlab().scaled(w, h))
-    x, depth = rng.random((1, 3, H, W), np.float32), rng.uniform(1, 60, (h, w)).astype(np.float32)
-    rows = []
-    for label, f in ((f"depth network {W}x{H} -> {w}x{h} (onnxruntime, {threads} threads)", lambda: sess.run(None, {"rgb": x})),
-                     (f"depth match vs K={anchors} anchors at {w}x{h}", lambda: match.scores(depth))):
-        f()
-        t = []
-        for _ in range(n):
-            t0 = time.perf_counter()
-            f()
-            t.append(1e3 * (time.perf_counter() - t0))
-        rows.append({"step": label, "p50_ms": float(np.median(t)), "p99_ms": float(np.percentile(t, 99))})
-    return rows
+    x, log_depth = rng.random((1, 3, H, W), np.float32), rng.uniform(0.1, 2.0, (h, w)).astype(np.float32)
+    return [time_call(f"depth network {W}x{H} -> {w}x{h} (onnxruntime, {threads} threads)",
+                      lambda: sess.run(None, {"rgb": x}), n),
+            time_call(f"depth match vs K={anchors} anchors at {w}x{h}", lambda: match.scores(log_depth), n)]
 
 
 def main(argv: list[str], prog: str = "gabl bench model") -> int:

@@ -296,7 +296,7 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
         depth_match = DepthMatchConfig(tau=a.depth_tau, roll=a.depth_roll, views_only=a.depth_views_only)
     except ValueError as e:
         raise GablError(str(e), "pass --depth-tau >= 0 (0 turns the depth match off)") from None
-    if roll_filter.enabled and not (photometric.weight > 0 and photometric.roll) or roll_filter.enabled and depth_match.roll:
+    if roll_filter.enabled and (depth_match.roll or not (photometric.weight > 0 and photometric.roll)):
         raise GablError("--roll-filter filters the photometric match's roll, which is off here (or replaced by "
                         "--depth-roll)", "drop --no-photometric-roll, --photometric-weight 0 and --depth-roll, or "
                         "drop --roll-filter")

@@ -37,6 +37,7 @@ class DepthTrainConf:
 
 
 def lr_at(step: int, conf: DepthTrainConf) -> float:
+    # Not training.train.lr_at: here the warmup ramps the cosine from step 0 (the shipped network's recipe).
     warm = min(1.0, (step + 1) / conf.warmup)
     p = step / max(1, conf.steps)
     return conf.lr * warm * (conf.min_lr_ratio + (1 - conf.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * p)))
@@ -244,6 +245,8 @@ def main(argv: list[str], prog: str = "gabl train-depth") -> int:
     if a.threads:
         torch.set_num_threads(a.threads)
     conf = replace(d, steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed, warmup=min(d.warmup, a.steps))
+    from gabl_core.fileio import check_folder_writable
+    check_folder_writable(a.out)
     folders = [Path(x) for x in a.data]
     size, depth_size = data_sizes(folders)
     net_conf = replace(n, width=a.width, input_size=size, depth_size=depth_size)

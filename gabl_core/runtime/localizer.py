@@ -82,12 +82,11 @@ class Localizer:
         self.depth_config = depth_match   # what was asked (the match runs only where the folder has the network)
         wanted = depth_match.tau > 0 and (bundle.view_sets > 1 or not depth_match.views_only)
         depth_net = load_depth_net(model_dir, info.input_size, info.depth_size, threads) if wanted else None
-        self.depth_sess, self.depth_conf = depth_net if depth_net is not None else (None, None)
-        # The network's encoding of depth (scale, no-hit depth) is the one the match compares.
-        self.depth_match = (DepthMatch(bundle.anchor_depths, bundle.intrinsics,
-                                       replace(depth_match, depth_scale_mm=self.depth_conf.depth_scale_mm,
-                                               no_hit_mm=self.depth_conf.no_hit_mm))
-                            if depth_net is not None else None)
+        self.depth_sess, self.depth_match = None, None
+        if depth_net is not None:   # the network's encoding of depth (scale, no-hit depth) is the one matched
+            self.depth_sess, net = depth_net
+            self.depth_match = DepthMatch(bundle.anchor_depths, bundle.intrinsics,
+                                          replace(depth_match, depth_scale_mm=net.depth_scale_mm, no_hit_mm=net.no_hit_mm))
         self.roll_filter = (RollFilter(photometric.angles, roll_filter)
                             if self.photometric is not None and photometric.roll and roll_filter.enabled else None)
         self._branches = {b.id: b for b in bundle.tree.branches}
