@@ -85,6 +85,8 @@ def test_train_depth_writes_checkpoint_log_and_an_onnx_graph_that_agrees_with_to
     assert (out / "log.csv").read_text().splitlines()[-1].startswith("4,")
     net = load_net(out / "checkpoint.pt")
     assert net.conf == TINY
+    with pytest.raises(GablError, match="not a `gabl train-depth` checkpoint"):
+        load_net(out / "log.csv")
     x = np.random.default_rng(0).random((2, 3, fx.INPUT, fx.INPUT), np.float32)
     sess = ort.InferenceSession(str(out / DEPTH_NET), providers=["CPUExecutionProvider"])
     with torch.no_grad():

@@ -107,7 +107,10 @@ def load_net(path: Path):
     from gabl_core.model.depth_net import DepthNet
     if not Path(path).is_file():
         raise GablError(f"{path} does not exist", "pass OUT/checkpoint.pt of `gabl train-depth`")
-    state = torch.load(path, map_location="cpu", weights_only=False)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception:  # noqa: BLE001 - torch raises several types for a damaged file
+        state = None
     if not isinstance(state, dict) or not {"model", "net_conf"} <= set(state):
         raise GablError(f"{path} is not a `gabl train-depth` checkpoint", "pass OUT/checkpoint.pt of `gabl train-depth`")
     net = DepthNet(DepthNetConf(**state["net_conf"]))
