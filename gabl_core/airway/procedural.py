@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -96,7 +97,20 @@ default_conf = {
     "mesh_segment_mm": 1.2,       # target edge length around a tube (sets circular segments)
     "mesh_segments": [12, 48],
     "cap_mm": 1.0,                # the closed top of the trachea lies this far above the root
+    # The surface: "union" (exact cylinders and spheres, smooth) or "ct" (as a CT segmentation shows
+    # the same tree: a voxel mask at a CT-like spacing with an irregular wall, through the marching
+    # cubes that real masks go through, `io.mask_surface`). The tree is the same for both.
+    "surface": {
+        "kind": "union",
+        "voxel_mm": [0.5, 0.75],            # ct: isotropic voxel size, drawn per patient (real masks: 0.46-0.75)
+        "wall_noise": [0.03, 0.12],          # ct: wall displacement per unit of noise, in local radii (per patient)
+        "noise_wavelength_mm": [6.0, 30.0],  # ct: wavelengths of the smooth random field
+        "noise_terms": 32,
+        "core": 0.6,                         # ct: within this many radii of the centerline is always lumen
+    },
 }
+
+SURFACES = ("union", "ct")
 
 
 @dataclass
@@ -361,6 +375,68 @@ def _mesh(segs: list[_Seg], conf: dict):
                            np.asarray(m.tri_verts).astype(np.int64), process=False)
 
 
+def _ct_mesh(segs: list[_Seg], conf: dict, rng: np.random.Generator):
+    """The tree as a CT segmentation shows it -> watertight trimesh.
+
+    Signed distance to the union of capsules (one per branch, radius r), plus a smooth random field
+    times the local radius (folds and flattened lumens, as segmented walls have), thresholded on a
+    voxel grid and surfaced by the marching cubes used for real masks: staircase and all."""
+    import trimesh
+    from scipy import ndimage
+
+    from .io import _clean_mesh, mask_surface
+
+    sc = conf["surface"]
+    voxel = float(rng.uniform(*sc["voxel_mm"]))
+    noise = float(rng.uniform(*sc["wall_noise"]))
+    starts = np.array([s.start if s.parent >= 0 else
+                       s.start - conf["cap_mm"] * _unit(s.end - s.start) for s in segs])
+    ends = np.array([s.end for s in segs])
+    radii = np.array([s.radius for s in segs])
+    pad = radii.max() * (1 + 2 * noise) + 3 * voxel
+    lo = np.minimum(starts, ends).min(0) - pad
+    shape = np.ceil((np.maximum(starts, ends).max(0) + pad - lo) / voxel).astype(int) + 1
+    # Per voxel: distance to the nearest capsule's wall (mm, < 0 inside) and that capsule's radius.
+    sdf = np.full(shape, np.inf, np.float32)
+    rad = np.zeros(shape, np.float32)
+    reach = 1 + 2 * noise
+    for a, b, r in zip(starts, ends, radii):
+        i0 = np.maximum(np.floor((np.minimum(a, b) - r * reach - voxel - lo) / voxel).astype(int), 0)
+        i1 = np.minimum(np.ceil((np.maximum(a, b) + r * reach + voxel - lo) / voxel).astype(int) + 1, shape)
+        box = tuple(slice(p, q) for p, q in zip(i0, i1))
+        g = np.stack(np.meshgrid(*[lo[k] + voxel * np.arange(i0[k], i1[k]) for k in range(3)],
+                                 indexing="ij"), -1)
+        d = _point_segment_dist(g.reshape(-1, 3), a[None], b[None]).reshape(g.shape[:3]) - r
+        closer = d < sdf[box]
+        sdf[box] = np.where(closer, d, sdf[box])
+        rad[box] = np.where(closer, r, rad[box])
+    # A sum of random plane waves, unit variance, clipped at 2 (so the wall moves at most
+    # 2 * wall_noise radii and the centreline stays inside).
+    near = np.flatnonzero(np.abs(sdf) < 2 * noise * rad + voxel)
+    x = lo + voxel * np.stack(np.unravel_index(near, shape), -1)
+    n = int(sc["noise_terms"])
+    k = rng.normal(size=(n, 3))
+    k *= (2 * np.pi / rng.uniform(*sc["noise_wavelength_mm"], n) / np.linalg.norm(k, axis=1))[:, None]
+    field = np.cos(x @ k.T + rng.uniform(0, 2 * np.pi, n)).sum(1) * np.sqrt(2.0 / n)
+    noisy = sdf.reshape(-1).copy()
+    noisy[near] += noise * rad.reshape(-1)[near] * np.clip(field, -2, 2)
+    mask = (noisy.reshape(shape) < 0) | (sdf < -(1 - sc["core"]) * rad)
+    labels, count = ndimage.label(mask)
+    if count > 1:  # the noise can cut off a sliver of wall; a segmentation keeps one component
+        mask = labels == 1 + int(np.argmax(np.bincount(labels.ravel())[1:]))
+    mask = ndimage.binary_fill_holes(mask)  # nor does it leave air pockets in the wall
+    affine = np.eye(4)
+    affine[:3, :3] *= voxel
+    affine[:3, 3] = lo
+    verts, faces = mask_surface(mask, affine)
+    with warnings.catch_warnings():  # what the cleaning fixes is by design here (a corner-joined sliver)
+        warnings.simplefilter("ignore")
+        mesh, _ = _clean_mesh(trimesh.Trimesh(verts, faces, process=True), "procedural", [])  # as a real mask's
+    # float32 vertices, as the PLY file stores them: the mesh in memory and on disk hash the same.
+    return trimesh.Trimesh(np.asarray(mesh.vertices, dtype=np.float32).astype(np.float64), mesh.faces,
+                           process=False)
+
+
 def generate_airway(seed: int, conf: dict | None = None) -> tuple["trimesh.Trimesh", CenterlineTree]:
     """A synthetic patient for `seed` -> (mesh: trimesh.Trimesh in mm, RAS, watertight, one
     component; tree: CenterlineTree, nodes every ~centerline_step_mm, rooted at the trachea top).
@@ -376,7 +452,14 @@ def generate_airway(seed: int, conf: dict | None = None) -> tuple["trimesh.Trime
     t = np.array([rng.uniform(*o["x"]), rng.uniform(*o["y"]), rng.uniform(*o["z"])])
     for s in segs:
         s.start, s.end = R @ s.start + t, R @ s.end + t
-    return _mesh(segs, conf), _to_tree(segs, conf["centerline_step_mm"])
+    kind = conf["surface"]["kind"]
+    if kind not in SURFACES:
+        raise GablError(f"unknown procedural airway surface '{kind}'", f"use one of: {', '.join(SURFACES)}")
+    if kind == "ct":  # its own stream: the same seed gives the same tree for both surfaces
+        mesh = _ct_mesh(segs, conf, np.random.default_rng([int(seed), 1]))
+    else:
+        mesh = _mesh(segs, conf)
+    return mesh, _to_tree(segs, conf["centerline_step_mm"])
 
 
 def merge_conf(conf: dict | None) -> dict:
@@ -427,6 +510,9 @@ def add_generate_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder (airway.ply, centerline.npz, meta.json)")
     p.add_argument("--generations", type=int, default=None,
                    help=f"deepest generation (default {default_conf['max_generation']})")
+    p.add_argument("--surface", choices=SURFACES, default=default_conf["surface"]["kind"],
+                   help="union: exact smooth tubes (default); ct: the same tree as a CT segmentation shows it "
+                        "(voxel mask with an irregular wall, through marching cubes)")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     p.set_defaults(func=main_generate)
     return p
@@ -441,7 +527,10 @@ def main_generate(args: argparse.Namespace) -> int:
     gens = getattr(args, "generations", None)
     if gens is not None and not 1 <= gens <= 12:
         raise GablError(f"--generations {gens} is out of range", "use 1 to 12")
-    conf = merge_conf(None if gens is None else {"max_generation": gens})
+    over = {"surface": {"kind": getattr(args, "surface", None) or default_conf["surface"]["kind"]}}
+    if gens is not None:
+        over["max_generation"] = gens
+    conf = merge_conf(over)
     mesh, tree = generate_airway(args.seed, conf)
     meta = {"version": FORMAT_VERSION, "kind": "procedural", "seed": int(args.seed), "units": "mm",
             "frame": "RAS", "sha256": mesh_sha256(mesh.vertices, mesh.faces), "conf": conf,
