@@ -146,3 +146,41 @@ def test_bench_runs_generator_half(capsys):
     assert out["watertight"] == 2
     m, sd, n = out["procedural"]["diameter g2 mm"]
     assert n >= 4 and 6.0 < m < 11.0
+
+
+@pytest.fixture(scope="module")
+def ct_airway():
+    return generate_airway(2, {"max_generation": 4, "surface": {"kind": "ct"}})
+
+
+def test_ct_surface_is_the_same_tree_as_a_segmentation_shows_it(airways, ct_airway):
+    mesh, tree = ct_airway
+    smooth, smooth_tree = generate_airway(2, {"max_generation": 4})
+    np.testing.assert_array_equal(tree.points, smooth_tree.points)  # one seed, one tree, either surface
+    assert mesh.is_watertight and mesh.is_winding_consistent and mesh.body_count == 1 and mesh.volume > 0
+    idx = np.union1d(np.random.default_rng(0).choice(len(tree.points), 200, replace=False),
+                     [tree.root, *tree.tips()])
+    assert mesh.contains(tree.points[idx]).all()
+    # The wall: near the exact tubes' (within the noise's reach plus a voxel), but not on them.
+    dist, node = cKDTree(tree.points).query(mesh.vertices, k=8)
+    d_wall = np.abs((dist - tree.radii[node]).min(1))  # to the nearest tube's wall (nodes every 0.75 mm)
+    sc = merge_conf(None)["surface"]
+    reach = 2 * sc["wall_noise"][1] * tree.radii.max() + sc["voxel_mm"][1]
+    assert np.percentile(d_wall, 99) < reach
+    assert np.median(d_wall) > 0.15  # the exact tubes: 0.03 mm
+    # Marching cubes on a voxel grid: vertices sit on grid edges, so most coordinates repeat.
+    assert len(np.unique(np.round(mesh.vertices[:, 2], 3))) < 0.5 * len(mesh.vertices)
+
+
+def test_ct_surface_reproducible_and_checked(ct_airway, tmp_path):
+    mesh, _ = generate_airway(2, {"max_generation": 4, "surface": {"kind": "ct"}})
+    assert _hash(mesh) == _hash(ct_airway[0])
+    with pytest.raises(GablError, match="unknown procedural airway surface 'voxel'.*union, ct"):
+        generate_airway(0, {"max_generation": 2, "surface": {"kind": "voxel"}})
+    out = tmp_path / "ct"
+    args = argparse.Namespace(seed=2, out=str(out), overwrite=False, generations=4, surface="ct")
+    assert main_generate(args) == 0
+    saved, _, meta = load_generated(out)
+    assert meta["conf"]["surface"]["kind"] == "ct"
+    from gabl_core.prior.bundle import mesh_sha256
+    assert meta["sha256"] == mesh_sha256(saved.vertices, saved.faces) == mesh_sha256(mesh.vertices, mesh.faces)
