@@ -42,7 +42,8 @@ def make_case(path: Path, seed: int, num_frames: int = 40, num_anchors: int = 12
     np.save(path / "depth.npy", depth)
     np.save(path / "poses.npy", poses)
     np.save(path / "branch.npy", np.zeros(num_frames, np.int64))
-    meta = {"version": 1, "intrinsics": Intrinsics.snrlab().scaled(size).to_dict(), "fps": 30,
+    meta = {"version": 1, "intrinsics": Intrinsics.snrlab().scaled(size).to_dict(),
+            "depth_intrinsics": Intrinsics.snrlab().scaled(depth_size).to_dict(), "fps": 30,
             "num_frames": num_frames, "seed": seed, "airway": {"name": "synthetic", "sha256": "0", "kind": "procedural", "path": ""},
             "depth_size": [depth_size, depth_size], "stamps_ns": 0, "appearance": {}}
     (path / "meta.json").write_text(json.dumps(meta))

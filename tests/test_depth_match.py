@@ -1,5 +1,6 @@
 """The depth match (gabl_core/runtime/depth_match.py), the depth network (gabl_core/model/depth_net.py) and
 their path through `gabl train-depth`, `gabl export --depth` and the Localizer."""
+import json
 import sys
 from pathlib import Path
 
@@ -94,6 +95,10 @@ def test_train_depth_writes_checkpoint_log_and_an_onnx_graph_that_agrees_with_to
     got = np.concatenate([sess.run(None, {"rgb": x[i:i + 1]})[0] for i in range(2)])
     # weights stored as float16 (train_depth.half_weights), arithmetic in float32
     assert got.shape == (2, 1, fx.DEPTH, fx.DEPTH) and np.allclose(got, ref, atol=5e-3)
+    # the training frames' camera, for the check against a model's
+    case = json.loads((sorted(depth_run[0].glob("case_*"))[0] / "meta.json").read_text())
+    trained = json.loads(sess.get_modelmeta().custom_metadata_map["gabl_depth_camera"])
+    assert trained == {k: case[k] for k in ("intrinsics", "depth_intrinsics")}
 
 
 def test_half_weights_halve_the_file_and_keep_the_output(depth_run, tmp_path):
@@ -152,6 +157,14 @@ def test_train_depth_refuses_cases_of_other_sizes(depth_run, tmp_path):
     other = model_data.make_case(tmp_path / "big" / "case_0000", seed=0, size=64, depth_size=32)
     assert main(["train-depth", "--data", str(data), "--data", str(other.parent), "--out", str(tmp_path / "r"),
                  "--width", "4", "--steps", "1"]) == 2
+    # the same sizes, another camera (a wider --fov): refused, naming it
+    wide = model_data.make_case(tmp_path / "wide" / "case_0000", seed=0, size=fx.INPUT, depth_size=fx.DEPTH)
+    meta = json.loads((wide / "meta.json").read_text())
+    meta["intrinsics"]["fx"] *= 0.8
+    (wide / "meta.json").write_text(json.dumps(meta))
+    from training.train_depth import load_frames
+    with pytest.raises(GablError, match="camera differs from the first case's.*intrinsics fx"):
+        load_frames([data, wide.parent], TINY)
 
 
 @pytest.fixture(scope="module")
@@ -226,6 +239,20 @@ def test_a_broken_or_mismatched_depth_network_is_a_model_error(depth_model, dept
     export_depth(DepthNet(DepthNetConf(input_size=64, depth_size=32, width=4)), other / DEPTH_NET)
     with pytest.raises(ModelError, match="64 px frames"):
         Localizer(other, bundle, depth_match=ANY)
+    # the model's sizes, trained for another camera: refused by the Localizer and by `gabl export --depth`
+    from gabl_core.camera import Intrinsics
+    from training.export import check_depth_net
+    wide = {"intrinsics": Intrinsics.snrlab().scaled(fx.INPUT).to_dict(),
+            "depth_intrinsics": Intrinsics.snrlab().scaled(fx.DEPTH).to_dict()}
+    wide["intrinsics"]["fx"] *= 0.8
+    export_depth(DepthNet(TINY), other / DEPTH_NET, camera=wide)
+    with pytest.raises(ModelError, match="another camera.*intrinsics fx"):
+        Localizer(other, bundle, depth_match=ANY)
+    from gabl_core.model.presets import get_preset
+    with pytest.raises(ModelError, match="another camera"):
+        check_depth_net(other / DEPTH_NET, get_preset("tiny"))
+    export_depth(DepthNet(TINY), other / DEPTH_NET)   # a file that records no camera is taken (older runs)
+    assert Localizer(other, bundle, depth_match=ANY).depth_match is not None
 
 
 def test_export_copies_the_depth_network_after_checking_it(depth_run, tmp_path):

@@ -50,13 +50,19 @@ def model_hash(model) -> str:
     return h.hexdigest()[:16]
 
 
-def metadata(model) -> dict[str, str]:
+def model_camera(conf) -> dict[str, dict]:
+    """The model's cameras: its frames' and its priors' depth maps' (SNRLab's scope at its sizes)."""
     from gabl_core.camera import Intrinsics
+    return {"intrinsics": Intrinsics.snrlab().scaled(conf.input_size).to_dict(),
+            "depth_intrinsics": Intrinsics.snrlab().scaled(conf.depth_size).to_dict()}
+
+
+def metadata(model) -> dict[str, str]:
     c, t = model.conf, model.conf.transformer
+    cam = model_camera(c)
     return {"gabl_version": GABL_VERSION, "preset": c.preset, "input_size": f"{c.input_size},{c.input_size}",
             "depth_size": f"{c.depth_size},{c.depth_size}",
-            "intrinsics": json.dumps(Intrinsics.snrlab().scaled(c.input_size).to_dict()),
-            "depth_intrinsics": json.dumps(Intrinsics.snrlab().scaled(c.depth_size).to_dict()),
+            "intrinsics": json.dumps(cam["intrinsics"]), "depth_intrinsics": json.dumps(cam["depth_intrinsics"]),
             "embed_dim": str(c.embed_dim), "window": str(t.window), "num_layers": str(t.num_layers),
             "kv_heads": str(t.kv_heads), "head_dim": str(t.head_dim), "model_hash": model_hash(model),
             "pose_scale": json.dumps({"fine_mm": c.fine_scale_mm, "track_mm": c.track_scale_mm,
@@ -69,7 +75,7 @@ def check_depth_net(path: Path, conf) -> None:
     from gabl_core.runtime.onnx_model import load_depth_net
     if not path.is_file() or path.name != DEPTH_NET:
         raise GablError(f"--depth {path} is not a {DEPTH_NET} file", f"pass OUT/{DEPTH_NET} of `gabl train-depth`")
-    load_depth_net(path.parent, (conf.input_size,) * 2, (conf.depth_size,) * 2, threads=1)
+    load_depth_net(path.parent, (conf.input_size,) * 2, (conf.depth_size,) * 2, threads=1, camera=model_camera(conf))
 
 
 def export_model(model, out_dir: Path, opset: int = 17, num_anchors: int = 8, depth: Path | None = None) -> Path:

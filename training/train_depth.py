@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from gabl_core.errors import GablError
+from gabl_core.runtime.onnx_model import CAMERA_KEYS, DEPTH_CAMERA_KEY, camera_mismatch
 
 
 @dataclass(frozen=True)
@@ -43,12 +44,13 @@ def lr_at(step: int, conf: DepthTrainConf) -> float:
     return conf.lr * warm * (conf.min_lr_ratio + (1 - conf.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * p)))
 
 
-def load_frames(folders: list[Path], net_conf) -> tuple[np.ndarray, np.ndarray]:
+def load_frames(folders: list[Path], net_conf) -> tuple[np.ndarray, np.ndarray, dict]:
     """Every case under the folders (a case, or a folder of cases) -> (rgb [N, H, W, 3] uint8,
-    target [N, h, w] float32), refused with the fix when a case lacks depth maps or has other sizes."""
+    target [N, h, w] float32, camera: the cases' {"intrinsics", "depth_intrinsics"}), refused with the fix
+    when a case lacks depth maps or has other sizes or another camera than the first."""
     from gabl_core.model.depth_conf import depth_target
-    from training.data import find_cases, read_array, read_frames, require_case_files
-    rgb, target = [], []
+    from training.data import find_cases, read_array, read_frames, read_meta, require_case_files
+    rgb, target, camera = [], [], None
     for case in (c for f in folders for c in find_cases(Path(f))):
         require_case_files(case, ("rgb.npy", "poses.npy", "depth.npy"))
         r, d = read_frames(case)[0], read_array(case, "depth.npy")
@@ -57,10 +59,17 @@ def load_frames(folders: list[Path], net_conf) -> tuple[np.ndarray, np.ndarray]:
             raise GablError(f"{case}: frames {list(r.shape[1:3])} and depth maps {list(d.shape[1:])} ({len(r)} / {len(d)}), "
                             f"but the first case has {list(want_r)} and {list(want_d)}",
                             "train on cases simulated at one --size (and priors of one depth size)")
+        meta = read_meta(case)
+        cam = {k: meta[k] for k in CAMERA_KEYS} if all(k in meta for k in CAMERA_KEYS) else None
+        if not rgb:
+            camera = cam   # None: cases of an older `gabl simulate`, whose camera goes unrecorded
+        elif camera is not None and cam is not None and (bad := camera_mismatch(camera, cam)):
+            raise GablError(f"{case}: its camera differs from the first case's ({bad})",
+                            "train on cases simulated with one camera (one --size and --fov)")
         rgb.append(np.asarray(r)), target.append(depth_target(d, net_conf))
     if not rgb:
         raise GablError(f"no cases under {', '.join(map(str, folders))}", "pass folders written by `gabl simulate`")
-    return np.concatenate(rgb), np.concatenate(target)
+    return np.concatenate(rgb), np.concatenate(target), camera
 
 
 def data_sizes(folders: list[Path]) -> tuple[int, int]:
@@ -142,7 +151,7 @@ def train(folders: list[Path], out: Path, conf: DepthTrainConf, net_conf, resume
             raise GablError(f"{ckpt} was trained with other settings ({', '.join(f'{k} {saved.get(k)} now {asked[k]}' for k in differ)}), "
                             "so a resumed run would not be the run it continues",
                             "resume with the run's own options, or start a new --out")
-    rgb, target = load_frames(folders, net_conf)
+    rgb, target, camera = load_frames(folders, net_conf)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(conf.seed)
     net = DepthNet(net_conf).train()
@@ -177,7 +186,7 @@ def train(folders: list[Path], out: Path, conf: DepthTrainConf, net_conf, resume
                 csv.writer(f).writerow([step + 1, f"{run:.5f}", f"{lr_at(step, conf):.3e}", f"{time.time() - t0:.1f}"])
         if (step + 1) % conf.checkpoint_every == 0 or step + 1 == conf.steps:
             save(ckpt, net, optim, step + 1, conf, run, time.time() - t0)
-    return export_depth(net.eval(), out / "depth_net.onnx")
+    return export_depth(net.eval(), out / "depth_net.onnx", camera=camera)
 
 
 DEPTH_INPUTS, DEPTH_OUTPUTS = ["rgb"], ["log_depth"]
@@ -203,9 +212,10 @@ def half_weights(m: "onnx.ModelProto") -> "onnx.ModelProto":
     return m
 
 
-def export_depth(net, path: Path, fp16_weights: bool = True) -> Path:
+def export_depth(net, path: Path, fp16_weights: bool = True, camera: dict | None = None) -> Path:
     """DepthNet -> ONNX at `path` (atomic), with its numbers as metadata_props (depth_match reads them);
-    fp16_weights: stored as float16 (half_weights; the shipped model folder stays near the 30 MB of its issue)."""
+    fp16_weights: stored as float16 (half_weights; the shipped model folder stays near the 30 MB of its issue);
+    camera: the training frames' {"intrinsics", "depth_intrinsics"} (dicts), checked against a model's on loading."""
     import json
 
     import onnx
@@ -220,7 +230,10 @@ def export_depth(net, path: Path, fp16_weights: bool = True) -> Path:
         m = onnx.load(str(tmp))
         if fp16_weights:
             m = half_weights(m)
-        for k, v in {"gabl_depth_net": json.dumps(c.to_dict())}.items():
+        meta = {"gabl_depth_net": json.dumps(c.to_dict())}
+        if camera is not None:
+            meta[DEPTH_CAMERA_KEY] = json.dumps(camera)
+        for k, v in meta.items():
             m.metadata_props.add(key=k, value=v)
         onnx.checker.check_model(m)
         onnx.save(m, str(tmp))

@@ -81,7 +81,8 @@ class Localizer:
                             if photometric.weight > 0 else None)
         self.depth_config = depth_match   # what was asked (the match runs only where the folder has the network)
         wanted = depth_match.tau > 0 and (bundle.view_sets > 1 or not depth_match.views_only)
-        depth_net = load_depth_net(model_dir, info.input_size, info.depth_size, threads) if wanted else None
+        camera = {"intrinsics": info.intrinsics.to_dict(), "depth_intrinsics": info.depth_intrinsics.to_dict()}
+        depth_net = load_depth_net(model_dir, info.input_size, info.depth_size, threads, camera) if wanted else None
         self.depth_sess, self.depth_match = None, None
         if depth_net is not None:   # the network's encoding of depth (scale, no-hit depth) is the one matched
             self.depth_sess, net = depth_net

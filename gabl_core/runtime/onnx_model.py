@@ -23,6 +23,8 @@ DEPTH_NET = "depth_net.onnx"     # optional: the depth match's network (gabl_cor
 DEPTH_FIX = (f"train one with `gabl train-depth` and put it in with `gabl export --depth OUT/{DEPTH_NET}`, or "
              f"remove {DEPTH_NET} from the model folder, or turn the match off (the node's depth_match_tau:=0, "
              "gabl evaluate --depth-tau 0)")
+DEPTH_CAMERA_KEY = "gabl_depth_camera"   # the depth network's training camera (json of CAMERA_KEYS)
+CAMERA_KEYS = ("intrinsics", "depth_intrinsics")
 REQUIRED_META = ("gabl_version", "preset", "input_size", "depth_size", "intrinsics", "depth_intrinsics",
                  "embed_dim", "window", "num_layers", "kv_heads", "head_dim", "model_hash", "pose_scale")
 ANCHOR_INPUTS = ("anchor_depth", "anchor_pose", "adjacency")
@@ -136,11 +138,27 @@ def load_model(model_dir: str | Path | None, threads: int = 2
     return anchor, frame, info
 
 
+def camera_mismatch(a: dict, b: dict, rtol: float = 1e-3) -> str:
+    """Two {"intrinsics", "depth_intrinsics"} dicts of Intrinsics.to_dict() -> "" where they agree,
+    else what differs ("intrinsics fx 81.28 / 60.1")."""
+    out = []
+    for key in CAMERA_KEYS:
+        x, y = a.get(key) or {}, b.get(key) or {}
+        for k in sorted(set(x) | set(y)):
+            u, v = x.get(k), y.get(k)
+            if u is None or v is None or not np.isclose(float(u), float(v), rtol=rtol, atol=1e-6):
+                out.append(f"{key} {k} {u} / {v}")
+    return ", ".join(out)
+
+
 def load_depth_net(model_dir: str | Path | None, input_size: tuple[int, int], depth_size: tuple[int, int],
-                   threads: int = 2):
+                   threads: int = 2, camera: dict | None = None):
     """model_dir's depth_net.onnx -> (session, DepthNetConf), or None where the folder has none.
-    input_size, depth_size: (h, w) of the model's frames and of its priors' depth maps (ModelInfo's).
-    Raises ModelError when it is corrupt, lacks its names or metadata, or was made for other sizes."""
+    input_size, depth_size: (h, w) of the model's frames and of its priors' depth maps (ModelInfo's);
+    camera: the model's {"intrinsics", "depth_intrinsics"} (dicts), compared with the network's training
+    camera where its file records one (files of `gabl train-depth` before 2026-12-18 do not).
+    Raises ModelError when it is corrupt, lacks its names or metadata, or was made for other sizes or
+    another camera."""
     from ..model.depth_conf import DepthNetConf
     path = (default_model_dir() if model_dir is None else Path(model_dir)) / DEPTH_NET
     if not path.exists():
@@ -158,6 +176,16 @@ def load_depth_net(model_dir: str | Path | None, input_size: tuple[int, int], de
     if (conf.input_size,) * 2 != tuple(input_size) or (conf.depth_size,) * 2 != tuple(depth_size):
         raise ModelError(f"{path} takes {conf.input_size} px frames and gives {conf.depth_size} px depth maps, but the "
                          f"model takes {list(input_size)} and its priors hold {list(depth_size)}", fix)
+    trained = sess.get_modelmeta().custom_metadata_map.get(DEPTH_CAMERA_KEY)
+    if trained is not None and camera is not None:
+        try:
+            bad = camera_mismatch(json.loads(trained), camera)
+        except (ValueError, TypeError, AttributeError) as e:
+            raise ModelError(f"{path} has unreadable {DEPTH_CAMERA_KEY} metadata ({type(e).__name__}: {e})", fix) from None
+        if bad:
+            raise ModelError(f"{path} was trained on frames of another camera than the model's (network / model: {bad})",
+                             "train it on cases simulated with the model's camera (`gabl simulate --size "
+                             f"{input_size[1]}`, the default --fov), or " + fix)
     return sess, conf
 
 
