@@ -479,3 +479,23 @@ def test_simulated_bags_carry_the_distortion(tmp_path):
     infos = [m for _, _, _, m in read_messages(path, ["/bronchoscope/camera_info"])]
     assert infos[0].distortion_model == "plumb_bob"
     np.testing.assert_allclose(infos[0].d, [-0.2, 0.05, 0, 0, 0])
+
+
+def test_procedural_cases_with_the_ct_surface(tmp_path, capsys):
+    """`gabl simulate --cases N --surface ct`: the same tree as the smooth airway of the seed, walls as a CT
+    segmentation shows them, recorded in meta.json; a resume with the other surface is refused."""
+    import json
+
+    from gabl_core.airway.procedural import generate_airway
+    from gabl_core.prior.bundle import mesh_sha256
+    base = ["--cases", "1", "--frames", "2", "--size", "32", "--seed", "3", "--quiet", "--workers", "1",
+            "--out", str(tmp_path / "ds")]
+    assert _cli([*base, "--surface", "ct"]) == 0
+    meta = json.loads((tmp_path / "ds" / "case_0000" / "meta.json").read_text())
+    mesh, _ = generate_airway(3, {"surface": {"kind": "ct"}})
+    assert meta["airway"] == {"name": "procedural-3-ct", "sha256": mesh_sha256(mesh.vertices, mesh.faces),
+                              "kind": "procedural", "path": None, "seed": 3, "surface": "ct"}
+    assert _cli([*base, "--resume"]) == 2
+    assert "airway surface ct (now union)" in capsys.readouterr().err
+    assert _cli(["--airway", str(tmp_path / "x.ply"), "--surface", "ct", "--out", str(tmp_path / "o")]) == 2
+    assert "--surface goes with --cases" in capsys.readouterr().err

@@ -5,6 +5,7 @@ import argparse
 import os
 from pathlib import Path
 
+from ..airway.procedural import SURFACES
 from ..errors import GablError
 
 # The demo airway is held out: training uses procedural seeds 0-31, evaluation 5000-5003.
@@ -18,6 +19,9 @@ def parser(prog: str) -> argparse.ArgumentParser:
     src.add_argument("--airway", help="airway mask/mesh file, or a folder from `gabl airway generate`")
     src.add_argument("--airways", help="a text file with one airway path per line, relative ones relative to the file (or a comma-separated list)")
     src.add_argument("--cases", type=int, help="N procedural airways with seeds SEED..SEED+N-1")
+    p.add_argument("--surface", choices=SURFACES, default="union",
+                   help="with --cases: the procedural airways' walls, exact smooth tubes (union, default) or as a CT "
+                        "segmentation shows them (ct; `gabl airway generate --surface`)")
     p.add_argument("--prior", help="the airway's prior bundle (built when not given; one --airway only)")
     from ..airway.io import add_read_args
     add_read_args(p)
@@ -159,6 +163,10 @@ def main(argv: list[str], prog: str = "gabl simulate") -> int:
         if args.cases < 1:
             raise GablError("--cases must be >= 1", "pass the number of procedural cases")
         airways = [None] * args.cases
+    elif getattr(args, "surface", "union") != "union":
+        raise GablError("--surface goes with --cases (procedural airways made here)",
+                        "for airways of your own, make them with `gabl airway generate --surface ct` and pass "
+                        "--airway/--airways, or drop --surface")
     elif args.airways:
         airways = _airway_list(args.airways)
     elif args.airway:
@@ -173,7 +181,8 @@ def main(argv: list[str], prog: str = "gabl simulate") -> int:
     from ..airway.io import read_args
     read = tuple(read_args(args).items())
     specs = [CaseSpec(index=i, seed=args.seed + i, frames=args.frames, airway=a,
-                      airway_seed=args.seed + i if a is None else None, prior=args.prior, target=target, read=read)
+                      airway_seed=args.seed + i if a is None else None, prior=args.prior, target=target, read=read,
+                      surface=getattr(args, "surface", "union"))
              for i, a in enumerate(airways)]
     from dataclasses import replace
 

@@ -48,6 +48,7 @@ class CaseSpec:
     prior: str | None = None
     target: tuple[float, float, float] | None = None
     read: tuple[tuple[str, object], ...] = ()   # load_airway keywords for a file (units, threshold, label)
+    surface: str = "union"      # a procedural airway's surface (airway/procedural.py: "union" or "ct")
 
 
 @dataclass(frozen=True)
@@ -115,6 +116,8 @@ def kept_case_differs(case_dir: Path, spec: CaseSpec, conf: SimConf) -> str:
         if (src.get("path"), src.get("seed")) != (None, spec.airway_seed):
             diffs.append(f"airway {src.get('path') or 'procedural seed ' + str(src.get('seed'))} "
                          f"(now procedural seed {spec.airway_seed})")
+        elif src.get("surface", "union") != spec.surface:
+            diffs.append(f"airway surface {src.get('surface', 'union')} (now {spec.surface})")
     elif not _same_path(src.get("path"), spec.airway):
         diffs.append(f"airway {src.get('path') or 'procedural seed ' + str(src.get('seed'))} (now {spec.airway})")
     bag = case_dir / "bag"
@@ -151,10 +154,13 @@ def load_case_airway(spec: CaseSpec):
 
     if spec.airway is None:
         from ..airway.procedural import generate_airway
-        mesh, tree = generate_airway(int(spec.airway_seed))
+        mesh, tree = generate_airway(int(spec.airway_seed), {"surface": {"kind": spec.surface}})
         sha = mesh_sha256(mesh.vertices, mesh.faces)
-        return mesh, tree, {"name": f"procedural-{spec.airway_seed}", "sha256": sha, "kind": "procedural",
-                            "path": None, "seed": int(spec.airway_seed)}, mesh
+        source = {"name": f"procedural-{spec.airway_seed}", "sha256": sha, "kind": "procedural",
+                  "path": None, "seed": int(spec.airway_seed)}
+        if spec.surface != "union":   # the smooth surface's cases keep the meta they always had
+            source.update(name=f"procedural-{spec.airway_seed}-{spec.surface}", surface=spec.surface)
+        return mesh, tree, source, mesh
     path = Path(spec.airway)
     if path.is_dir():  # a folder written by `gabl airway generate`: mesh and its exact centerline
         from ..airway.procedural import load_generated
