@@ -19,11 +19,14 @@ for case in "$src"/case_*; do
   src_airway=$(python -c "import json,os,sys; a=json.load(open(sys.argv[1]))['airway']; \
 p = a.get('path'); gen = a['kind'] == 'procedural' and not p; \
 sys.exit(f'its airway {p} is missing') if p and not os.path.exists(p) else None; \
-print('seed' if gen else 'path', a['seed'] if gen else p)" "$case/meta.json") \
+print('seed' if gen else 'path', a['seed'] if gen else p, a.get('surface', 'union'), a['sha256'])" "$case/meta.json") \
     || { echo "$case/meta.json names no airway to rebuild from (see above); put the airway back or regenerate the case with gabl simulate" >&2; exit 2; }
-  read -r kind ref <<< "$src_airway"
+  read -r kind ref surface sha <<< "$src_airway"
   if [[ $kind == seed ]]; then
-    gabl airway generate --seed "$ref" --out "$tmp/$name" --overwrite > /dev/null
+    gabl airway generate --seed "$ref" --surface "$surface" --out "$tmp/$name" --overwrite > /dev/null
+    # the same airway, or the prior would describe another patient than the video
+    python -c "import json,sys; sys.exit(json.load(open(sys.argv[1]))['sha256'] != sys.argv[2])" \
+      "$tmp/$name/meta.json" "$sha" || { echo "$case: seed $ref no longer generates the airway its video shows (sha256 differs); regenerate the case with gabl simulate" >&2; exit 2; }
     ref=$tmp/$name
   fi
   mkdir -p "$out"

@@ -163,7 +163,7 @@ def test_train_depth_refuses_cases_of_other_sizes(depth_run, tmp_path):
     meta["intrinsics"]["fx"] *= 0.8
     (wide / "meta.json").write_text(json.dumps(meta))
     from training.train_depth import load_frames
-    with pytest.raises(GablError, match="camera differs from the first case's.*intrinsics fx"):
+    with pytest.raises(GablError, match="camera differs from that of .*case_0000.*intrinsics fx"):
         load_frames([data, wide.parent], TINY)
 
 

@@ -153,7 +153,7 @@ def ct_airway():
     return generate_airway(2, {"max_generation": 4, "surface": {"kind": "ct"}})
 
 
-def test_ct_surface_is_the_same_tree_as_a_segmentation_shows_it(airways, ct_airway):
+def test_ct_surface_is_the_same_tree_as_a_segmentation_shows_it(ct_airway):
     mesh, tree = ct_airway
     smooth, smooth_tree = generate_airway(2, {"max_generation": 4})
     np.testing.assert_array_equal(tree.points, smooth_tree.points)  # one seed, one tree, either surface
@@ -184,3 +184,16 @@ def test_ct_surface_reproducible_and_checked(ct_airway, tmp_path):
     assert meta["conf"]["surface"]["kind"] == "ct"
     from gabl_core.prior.bundle import mesh_sha256
     assert meta["sha256"] == mesh_sha256(saved.vertices, saved.faces) == mesh_sha256(mesh.vertices, mesh.faces)
+
+
+def test_ct_surface_keeps_thin_deep_branches_and_a_flat_top():
+    """Generation 8 (radii near a voxel): no branch is cut off, every tip is inside; the top of the
+    trachea is cut flat just above the root, as in the smooth airway (not a dome)."""
+    mesh, tree = generate_airway(56001, {"max_generation": 8, "surface": {"kind": "ct"}})
+    smooth, _ = generate_airway(56001, {"max_generation": 8})
+    assert mesh.is_watertight and mesh.body_count == 1
+    tips = tree.tips()
+    assert len(tips) > 150
+    assert mesh.contains(tree.points[np.random.default_rng(0).choice(tips, 12, replace=False)]).all()
+    # the trachea runs down -z from the root: nothing far above the smooth airway's flat cap
+    assert mesh.vertices[:, 2].max() < smooth.vertices[:, 2].max() + 1.0

@@ -499,3 +499,33 @@ def test_procedural_cases_with_the_ct_surface(tmp_path, capsys):
     assert "airway surface ct (now union)" in capsys.readouterr().err
     assert _cli(["--airway", str(tmp_path / "x.ply"), "--surface", "ct", "--out", str(tmp_path / "o")]) == 2
     assert "--surface goes with --cases" in capsys.readouterr().err
+    assert _cli(["--demo", "--surface", "ct", "--out", str(tmp_path / "d")]) == 2
+    assert "--surface does not go with --demo" in capsys.readouterr().err and not (tmp_path / "d").exists()
+    # an airway folder of `gabl airway generate --surface ct` records its surface too
+    from gabl_core.cli import main
+    assert main(["airway", "generate", "--seed", "3", "--generations", "5", "--surface", "ct",
+                 "--out", str(tmp_path / "air")]) == 0
+    assert _cli(["--airway", str(tmp_path / "air"), "--frames", "2", "--size", "32", "--quiet", "--workers", "1",
+                 "--out", str(tmp_path / "ds2")]) == 0
+    assert json.loads((tmp_path / "ds2" / "case_0000" / "meta.json").read_text())["airway"]["surface"] == "ct"
+
+
+def test_rebuilt_priors_of_ct_cases_are_of_the_airway_the_video_shows(tmp_path):
+    """scripts/rebuild_case_priors.sh regenerates a seed-only case's airway with its recorded surface,
+    and refuses where the regenerated airway is not the case's (sha256)."""
+    import json
+    import subprocess
+
+    from gabl_core.prior.bundle import PriorBundle
+    root = Path(__file__).resolve().parents[1]
+    assert _cli(["--cases", "1", "--surface", "ct", "--frames", "2", "--size", "32", "--seed", "9", "--quiet",
+                 "--workers", "1", "--out", str(tmp_path / "src")]) == 0
+    run = lambda dst: subprocess.run(["bash", str(root / "scripts/rebuild_case_priors.sh"), str(tmp_path / "src"),
+                                      str(tmp_path / dst)], capture_output=True, text=True)
+    assert run("dst").returncode == 0
+    meta = json.loads((tmp_path / "src" / "case_0000" / "meta.json").read_text())
+    assert PriorBundle.load(tmp_path / "dst" / "case_0000" / "prior.npz").source["sha256"] == meta["airway"]["sha256"]
+    meta["airway"]["sha256"] = "0" * 64
+    (tmp_path / "src" / "case_0000" / "meta.json").write_text(json.dumps(meta))
+    bad = run("dst2")
+    assert bad.returncode == 2 and "no longer generates the airway its video shows" in bad.stderr

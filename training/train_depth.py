@@ -50,7 +50,7 @@ def load_frames(folders: list[Path], net_conf) -> tuple[np.ndarray, np.ndarray, 
     when a case lacks depth maps or has other sizes or another camera than the first."""
     from gabl_core.model.depth_conf import depth_target
     from training.data import find_cases, read_array, read_frames, read_meta, require_case_files
-    rgb, target, camera = [], [], None
+    rgb, target, cams = [], [], []
     for case in (c for f in folders for c in find_cases(Path(f))):
         require_case_files(case, ("rgb.npy", "poses.npy", "depth.npy"))
         r, d = read_frames(case)[0], read_array(case, "depth.npy")
@@ -61,14 +61,16 @@ def load_frames(folders: list[Path], net_conf) -> tuple[np.ndarray, np.ndarray, 
                             "train on cases simulated at one --size (and priors of one depth size)")
         meta = read_meta(case)
         cam = {k: meta[k] for k in CAMERA_KEYS} if all(k in meta for k in CAMERA_KEYS) else None
-        if not rgb:
-            camera = cam   # None: cases of an older `gabl simulate`, whose camera goes unrecorded
-        elif camera is not None and cam is not None and (bad := camera_mismatch(camera, cam)):
-            raise GablError(f"{case}: its camera differs from the first case's ({bad})",
+        first = next((c for c in cams if c is not None), None)
+        if first is not None and cam is not None and (bad := camera_mismatch(first[1], cam)):
+            raise GablError(f"{case}: its camera differs from that of {first[0]} ({bad})",
                             "train on cases simulated with one camera (one --size and --fov)")
+        cams.append(None if cam is None else (case, cam))
         rgb.append(np.asarray(r)), target.append(depth_target(d, net_conf))
     if not rgb:
         raise GablError(f"no cases under {', '.join(map(str, folders))}", "pass folders written by `gabl simulate`")
+    # A case of an older `gabl simulate` records no camera: then the network's goes unrecorded (and unchecked).
+    camera = None if any(c is None for c in cams) else cams[0][1]
     return np.concatenate(rgb), np.concatenate(target), camera
 
 

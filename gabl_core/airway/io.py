@@ -109,10 +109,8 @@ def load_airway(path: str | Path, units: str = "mm", threshold: float = 0.5, con
     parts = 1
     if suffix in MASK_SUFFIXES:
         mask, affine, parts = read_mask(path, threshold, msgs, label)
-        vertices, faces = mask_surface(mask, affine, conf["mc_step"])
-        if len(faces) > conf["max_faces"]:  # a fine mask: marching cubes on coarser voxels
-            zoom = 0.95 * np.sqrt(conf["max_faces"] / len(faces))  # faces scale with voxel area
-            vertices, faces = mask_surface(mask, affine, conf["mc_step"], zoom=zoom)
+        vertices, faces, zoom = mask_surface_capped(mask, affine, conf["mc_step"], conf["max_faces"])
+        if zoom < 1.0:
             _warn(msgs, f"{path.name}: the surface would exceed {conf['max_faces']} faces; made it from "
                         f"coarser voxels ({len(faces)} faces)")
         frame = "RAS"  # nibabel's affine maps voxels to RAS+ world coordinates
@@ -230,6 +228,16 @@ def mask_surface(mask: np.ndarray, affine: np.ndarray, step: int = 1,
     if np.linalg.det(affine[:3, :3]) < 0:  # a mirroring affine flips the winding
         faces = faces[:, ::-1]
     return xyz, faces.astype(np.int64)
+
+
+def mask_surface_capped(mask: np.ndarray, affine: np.ndarray, step: int, max_faces: int
+                        ) -> tuple[np.ndarray, np.ndarray, float]:
+    """mask_surface, from coarser voxels where it would exceed max_faces -> (vertices, faces, zoom used)."""
+    vertices, faces = mask_surface(mask, affine, step)
+    if len(faces) <= max_faces:
+        return vertices, faces, 1.0
+    zoom = 0.95 * np.sqrt(max_faces / len(faces))  # faces scale with voxel area
+    return (*mask_surface(mask, affine, step, zoom=zoom), zoom)
 
 
 # --- meshes ----------------------------------------------------------------------------

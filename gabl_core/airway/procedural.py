@@ -384,7 +384,8 @@ def _ct_mesh(segs: list[_Seg], conf: dict, rng: np.random.Generator):
     import trimesh
     from scipy import ndimage
 
-    from .io import _clean_mesh, mask_surface
+    from ..errors import AirwayError
+    from .io import _clean_mesh, default_conf as io_conf, mask_surface_capped
 
     sc = conf["surface"]
     voxel = float(rng.uniform(*sc["voxel_mm"]))
@@ -400,7 +401,8 @@ def _ct_mesh(segs: list[_Seg], conf: dict, rng: np.random.Generator):
     sdf = np.full(shape, np.inf, np.float32)
     rad = np.zeros(shape, np.float32)
     reach = 1 + 2 * noise
-    for a, b, r in zip(starts, ends, radii):
+    root_box = None
+    for a, b, r, seg in zip(starts, ends, radii, segs):
         i0 = np.maximum(np.floor((np.minimum(a, b) - r * reach - voxel - lo) / voxel).astype(int), 0)
         i1 = np.minimum(np.ceil((np.maximum(a, b) + r * reach + voxel - lo) / voxel).astype(int) + 1, shape)
         box = tuple(slice(p, q) for p, q in zip(i0, i1))
@@ -410,6 +412,8 @@ def _ct_mesh(segs: list[_Seg], conf: dict, rng: np.random.Generator):
         closer = d < sdf[box]
         sdf[box] = np.where(closer, d, sdf[box])
         rad[box] = np.where(closer, r, rad[box])
+        if seg.parent < 0:   # above the cap's plane is outside, as in the smooth airway (cut after the noise)
+            root_box, above = box, (g - a) @ _unit(a - b) > 0
     # A sum of random plane waves, unit variance, clipped at 2 (so the wall moves at most
     # 2 * wall_noise radii and the centreline stays inside).
     near = np.flatnonzero(np.abs(sdf) < 2 * noise * rad + voxel)
@@ -420,7 +424,10 @@ def _ct_mesh(segs: list[_Seg], conf: dict, rng: np.random.Generator):
     field = np.cos(x @ k.T + rng.uniform(0, 2 * np.pi, n)).sum(1) * np.sqrt(2.0 / n)
     noisy = sdf.reshape(-1).copy()
     noisy[near] += noise * rad.reshape(-1)[near] * np.clip(field, -2, 2)
-    mask = (noisy.reshape(shape) < 0) | (sdf < -(1 - sc["core"]) * rad)
+    # Near the axis is always lumen (at least a voxel wide, so thin branches stay connected): the
+    # centreline is inside, and no branch of the tree is lost.
+    mask = (noisy.reshape(shape) < 0) | (sdf + rad < np.maximum(sc["core"] * rad, voxel))
+    mask[root_box] &= ~above
     labels, count = ndimage.label(mask)
     if count > 1:  # the noise can cut off a sliver of wall; a segmentation keeps one component
         mask = labels == 1 + int(np.argmax(np.bincount(labels.ravel())[1:]))
@@ -428,10 +435,21 @@ def _ct_mesh(segs: list[_Seg], conf: dict, rng: np.random.Generator):
     affine = np.eye(4)
     affine[:3, :3] *= voxel
     affine[:3, 3] = lo
-    verts, faces = mask_surface(mask, affine)
-    with warnings.catch_warnings():  # what the cleaning fixes is by design here (a corner-joined sliver)
-        warnings.simplefilter("ignore")
-        mesh, _ = _clean_mesh(trimesh.Trimesh(verts, faces, process=True), "procedural", [])  # as a real mask's
+    # Every centreline point's voxel is lumen (the core above makes it so; checked, as the prior relies on it).
+    pts = np.concatenate([a + np.linspace(0, 1, max(2, int(np.linalg.norm(b - a) / voxel) + 1))[:, None] * (b - a)
+                          for a, b in zip([s.start for s in segs], ends)])
+    ijk = np.clip(np.round((pts - lo) / voxel).astype(int), 0, shape - 1)
+    if not mask[tuple(ijk.T)].all():
+        raise GablError(f"the CT surface of this airway leaves {int((~mask[tuple(ijk.T)]).sum())} centreline points "
+                        f"outside (voxel {voxel:.2f} mm)", "report it with the seed; use surface kind 'union' meanwhile")
+    verts, faces, _ = mask_surface_capped(mask, affine, io_conf["mc_step"], io_conf["max_faces"])
+    try:
+        with warnings.catch_warnings():  # what the cleaning fixes is by design here (a corner-joined sliver)
+            warnings.simplefilter("ignore")
+            mesh, _ = _clean_mesh(trimesh.Trimesh(verts, faces, process=True), "procedural", [])  # as a real mask's
+    except AirwayError as e:
+        raise GablError(f"the CT surface of this procedural airway is not closed ({e.problem})",
+                        "report it with the seed; use surface kind 'union' meanwhile") from None
     # float32 vertices, as the PLY file stores them: the mesh in memory and on disk hash the same.
     return trimesh.Trimesh(np.asarray(mesh.vertices, dtype=np.float32).astype(np.float64), mesh.faces,
                            process=False)
@@ -443,6 +461,9 @@ def generate_airway(seed: int, conf: dict | None = None) -> tuple["trimesh.Trime
 
     conf: overrides of `default_conf` (nested dicts are merged one level deep)."""
     conf = merge_conf(conf)
+    kind = conf["surface"]["kind"]
+    if kind not in SURFACES:
+        raise GablError(f"unknown procedural airway surface '{kind}'", f"use one of: {', '.join(SURFACES)}")
     rng = np.random.default_rng(int(seed))
     segs, _ = _grow(conf, rng)
     # Place the patient in a CT-like frame: small yaw, random offset of the trachea top.
@@ -452,9 +473,6 @@ def generate_airway(seed: int, conf: dict | None = None) -> tuple["trimesh.Trime
     t = np.array([rng.uniform(*o["x"]), rng.uniform(*o["y"]), rng.uniform(*o["z"])])
     for s in segs:
         s.start, s.end = R @ s.start + t, R @ s.end + t
-    kind = conf["surface"]["kind"]
-    if kind not in SURFACES:
-        raise GablError(f"unknown procedural airway surface '{kind}'", f"use one of: {', '.join(SURFACES)}")
     if kind == "ct":  # its own stream: the same seed gives the same tree for both surfaces
         mesh = _ct_mesh(segs, conf, np.random.default_rng([int(seed), 1]))
     else:

@@ -143,11 +143,10 @@ def camera_mismatch(a: dict, b: dict, rtol: float = 1e-3) -> str:
     else what differs ("intrinsics fx 81.28 / 60.1")."""
     out = []
     for key in CAMERA_KEYS:
-        x, y = a.get(key) or {}, b.get(key) or {}
-        for k in sorted(set(x) | set(y)):
-            u, v = x.get(k), y.get(k)
-            if u is None or v is None or not np.isclose(float(u), float(v), rtol=rtol, atol=1e-6):
-                out.append(f"{key} {k} {u} / {v}")
+        x, y = Intrinsics.from_dict(a[key]), Intrinsics.from_dict(b[key])
+        if not x.close_to(y, rtol):   # the one closeness rule for cameras (the prior bundle's check too)
+            out += [f"{key} {k} {u} / {v}" for k, u, v in zip(x.to_dict(), x.to_dict().values(),
+                                                              y.to_dict().values()) if u != v]
     return ", ".join(out)
 
 
@@ -180,7 +179,7 @@ def load_depth_net(model_dir: str | Path | None, input_size: tuple[int, int], de
     if trained is not None and camera is not None:
         try:
             bad = camera_mismatch(json.loads(trained), camera)
-        except (ValueError, TypeError, AttributeError) as e:
+        except (KeyError, ValueError, TypeError, AttributeError) as e:
             raise ModelError(f"{path} has unreadable {DEPTH_CAMERA_KEY} metadata ({type(e).__name__}: {e})", fix) from None
         if bad:
             raise ModelError(f"{path} was trained on frames of another camera than the model's (network / model: {bad})",

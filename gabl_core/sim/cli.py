@@ -147,6 +147,9 @@ def make_demo(out: Path, overwrite: bool, progress: bool) -> None:
 def main(argv: list[str], prog: str = "gabl simulate") -> int:
     args = parser(prog).parse_args(argv)
     progress = not args.quiet
+    if args.demo and args.surface != "union":
+        raise GablError("--surface does not go with --demo (the bundled demo's airway is fixed)",
+                        "drop --surface, or simulate --cases N --surface ct")
     if args.demo:
         make_demo(Path(args.out or "bags/demo"), args.overwrite, progress)
         return 0

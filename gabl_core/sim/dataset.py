@@ -166,8 +166,12 @@ def load_case_airway(spec: CaseSpec):
         from ..airway.procedural import load_generated
         mesh, tree, meta = load_generated(path)
         sha = mesh_sha256(mesh.vertices, mesh.faces)
-        return mesh, tree, {"name": path.name, "sha256": sha, "kind": "procedural", "path": str(path.absolute()),
-                            "seed": meta.get("seed")}, mesh
+        source = {"name": path.name, "sha256": sha, "kind": "procedural", "path": str(path.absolute()),
+                  "seed": meta.get("seed")}
+        surface = meta.get("conf", {}).get("surface", {}).get("kind", "union")
+        if surface != "union":
+            source["surface"] = surface
+        return mesh, tree, source, mesh
     from ..airway.io import load_airway
     a = load_airway(path, **dict(spec.read))
     return a.mesh, None, {"name": a.name, "sha256": a.sha256, "kind": "file", "path": str(path.absolute())}, a
