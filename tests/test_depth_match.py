@@ -263,8 +263,12 @@ def test_export_copies_the_depth_network_after_checking_it(depth_run, tmp_path):
     model = GABL(get_preset("tiny"))
     path = export_model(model, tmp_path / "model", depth=out / DEPTH_NET)
     assert (path / DEPTH_NET).read_bytes() == (out / DEPTH_NET).read_bytes()
-    with pytest.raises(GablError, match="is not a depth_net.onnx"):
+    with pytest.raises(GablError, match="is not an ONNX file"):
         check_depth_net(out / "checkpoint.pt", model.conf)
+    import shutil
+    renamed = shutil.copyfile(out / DEPTH_NET, tmp_path / "depth_run2.onnx")   # any name: copied in under its own
+    path = export_model(model, tmp_path / "model2", depth=renamed)
+    assert (path / DEPTH_NET).read_bytes() == renamed.read_bytes()
 
 
 def test_a_re_export_without_depth_says_it_dropped_the_network(depth_run, tmp_path, capsys):

@@ -73,9 +73,10 @@ def metadata(model) -> dict[str, str]:
 def check_depth_net(path: Path, conf) -> None:
     """GablError (ModelError) unless `path` is a depth network for this model's frame and depth sizes."""
     from gabl_core.runtime.onnx_model import load_depth_net
-    if not path.is_file() or path.name != DEPTH_NET:
-        raise GablError(f"--depth {path} is not a {DEPTH_NET} file", f"pass OUT/{DEPTH_NET} of `gabl train-depth`")
-    load_depth_net(path.parent, (conf.input_size,) * 2, (conf.depth_size,) * 2, threads=1, camera=model_camera(conf))
+    if not path.is_file() or path.suffix != ".onnx":
+        raise GablError(f"--depth {path} is not an ONNX file", f"pass OUT/{DEPTH_NET} of `gabl train-depth` "
+                        "(any name ending in .onnx; it is copied in as " + DEPTH_NET + ")")
+    load_depth_net(path, (conf.input_size,) * 2, (conf.depth_size,) * 2, threads=1, camera=model_camera(conf))
 
 
 def export_model(model, out_dir: Path, opset: int = 17, num_anchors: int = 8, depth: Path | None = None) -> Path:

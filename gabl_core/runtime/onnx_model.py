@@ -152,14 +152,16 @@ def camera_mismatch(a: dict, b: dict, rtol: float = 1e-3) -> str:
 
 def load_depth_net(model_dir: str | Path | None, input_size: tuple[int, int], depth_size: tuple[int, int],
                    threads: int = 2, camera: dict | None = None):
-    """model_dir's depth_net.onnx -> (session, DepthNetConf), or None where the folder has none.
+    """model_dir's depth_net.onnx (or model_dir itself, where it is a file) -> (session, DepthNetConf), or
+    None where the folder has none.
     input_size, depth_size: (h, w) of the model's frames and of its priors' depth maps (ModelInfo's);
     camera: the model's {"intrinsics", "depth_intrinsics"} (dicts), compared with the network's training
     camera where its file records one (files of `gabl train-depth` before 2026-12-18 do not).
     Raises ModelError when it is corrupt, lacks its names or metadata, or was made for other sizes or
     another camera."""
     from ..model.depth_conf import DepthNetConf
-    path = (default_model_dir() if model_dir is None else Path(model_dir)) / DEPTH_NET
+    path = default_model_dir() if model_dir is None else Path(model_dir)
+    path = path if path.is_file() else path / DEPTH_NET
     if not path.exists():
         return None
     fix = DEPTH_FIX
