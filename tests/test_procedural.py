@@ -197,3 +197,7 @@ def test_ct_surface_keeps_thin_deep_branches_and_a_flat_top():
     assert mesh.contains(tree.points[np.random.default_rng(0).choice(tips, 12, replace=False)]).all()
     # the trachea runs down -z from the root: nothing far above the smooth airway's flat cap
     assert mesh.vertices[:, 2].max() < smooth.vertices[:, 2].max() + 1.0
+    # voxels as coarse as a thin branch: the lumen core (at least a voxel wide) still holds every
+    # centreline point (without it, 37 points of this tree fall outside and generation refuses)
+    coarse, _ = generate_airway(56001, {"max_generation": 8, "surface": {"kind": "ct", "voxel_mm": [1.2, 1.2]}})
+    assert coarse.is_watertight and coarse.body_count == 1

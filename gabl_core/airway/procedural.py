@@ -106,7 +106,7 @@ default_conf = {
         "wall_noise": [0.03, 0.12],          # ct: wall displacement per unit of noise, in local radii (per patient)
         "noise_wavelength_mm": [6.0, 30.0],  # ct: wavelengths of the smooth random field
         "noise_terms": 32,
-        "core": 0.6,                         # ct: within this many radii of the centerline is always lumen
+        "core": 0.6,                         # ct: within this many radii (and one voxel) of the centerline is always lumen
     },
 }
 
