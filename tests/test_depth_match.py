@@ -93,7 +93,7 @@ def test_train_depth_writes_checkpoint_log_and_an_onnx_graph_that_agrees_with_to
     with torch.no_grad():
         ref = net(torch.from_numpy(x)).numpy()
     got = np.concatenate([sess.run(None, {"rgb": x[i:i + 1]})[0] for i in range(2)])
-    # weights stored as float16 (train_depth.half_weights), arithmetic in float32
+    # weights stored as float16 (onnx_weights.half_weights), arithmetic in float32
     assert got.shape == (2, 1, fx.DEPTH, fx.DEPTH) and np.allclose(got, ref, atol=5e-3)
     # the training frames' camera, for the check against a model's
     case = json.loads((sorted(depth_run[0].glob("case_*"))[0] / "meta.json").read_text())

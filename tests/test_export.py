@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from gabl_core.errors import GablError
 from gabl_core.model.gabl import GABL
 from gabl_core.model.presets import get_preset
 from training.export import ANCHOR_INPUTS, STEP_INPUTS, STEP_OUTPUTS, export_model
@@ -21,7 +22,7 @@ META_KEYS = {"gabl_version", "preset", "input_size", "depth_size", "intrinsics",
 def exported(tmp_path_factory, request):
     torch.manual_seed(0)
     model = GABL(get_preset("tiny", skip_rgb=request.param)).eval()
-    out = export_model(model, tmp_path_factory.mktemp("m") / "tiny_model")
+    out = export_model(model, tmp_path_factory.mktemp("m") / "tiny_model", anchor_weights="float32")
     return model, out
 
 
@@ -82,6 +83,43 @@ def test_onnxruntime_matches_torch_over_100_frames(exported):
         pk, pv, tk, tv = o[-2], o[-1], r[-2], r[-1]
         assert o[0].shape == (K,) and o[2].shape == (9,) and o[-1].shape == model.transformer.cache_shape()
     assert agree >= 98  # argmax may flip only on near ties
+
+
+def test_float16_anchor_weights_halve_the_file_and_keep_the_embedding(exported, tmp_path):
+    """The default export stores the anchor encoder's weights as float16: half the file, the embedding within
+    float16 rounding, a model hash of its own (it keys cached embeddings); the frame step is untouched."""
+    import onnx
+
+    from training.export import model_hash
+    from training.onnx_weights import full_weights, storage_hash
+    model, full = exported
+    half = export_model(model, tmp_path / "half")
+    a, b = (p / "anchor_encoder.onnx" for p in (full, half))
+    assert b.stat().st_size < 0.6 * a.stat().st_size
+    rng = np.random.default_rng(3)
+    K, c = 12, model.conf
+    adj = np.zeros((K, K), np.float32)
+    adj[np.arange(K - 1), np.arange(1, K)] = 1
+    adj += adj.T
+    feeds = {"anchor_depth": rng.uniform(0, 40, (K, 1, c.depth_size, c.depth_size)).astype(np.float32),
+             "anchor_pose": rng.normal(size=(K, 9)).astype(np.float32), "adjacency": adj}
+    ea, eb = (session(p).run(None, feeds)[0] for p in (a, b))
+    assert not np.array_equal(ea, eb) and np.abs(ea - eb).max() < 2e-3 * np.abs(ea).max()
+    metas = [session(p).get_modelmeta().custom_metadata_map for p in (a, b, half / "frame_step.onnx")]
+    assert [m["anchor_weights"] for m in metas] == ["float32", "float16", "float16"]
+    assert metas[0]["model_hash"] == model_hash(model) != metas[1]["model_hash"] == metas[2]["model_hash"]
+    assert metas[1]["model_hash"] == storage_hash(model_hash(model), "float16")
+    assert json.loads((half / "model.json").read_text())["anchor_weights"] == "float16"
+    ga, gb = (onnx.load(str(p / "frame_step.onnx")).graph for p in (full, half))
+    assert ga.SerializeToString() == gb.SerializeToString()
+    # full_weights undoes the storage: float32 initializers again, the same function
+    restored = full_weights(onnx.load(str(b)))
+    assert not any(i.data_type == onnx.TensorProto.FLOAT16 for i in restored.graph.initializer)
+    assert [n.op_type for n in restored.graph.node] == [n.op_type for n in onnx.load(str(a)).graph.node]
+    rs = ort.InferenceSession(restored.SerializeToString(), providers=["CPUExecutionProvider"])
+    np.testing.assert_allclose(rs.run(None, feeds)[0], eb, atol=1e-6, rtol=1e-5)
+    with pytest.raises(GablError, match="not a storage type"):
+        export_model(model, tmp_path / "x", anchor_weights="bfloat16")
 
 
 def test_export_cli_untrained_and_errors(tmp_path):

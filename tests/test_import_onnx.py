@@ -36,9 +36,11 @@ def trained_like(conf) -> GABL:
                          ids=["paper_heads", "skip_rgb", "ablated"])
 def test_export_then_import_gives_the_same_function(tmp_path, overrides):
     model = trained_like(get_preset("tiny", **overrides))
-    out = export_model(model, tmp_path / "m")
+    # float32 weights, to compare with the original (float16 ones agree with their own graphs: below)
+    out = export_model(model, tmp_path / "m", anchor_weights="float32")
     imported, info = import_model(out, seed=5)
     assert info["max_abs_diff"] < 1e-4
+    assert import_model(export_model(model, tmp_path / "m16"), seed=5)[1]["max_abs_diff"] < 1e-4
     assert {k.split(".")[0] for k in info["fresh"]} == {"matcher"}   # the training-only head
     # the batched training-mode forward (eval BatchNorm, as --freeze-bn trains) agrees with the original's
     rgb = torch.rand(1, 10, 3, model.conf.input_size, model.conf.input_size)

@@ -1,7 +1,7 @@
 """`gabl export`: a checkpoint (or an untrained preset) -> MODEL_DIR with the two ONNX graphs of
 docs/architecture.md ("ONNX split"): anchor_encoder.onnx (once per patient) and frame_step.onnx
 (per frame, sliding-window KV cache as inputs/outputs), each with the contract's metadata_props.
-The folder is written atomically.
+The anchor encoder stores its weights as float16 by default (onnx_weights.py). The folder is written atomically.
 """
 from __future__ import annotations
 
@@ -13,6 +13,8 @@ from pathlib import Path
 
 from gabl_core.errors import GablError
 from gabl_core.runtime.onnx_model import DEPTH_NET
+
+from .onnx_weights import WEIGHT_TYPES, half_weights, storage_hash
 
 GABL_VERSION = "0.1.0"
 ANCHOR_INPUTS = ["anchor_depth", "anchor_pose", "adjacency"]
@@ -57,17 +59,18 @@ def model_camera(conf) -> dict[str, dict]:
             "depth_intrinsics": Intrinsics.snrlab().scaled(conf.depth_size).to_dict()}
 
 
-def metadata(model) -> dict[str, str]:
+def metadata(model, anchor_weights: str = "float16") -> dict[str, str]:
+    """The contract's metadata_props of both graphs (anchor_weights: how the anchor encoder stores its weights)."""
     c, t = model.conf, model.conf.transformer
     cam = model_camera(c)
     return {"gabl_version": GABL_VERSION, "preset": c.preset, "input_size": f"{c.input_size},{c.input_size}",
             "depth_size": f"{c.depth_size},{c.depth_size}",
             "intrinsics": json.dumps(cam["intrinsics"]), "depth_intrinsics": json.dumps(cam["depth_intrinsics"]),
             "embed_dim": str(c.embed_dim), "window": str(t.window), "num_layers": str(t.num_layers),
-            "kv_heads": str(t.kv_heads), "head_dim": str(t.head_dim), "model_hash": model_hash(model),
+            "kv_heads": str(t.kv_heads), "head_dim": str(t.head_dim), "model_hash": storage_hash(model_hash(model), anchor_weights),
             "pose_scale": json.dumps({"fine_mm": c.fine_scale_mm, "track_mm": c.track_scale_mm,
                                       "pose_input_mm": c.translation_scale_mm}),
-            "fine_frame": c.fine_frame, "model_conf": json.dumps(c.to_dict())}
+            "fine_frame": c.fine_frame, "anchor_weights": anchor_weights, "model_conf": json.dumps(c.to_dict())}
 
 
 def check_depth_net(path: Path, conf) -> None:
@@ -79,9 +82,11 @@ def check_depth_net(path: Path, conf) -> None:
     load_depth_net(path, (conf.input_size,) * 2, (conf.depth_size,) * 2, threads=1, camera=model_camera(conf))
 
 
-def export_model(model, out_dir: Path, opset: int = 17, num_anchors: int = 8, depth: Path | None = None) -> Path:
+def export_model(model, out_dir: Path, opset: int = 17, num_anchors: int = 8, depth: Path | None = None,
+                 anchor_weights: str = "float16") -> Path:
     """model: a GABL in any mode (exported in eval) -> out_dir with the two graphs (and depth: a
-    `gabl train-depth` depth_net.onnx, copied in as the depth match's network, checked first)."""
+    `gabl train-depth` depth_net.onnx, copied in as the depth match's network, checked first);
+    anchor_weights: "float16" (half the anchor encoder's file, embeddings within ~1e-3 relative) or "float32"."""
     import shutil
 
     import onnx
@@ -89,6 +94,8 @@ def export_model(model, out_dir: Path, opset: int = 17, num_anchors: int = 8, de
 
     from gabl_core.fileio import atomic_path
 
+    if anchor_weights not in WEIGHT_TYPES:
+        raise GablError(f"anchor weights {anchor_weights!r} are not a storage type", f"pass one of {', '.join(WEIGHT_TYPES)}")
     check_model_out(out_dir)
     if depth is not None:
         check_depth_net(Path(depth), model.conf)
@@ -120,7 +127,7 @@ def export_model(model, out_dir: Path, opset: int = 17, num_anchors: int = 8, de
     cache = torch.zeros(model.transformer.cache_shape())
     step_args = (torch.rand(1, 3, c.input_size, c.input_size), torch.randn(K, c.embed_dim), cache, cache.clone(),
                  torch.zeros(1, dtype=torch.int64))
-    meta = metadata(model)
+    meta = metadata(model, anchor_weights)
     with atomic_path(out_dir) as tmp:
         tmp.mkdir()
         for name, module, args, ins, outs, dyn in (
@@ -134,6 +141,8 @@ def export_model(model, out_dir: Path, opset: int = 17, num_anchors: int = 8, de
                 torch.onnx.export(module, args, str(path), input_names=ins, output_names=outs, dynamic_axes=dyn,
                                   opset_version=opset, dynamo=False, do_constant_folding=True)
             proto = onnx.load(str(path))
+            if name == "anchor_encoder.onnx" and anchor_weights == "float16":
+                half_weights(proto)
             del proto.metadata_props[:]
             for k, v in meta.items():
                 proto.metadata_props.add(key=k, value=v)
@@ -159,6 +168,9 @@ def main(argv: list[str], prog: str = "gabl export") -> int:
     p.add_argument("--depth", type=Path, default=None,
                    help=f"a {DEPTH_NET} of `gabl train-depth` to include (the runtime's depth match; without it the "
                         "folder has none, and the match is off)")
+    p.add_argument("--anchor-weights", choices=WEIGHT_TYPES, default="float16",
+                   help="how anchor_encoder.onnx stores its weights (float16: half the file, float32 arithmetic; "
+                        "it runs once per patient)")
     args = p.parse_args(argv)
     import torch
 
@@ -178,7 +190,7 @@ def main(argv: list[str], prog: str = "gabl export") -> int:
         model, _ = load_trained(args.checkpoint, ", or pass --untrained to export a preset's fresh weights")
     counts = parameter_counts(model)
     dropped = args.depth is None and (Path(args.out) / DEPTH_NET).is_file()
-    out = export_model(model, args.out, args.opset, depth=args.depth)
+    out = export_model(model, args.out, args.opset, depth=args.depth, anchor_weights=args.anchor_weights)
     sizes = ", ".join(f"{f.name} {f.stat().st_size / 1e6:.1f} MB" for f in sorted(out.glob("*.onnx")))
     print(f"exported '{model.conf.preset}' ({counts['total'] / 1e6:.2f}M parameters) to {out}: {sizes}"
           + ("" if args.depth else f" (no depth network: pass --depth OUT/{DEPTH_NET} of `gabl train-depth` for the depth match)"))

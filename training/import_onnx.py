@@ -225,6 +225,7 @@ def import_model(model_dir: Path, seed: int = 0, tolerance: float = 1e-3, norm_s
     from gabl_core.model.gabl import GABL
     from gabl_core.model.presets import ModelConf
 
+    from .onnx_weights import full_weights
     model_dir = Path(model_dir)
     missing_files = [f for f in GRAPHS if not (model_dir / f).is_file()]
     if missing_files:
@@ -233,7 +234,7 @@ def import_model(model_dir: Path, seed: int = 0, tolerance: float = 1e-3, norm_s
     graphs = []
     for f in GRAPHS:
         try:
-            graphs.append(onnx.load(str(model_dir / f)))
+            graphs.append(full_weights(onnx.load(str(model_dir / f))))   # float16-stored weights as float32
         except Exception as e:  # noqa: BLE001 - protobuf raises several kinds on a damaged file
             raise GablError(f"{model_dir / f} is not a readable ONNX graph ({type(e).__name__})",
                             "export the model again with `gabl export`") from None

@@ -194,29 +194,9 @@ def train(folders: list[Path], out: Path, conf: DepthTrainConf, net_conf, resume
 DEPTH_INPUTS, DEPTH_OUTPUTS = ["rgb"], ["log_depth"]
 
 
-def half_weights(m: "onnx.ModelProto") -> "onnx.ModelProto":
-    """Store each float32 weight as float16, read back by a Cast to float32: half the file, float32
-    arithmetic (onnxruntime folds the Casts when it loads the graph). The depth network's outputs move by
-    about 1e-3 of log depth (tested), far below its error."""
-    import numpy as np
-    import onnx
-    from onnx import helper, numpy_helper
-    g = m.graph
-    casts = []
-    for init in g.initializer:
-        if init.data_type != onnx.TensorProto.FLOAT or np.prod(init.dims) < 16:
-            continue
-        w = numpy_helper.to_array(init)
-        init.CopyFrom(numpy_helper.from_array(w.astype(np.float16), init.name + "_fp16"))
-        casts.append(helper.make_node("Cast", [init.name], [init.name[:-len("_fp16")]], to=onnx.TensorProto.FLOAT))
-    for i, node in enumerate(casts):   # first: a graph's nodes are in topological order
-        g.node.insert(i, node)
-    return m
-
-
 def export_depth(net, path: Path, fp16_weights: bool = True, camera: dict | None = None) -> Path:
     """DepthNet -> ONNX at `path` (atomic), with its numbers as metadata_props (depth_match reads them);
-    fp16_weights: stored as float16 (half_weights; the shipped model folder stays near the 30 MB of its issue);
+    fp16_weights: stored as float16 (onnx_weights.half_weights: half the file);
     camera: the training frames' {"intrinsics", "depth_intrinsics"} (dicts), checked against a model's on loading."""
     import json
 
@@ -224,6 +204,8 @@ def export_depth(net, path: Path, fp16_weights: bool = True, camera: dict | None
     import torch
 
     from gabl_core.fileio import atomic_path
+
+    from .onnx_weights import half_weights
     c = net.conf
     x = torch.zeros(1, 3, c.input_size, c.input_size)
     with atomic_path(path) as tmp:
