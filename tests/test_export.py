@@ -126,6 +126,9 @@ def test_export_cli_untrained_and_errors(tmp_path):
     from gabl_core.cli import main
     assert main(["export", "--preset", "tiny", "--untrained", "--out", str(tmp_path / "m")]) == 0
     assert (tmp_path / "m" / "frame_step.onnx").is_file() and (tmp_path / "m" / "anchor_encoder.onnx").is_file()
+    assert json.loads((tmp_path / "m" / "model.json").read_text())["anchor_weights"] == "float16"
+    assert main(["export", "--preset", "tiny", "--untrained", "--anchor-weights", "float32", "--out", str(tmp_path / "m")]) == 0
+    assert json.loads((tmp_path / "m" / "model.json").read_text())["anchor_weights"] == "float32"
     assert main(["export", "--out", str(tmp_path / "x")]) == 2          # neither checkpoint nor --untrained
     assert main(["export", str(tmp_path / "nope.pt"), "--out", str(tmp_path / "x")]) == 2
     assert not (tmp_path / "x").exists()
