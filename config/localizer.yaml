@@ -53,7 +53,7 @@
     # detected rotation: the selected anchor's, turned by the photometric match's roll (false: from the model's fine offset)
     photometric_roll: true
     # depth match (where the model folder has depth_net.onnx): the network's depth map against each anchor's, -d2 / tau added to the anchor logits (0 = off) [0.0, 1000000.0]
-    depth_match_tau: 30.0
+    depth_match_tau: 3.0
     # detected rotation: the selected anchor's, turned by the depth match's roll (false: the photometric match's)
     depth_match_roll: false
     # depth match: only on a prior with view sets (`gabl prior build --views`)

@@ -320,7 +320,7 @@ def test_evaluate_passes_the_depth_flags_and_refuses_bad_ones(depth_model, tmp_p
         assert main(["evaluate", "--model", str(depth_model), "--data", str(case), "--json", "--no-depth-views-only",
                      *args]) == 0
         runs[" ".join(args)] = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert runs[""]["depth_match"]["active"] and runs[""]["depth_match"]["tau"] == 30.0
+    assert runs[""]["depth_match"]["active"] and runs[""]["depth_match"]["tau"] == 3.0
     assert runs["--depth-roll"]["depth_match"]["roll"] and not runs["--depth-tau 0"]["depth_match"]["active"]
     rot = {k: [r["ATE_rot"] for r in v["rows"] if r["estimate"] == "detect"][0] for k, v in runs.items()}
     pos = {k: [r["ATE_trans"] for r in v["rows"] if r["estimate"] == "detect"][0] for k, v in runs.items()}

@@ -28,7 +28,8 @@ from .photometric import anchor_spectra, polar_sampler, ring_correlation, ring_r
 @dataclass(frozen=True)
 class DepthMatchConfig:
     """Numbers of the depth match (docs/model.md, "The depth match"). tau 0 turns it off."""
-    tau: float = 30.0            # score = -d2 / tau: the likelihood's temperature (chosen on val2's exact depth)
+    tau: float = 3.0             # score = -d2 / tau: the likelihood's temperature (chosen with the shipped
+                                 # network on val2 and val3: docs/results/selection_val2.md, "Twentieth session")
     roll: bool = False           # the detected rotation: the selected anchor's, turned by this match's roll
                                  # (False: the photometric match's, as before)
     views_only: bool = True      # run only on priors with view sets (`gabl prior build --views`), where it was
