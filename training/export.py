@@ -67,7 +67,8 @@ def metadata(model, anchor_weights: str = "float16") -> dict[str, str]:
             "depth_size": f"{c.depth_size},{c.depth_size}",
             "intrinsics": json.dumps(cam["intrinsics"]), "depth_intrinsics": json.dumps(cam["depth_intrinsics"]),
             "embed_dim": str(c.embed_dim), "window": str(t.window), "num_layers": str(t.num_layers),
-            "kv_heads": str(t.kv_heads), "head_dim": str(t.head_dim), "model_hash": storage_hash(model_hash(model), anchor_weights),
+            "kv_heads": str(t.kv_heads), "head_dim": str(t.head_dim),
+            "model_hash": storage_hash(model_hash(model), anchor_weights),
             "pose_scale": json.dumps({"fine_mm": c.fine_scale_mm, "track_mm": c.track_scale_mm,
                                       "pose_input_mm": c.translation_scale_mm}),
             "fine_frame": c.fine_frame, "anchor_weights": anchor_weights, "model_conf": json.dumps(c.to_dict())}
@@ -95,7 +96,8 @@ def export_model(model, out_dir: Path, opset: int = 17, num_anchors: int = 8, de
     from gabl_core.fileio import atomic_path
 
     if anchor_weights not in WEIGHT_TYPES:
-        raise GablError(f"anchor weights {anchor_weights!r} are not a storage type", f"pass one of {', '.join(WEIGHT_TYPES)}")
+        raise GablError(f"anchor weights {anchor_weights!r} are not a storage type",
+                        f"pass one of {', '.join(WEIGHT_TYPES)}")
     check_model_out(out_dir)
     if depth is not None:
         check_depth_net(Path(depth), model.conf)
