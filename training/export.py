@@ -14,7 +14,7 @@ from pathlib import Path
 from gabl_core.errors import GablError
 from gabl_core.runtime.onnx_model import DEPTH_NET
 
-from .onnx_weights import WEIGHT_TYPES, half_weights, storage_hash
+from .onnx_weights import WEIGHT_TYPES, check_weight_type, half_weights, storage_hash
 
 GABL_VERSION = "0.1.0"
 ANCHOR_INPUTS = ["anchor_depth", "anchor_pose", "adjacency"]
@@ -95,9 +95,7 @@ def export_model(model, out_dir: Path, opset: int = 17, num_anchors: int = 8, de
 
     from gabl_core.fileio import atomic_path
 
-    if anchor_weights not in WEIGHT_TYPES:
-        raise GablError(f"anchor weights {anchor_weights!r} are not a storage type",
-                        f"pass one of {', '.join(WEIGHT_TYPES)}")
+    check_weight_type(anchor_weights)   # before any work
     check_model_out(out_dir)
     if depth is not None:
         check_depth_net(Path(depth), model.conf)

@@ -234,10 +234,11 @@ def import_model(model_dir: Path, seed: int = 0, tolerance: float = 1e-3, norm_s
     graphs = []
     for f in GRAPHS:
         try:
-            graphs.append(full_weights(onnx.load(str(model_dir / f))))   # float16-stored weights as float32
+            graph = onnx.load(str(model_dir / f))
         except Exception as e:  # noqa: BLE001 - protobuf raises several kinds on a damaged file
             raise GablError(f"{model_dir / f} is not a readable ONNX graph ({type(e).__name__})",
                             "export the model again with `gabl export`") from None
+        graphs.append(full_weights(graph))   # float16-stored weights (gabl export --anchor-weights) as float32
     meta = {p.key: p.value for p in graphs[1].metadata_props}
     try:
         conf = ModelConf.from_dict(json.loads(meta["model_conf"]))

@@ -26,7 +26,10 @@ def bias(nets: list[str], sets: list[str]) -> None:
     import onnxruntime as ort
     so = ort.SessionOptions()
     so.intra_op_num_threads = 1
-    sessions = {Path(n).parent.name: ort.InferenceSession(n, so, providers=["CPUExecutionProvider"]) for n in nets}
+    # Named by their folder (run2, run4, ...), or by their whole path where two share one.
+    names = [Path(n).parent.name for n in nets]
+    names = names if len(set(names)) == len(names) else nets
+    sessions = {k: ort.InferenceSession(n, so, providers=["CPUExecutionProvider"]) for k, n in zip(names, nets)}
     for s in sets:
         for case in find_cases(Path(s)):
             rgb, dep = read_array(case, "rgb.npy", mmap=True), read_array(case, "depth.npy", mmap=True)
