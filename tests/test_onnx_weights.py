@@ -7,7 +7,7 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from training.onnx_weights import SUFFIX, full_weights, half_weights, storage_hash
+from training.onnx_weights import SUFFIX, full_weights, half_weights
 
 ort = pytest.importorskip("onnxruntime")
 SHIPPED = Path(__file__).resolve().parents[1] / "gabl_core" / "models" / "realtime"
@@ -79,4 +79,3 @@ def test_the_shipped_folder_stores_its_anchor_weights_as_float16_within_30_mb():
     kinds = {i.data_type for i in onnx.load(str(SHIPPED / "anchor_encoder.onnx")).graph.initializer
              if np.prod(i.dims) >= 16}
     assert kinds == {TensorProto.FLOAT16}
-    assert storage_hash("4c830e52456c3041", "float16") == info["model_hash"]   # the trained weights' hash

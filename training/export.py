@@ -87,7 +87,7 @@ def export_model(model, out_dir: Path, opset: int = 17, num_anchors: int = 8, de
                  anchor_weights: str = "float16") -> Path:
     """model: a GABL in any mode (exported in eval) -> out_dir with the two graphs (and depth: a
     `gabl train-depth` depth_net.onnx, copied in as the depth match's network, checked first);
-    anchor_weights: "float16" (half the anchor encoder's file, embeddings within ~1e-3 relative) or "float32"."""
+    anchor_weights: "float16" (half the anchor encoder's file; the embedding moves by float16 rounding) or "float32"."""
     import shutil
 
     import onnx

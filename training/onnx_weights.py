@@ -18,16 +18,15 @@ MIN_SIZE = 16             # smaller weights (scalars, shape constants) stay as t
 
 def half_weights(m: "onnx.ModelProto") -> "onnx.ModelProto":
     """Each float32 initializer of >= MIN_SIZE values -> a float16 one and a Cast to float32 under the old
-    name, in place; returns m. Initializers also listed as graph inputs (overridable, old IR style) and
-    those already halved stay as they are."""
+    name, in place; returns m. Initializers also listed as graph inputs (overridable, old IR style) stay
+    as they are, and so, being float16, do those already halved."""
     import onnx
     from onnx import helper, numpy_helper
     g = m.graph
     inputs = {i.name for i in g.input}
     casts = []
     for init in g.initializer:
-        if (init.data_type != onnx.TensorProto.FLOAT or np.prod(init.dims) < MIN_SIZE or init.name in inputs
-                or init.name.endswith(SUFFIX)):
+        if init.data_type != onnx.TensorProto.FLOAT or np.prod(init.dims) < MIN_SIZE or init.name in inputs:
             continue
         name = init.name
         init.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(init).astype(np.float16), name + SUFFIX))

@@ -22,13 +22,17 @@ from training.data import find_cases, read_array  # noqa: E402
 WINDOWS = ((0, 150), (900, 1050))
 
 
+def net_names(nets: list[str]) -> list[str]:
+    """The networks' labels: their folders (run2, run4, ...), or their whole paths where two share one."""
+    names = [Path(n).parent.name for n in nets]
+    return names if len(set(names)) == len(names) else nets
+
+
 def bias(nets: list[str], sets: list[str]) -> None:
     import onnxruntime as ort
     so = ort.SessionOptions()
     so.intra_op_num_threads = 1
-    # Named by their folder (run2, run4, ...), or by their whole path where two share one.
-    names = [Path(n).parent.name for n in nets]
-    names = names if len(set(names)) == len(names) else nets
+    names = net_names(nets)
     sessions = {k: ort.InferenceSession(n, so, providers=["CPUExecutionProvider"]) for k, n in zip(names, nets)}
     for s in sets:
         for case in find_cases(Path(s)):

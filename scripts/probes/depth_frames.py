@@ -17,6 +17,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from gabl_core.model.depth_conf import depth_target  # noqa: E402
 from training.data import read_array  # noqa: E402
 
+from depth_bias import net_names  # noqa: E402  (this folder: the same labels for the networks)
+
 
 def main(case: str, out: str, frames: str, nets: str) -> None:
     import matplotlib
@@ -37,10 +39,10 @@ def main(case: str, out: str, frames: str, nets: str) -> None:
         ax[0, j].set_title(f"frame {t}")
         ax[1, j].imshow(truth, vmin=0, vmax=3)
         ax[1, j].set_title("true depth")
-        for i, (p, s) in enumerate(zip(paths, sessions)):
+        for i, (name, s) in enumerate(zip(net_names(paths), sessions)):
             pred = s.run(None, {"rgb": x})[0][0, 0]
             ax[2 + i, j].imshow(pred, vmin=0, vmax=3)
-            ax[2 + i, j].set_title(f"{Path(p).parent.name}: L1 {np.abs(pred - truth).mean():.3f}", fontsize=8)
+            ax[2 + i, j].set_title(f"{name}: L1 {np.abs(pred - truth).mean():.3f}", fontsize=8)
     for a in ax.flat:
         a.axis("off")
     fig.tight_layout()
