@@ -131,6 +131,21 @@ def test_depth_matches_ray_cast(y_case, max_faces):
     assert np.median(err) < 0.1 and np.percentile(err, 95) < 0.5 + case["meta"]["render_tolerance_mm"], err.max()
 
 
+def test_decimation_is_for_depth_only_the_wall_looks_the_same(y_case):
+    """A mesh over the face budget gets a decimated depth mesh, but its colour is rendered from the whole
+    surface: decimating it too changed how large CT trees look (their tracheas came out too near)."""
+    from gabl_core.sim.dataset import render_case
+    from gabl_core.sim.scope import ScopeConf, render_geometry
+
+    spec, mesh, _ = y_case
+    depth_mesh, colour_mesh, tol = render_geometry(mesh, ScopeConf(max_render_faces=3000))
+    assert tol > 0 and len(depth_mesh.faces) <= 3000 < len(mesh.faces) <= len(colour_mesh.faces)
+    assert abs(colour_mesh.area - mesh.area) < 1e-3 * mesh.area
+    whole, decimated = (render_case(spec, _conf(scope=ScopeConf(max_render_faces=f))) for f in (100_000, 3000))
+    np.testing.assert_array_equal(whole["rgb"], decimated["rgb"])
+    assert not np.array_equal(whole["depth"], decimated["depth"])
+
+
 def test_bag_pose_equals_render_pose_in_metres(tmp_path):
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory

@@ -17,7 +17,7 @@ from .camera_effects import CameraEffects, EffectsConf
 
 @dataclass(frozen=True)
 class ScopeConf:
-    max_render_faces: int = 60_000   # llvmpipe cost grows with faces: decimate above this
+    max_render_faces: int = 60_000   # llvmpipe cost grows with faces: decimate the depth mesh above this
     max_edge_mm: float = 4.0         # then split longer edges: vertex colours and normals need density
     # Decimation tolerances tried in turn (mm): the rendered surface stays within this of the mesh.
     simplify_tolerance_mm: tuple[float, ...] = (0.02, 0.05, 0.1, 0.2, 0.3)
@@ -37,9 +37,12 @@ def _trimesh(m) -> trimesh.Trimesh:
 
 def render_geometry(mesh: trimesh.Trimesh, conf: ScopeConf) -> tuple[trimesh.Trimesh, trimesh.Trimesh, float]:
     """The meshes to render: error-bounded decimation (manifold3d simplify) to at most
-    conf.max_render_faces where the tolerances allow (for depth), and the same surface with edges
-    split to <= conf.max_edge_mm for colour (long thin triangles would smear vertex colours and
+    conf.max_render_faces where the tolerances allow, for depth only, and the whole surface with
+    edges split to <= conf.max_edge_mm for colour (long thin triangles would smear vertex colours and
     normals; splitting does not move the surface).
+    The colour mesh is never decimated: a decimated one (0.3 mm for the large CT trees) lost the
+    fine texture and terraces, so a tree's size changed how its wall looks, and the depth network
+    saw those tracheas 20-30% too near (docs/model.md, "The depth match").
     -> (depth mesh, colour mesh, decimation tolerance used in mm, 0 when not decimated)."""
     import manifold3d
 
@@ -47,14 +50,13 @@ def render_geometry(mesh: trimesh.Trimesh, conf: ScopeConf) -> tuple[trimesh.Tri
                                             tri_verts=np.asarray(mesh.faces, np.uint32)))
     if m.status() != manifold3d.Error.NoError:  # not a valid manifold: render it as it is
         return mesh, mesh, 0.0
-    tol = 0.0
+    tol, depth = 0.0, m
     if len(mesh.faces) > conf.max_render_faces:
         for tol in conf.simplify_tolerance_mm:
-            s = m.simplify(tol)
-            if s.num_tri() <= conf.max_render_faces:
+            depth = m.simplify(tol)
+            if depth.num_tri() <= conf.max_render_faces:
                 break
-        m = s
-    return _trimesh(m), _trimesh(m.refine_to_length(conf.max_edge_mm)), tol
+    return _trimesh(depth), _trimesh(m.refine_to_length(conf.max_edge_mm)), tol
 
 
 class VirtualScope:
