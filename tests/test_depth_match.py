@@ -151,6 +151,35 @@ def test_an_interrupted_run_resumed_is_the_run_uninterrupted(depth_run, tmp_path
     assert steps("cut") == steps("whole") and len(steps("whole")) == 7
 
 
+def test_the_blur_augmentation_is_a_gaussian_per_image_and_resumes(depth_run, tmp_path):
+    """random_blur is scipy's Gaussian (mirrored edges) at each image's own sigma, 0 leaving it as it is;
+    a run with --blur-max-px records it, and a checkpoint older than the setting resumes at its default."""
+    import torch
+    from scipy.ndimage import gaussian_filter
+
+    import training.train_depth as td
+    x = torch.rand(3, 2, 20, 24)
+    y = td.random_blur(x, torch.tensor([0.0, 0.7, 1.5]))
+    assert torch.equal(y[0], x[0])
+    for i, sig in ((1, 0.7), (2, 1.5)):   # one kernel radius for the batch: 3 sigma of the widest, 5 px
+        want = gaussian_filter(x[i].numpy(), (0, sig, sig), mode="mirror", truncate=5 / sig)
+        assert np.allclose(y[i].numpy(), want, atol=1e-5)
+    assert torch.equal(td.random_blur(x, torch.zeros(3)), x)
+
+    data, _ = depth_run
+    conf = td.DepthTrainConf(steps=2, batch=4, checkpoint_every=1, log_every=1, blur_max_px=2.0)
+    td.train([data], tmp_path / "blur", conf, TINY, progress=False)
+    assert torch.load(tmp_path / "blur" / "checkpoint.pt", weights_only=False)["train_conf"]["blur_max_px"] == 2.0
+    with pytest.raises(GablError, match="blur_max_px 2.0 now 0.0"):
+        td.train([data], tmp_path / "blur", td.DepthTrainConf(steps=3, batch=4), TINY, resume=True, progress=False)
+    old = td.DepthTrainConf(steps=2, batch=4, checkpoint_every=1, log_every=1)
+    td.train([data], tmp_path / "old", old, TINY, progress=False)
+    state = torch.load(tmp_path / "old" / "checkpoint.pt", weights_only=False)
+    del state["train_conf"]["blur_max_px"]                 # as a checkpoint from before the setting
+    torch.save(state, tmp_path / "old" / "checkpoint.pt")
+    td.train([data], tmp_path / "old", old, TINY, resume=True, progress=False)   # not refused
+
+
 def test_train_depth_refuses_cases_of_other_sizes(depth_run, tmp_path):
     from gabl_core.cli import main
     data, _ = depth_run

@@ -3,8 +3,9 @@
 Each case of `gabl simulate` holds its frames (rgb.npy) and their exact depth maps (depth.npy, at the
 prior's depth size): the supervision is exact and free. Loss: L1 on log(1 + d / 10 mm), the form the
 depth match compares (gabl_core/runtime/depth_match.py). AdamW, linear warmup, cosine to 5%; random
-horizontal flips (with their depth) and a brightness factor exp(0.15 N) per image, because auto-exposure
-is not exact. Seeded. The checkpoint is written every --checkpoint-every steps and at the end,
+horizontal flips (with their depth), a brightness factor exp(0.15 N) per image, because auto-exposure
+is not exact, and optionally (--blur-max-px) a Gaussian blur of random width per image, so that the texture's
+sharpness, which the simulator's mesh resolution sets, cannot stand in for depth. Seeded. The checkpoint is written every --checkpoint-every steps and at the end,
 atomically; `--resume` goes on from it. At the end the ONNX graph is written next to it
 (OUT/depth_net.onnx); `gabl export --depth OUT/depth_net.onnx` puts it into a model folder.
 """
@@ -32,6 +33,7 @@ class DepthTrainConf:
     warmup: int = 100
     min_lr_ratio: float = 0.05
     brightness_std: float = 0.15    # log-normal brightness factor per image
+    blur_max_px: float = 0.0        # Gaussian blur, sigma ~ U(0, this) px per image (0: none); see random_blur
     checkpoint_every: int = 250
     log_every: int = 25
     seed: int = 0
@@ -42,6 +44,24 @@ def lr_at(step: int, conf: DepthTrainConf) -> float:
     warm = min(1.0, (step + 1) / conf.warmup)
     p = step / max(1, conf.steps)
     return conf.lr * warm * (conf.min_lr_ratio + (1 - conf.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * p)))
+
+
+def random_blur(x, sigma):
+    """x: [B, C, H, W] blurred per image by a separable Gaussian of sigma: [B] px (0 leaves it as it is),
+    edges reflected. -> [B, C, H, W]."""
+    import torch
+    import torch.nn.functional as F
+    r = int(math.ceil(3 * float(sigma.max())))
+    if r == 0:
+        return x
+    B, C, H, W = x.shape
+    t = torch.arange(-r, r + 1, dtype=x.dtype)
+    k = torch.exp(-0.5 * (t[None] / sigma.to(x.dtype).clamp_min(1e-3)[:, None]) ** 2)
+    k = (k / k.sum(1, keepdim=True)).repeat_interleave(C, 0)            # [B * C, 2r + 1]
+    y = F.pad(x.reshape(1, B * C, H, W), (r, r, 0, 0), mode="reflect")
+    y = F.conv2d(y, k[:, None, None, :], groups=B * C)
+    y = F.conv2d(F.pad(y, (0, 0, r, r), mode="reflect"), k[:, None, :, None], groups=B * C)
+    return y.reshape(B, C, H, W)
 
 
 def load_frames(folders: list[Path], net_conf) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -149,8 +169,10 @@ def train(folders: list[Path], out: Path, conf: DepthTrainConf, net_conf, resume
     if state is not None:
         saved = {**state.get("net_conf", {}), **state.get("train_conf", {})}
         asked = {**net_conf.to_dict(), **asdict(conf)}
-        if differ := sorted(k for k in asked if saved.get(k) != asked[k]):
-            raise GablError(f"{ckpt} was trained with other settings ({', '.join(f'{k} {saved.get(k)} now {asked[k]}' for k in differ)}), "
+        # A setting newer than the checkpoint was, in effect, at its default there.
+        was = {**net_conf.__class__().to_dict(), **asdict(DepthTrainConf())}
+        if differ := sorted(k for k in asked if saved.get(k, was.get(k)) != asked[k]):
+            raise GablError(f"{ckpt} was trained with other settings ({', '.join(f'{k} {saved.get(k, was.get(k))} now {asked[k]}' for k in differ)}), "
                             "so a resumed run would not be the run it continues",
                             "resume with the run's own options, or start a new --out")
     rgb, target, camera = load_frames(folders, net_conf)
@@ -175,6 +197,8 @@ def train(folders: list[Path], out: Path, conf: DepthTrainConf, net_conf, resume
         if rng.random() < 0.5:
             x, y = x.flip(-1), y.flip(-1)
         x = x * torch.from_numpy(np.exp(conf.brightness_std * rng.standard_normal((conf.batch, 1, 1, 1))).astype(np.float32))
+        if conf.blur_max_px > 0:
+            x = random_blur(x, torch.from_numpy(rng.uniform(0, conf.blur_max_px, conf.batch)))
         loss = (net(x) - y).abs().mean()
         if not torch.isfinite(loss):
             raise GablError(f"the loss at step {step} is not finite", "resume from the last checkpoint with a lower --lr")
@@ -235,16 +259,20 @@ def main(argv: list[str], prog: str = "gabl train-depth") -> int:
     p.add_argument("--lr", type=float, default=d.lr)
     p.add_argument("--width", type=int, default=n.width, help=f"channels of the first stage (default {n.width})")
     p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--blur-max-px", type=float, default=d.blur_max_px,
+                   help="blur each training frame by a Gaussian of sigma ~ U(0, this) px (default 0: none)")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     p.add_argument("--resume", action="store_true", help="go on from OUT/checkpoint.pt")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
-    if min(a.steps, a.batch, a.width) < 1 or not (a.lr > 0) or a.threads < 0:
-        raise GablError("--steps, --batch and --width must be >= 1, --lr > 0, --threads >= 0", "pass positive numbers")
+    if min(a.steps, a.batch, a.width) < 1 or not (a.lr > 0) or a.threads < 0 or not (0 <= a.blur_max_px <= 8):
+        raise GablError("--steps, --batch and --width must be >= 1, --lr > 0, --threads >= 0, --blur-max-px in [0, 8]",
+                        "pass positive numbers")
     import torch
     if a.threads:
         torch.set_num_threads(a.threads)
-    conf = replace(d, steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed, warmup=min(d.warmup, a.steps))
+    conf = replace(d, steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed, warmup=min(d.warmup, a.steps),
+                   blur_max_px=a.blur_max_px)
     from gabl_core.fileio import check_folder_writable
     check_folder_writable(a.out)
     folders = [Path(x) for x in a.data]
