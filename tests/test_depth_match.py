@@ -165,6 +165,7 @@ def test_the_blur_augmentation_is_a_gaussian_per_image_and_resumes(depth_run, tm
         want = gaussian_filter(x[i].numpy(), (0, sig, sig), mode="mirror", truncate=5 / sig)
         assert np.allclose(y[i].numpy(), want, atol=1e-5)
     assert torch.equal(td.random_blur(x, torch.zeros(3)), x)
+    assert td.random_blur(x, torch.full((3,), 8.0)).shape == x.shape      # 3 sigma beyond a 20 px image
 
     data, _ = depth_run
     conf = td.DepthTrainConf(steps=2, batch=4, checkpoint_every=1, log_every=1, blur_max_px=2.0)
@@ -178,6 +179,13 @@ def test_the_blur_augmentation_is_a_gaussian_per_image_and_resumes(depth_run, tm
     del state["train_conf"]["blur_max_px"]                 # as a checkpoint from before the setting
     torch.save(state, tmp_path / "old" / "checkpoint.pt")
     td.train([data], tmp_path / "old", old, TINY, resume=True, progress=False)   # not refused
+    # the blur is applied: the same seed and batches without it train other weights
+    a, b = (torch.load(tmp_path / r / "checkpoint.pt", weights_only=False)["model"] for r in ("blur", "old"))
+    assert not all(torch.allclose(a[k].float(), b[k].float()) for k in a)
+    from gabl_core.cli import main
+    for bad in ("-1", "9", "nan"):
+        assert main(["train-depth", "--data", str(data), "--out", str(tmp_path / "bad"), "--blur-max-px", bad]) == 2
+    assert not (tmp_path / "bad").exists()
 
 
 def test_train_depth_refuses_cases_of_other_sizes(depth_run, tmp_path):

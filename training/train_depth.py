@@ -4,9 +4,9 @@ Each case of `gabl simulate` holds its frames (rgb.npy) and their exact depth ma
 prior's depth size): the supervision is exact and free. Loss: L1 on log(1 + d / 10 mm), the form the
 depth match compares (gabl_core/runtime/depth_match.py). AdamW, linear warmup, cosine to 5%; random
 horizontal flips (with their depth), a brightness factor exp(0.15 N) per image, because auto-exposure
-is not exact, and optionally (--blur-max-px) a Gaussian blur of random width per image, so that the texture's
-sharpness, which the simulator's mesh resolution sets, cannot stand in for depth. Seeded. The checkpoint is written every --checkpoint-every steps and at the end,
-atomically; `--resume` goes on from it. At the end the ONNX graph is written next to it
+is not exact, and optionally (--blur-max-px) a Gaussian blur of random width per image, so that the
+texture's sharpness, which the simulator's mesh resolution sets, cannot stand in for depth. Seeded. The
+checkpoint is written every --checkpoint-every steps and at the end, atomically; `--resume` goes on from it. At the end the ONNX graph is written next to it
 (OUT/depth_net.onnx); `gabl export --depth OUT/depth_net.onnx` puts it into a model folder.
 """
 from __future__ import annotations
@@ -48,13 +48,13 @@ def lr_at(step: int, conf: DepthTrainConf) -> float:
 
 def random_blur(x, sigma):
     """x: [B, C, H, W] blurred per image by a separable Gaussian of sigma: [B] px (0 leaves it as it is),
-    edges reflected. -> [B, C, H, W]."""
+    edges reflected (the kernel cut to the image where 3 sigma would reach past it). -> [B, C, H, W]."""
     import torch
     import torch.nn.functional as F
-    r = int(math.ceil(3 * float(sigma.max())))
+    B, C, H, W = x.shape
+    r = min(int(math.ceil(3 * float(sigma.max()))), H - 1, W - 1)   # reflect padding needs r < the size
     if r == 0:
         return x
-    B, C, H, W = x.shape
     t = torch.arange(-r, r + 1, dtype=x.dtype)
     k = torch.exp(-0.5 * (t[None] / sigma.to(x.dtype).clamp_min(1e-3)[:, None]) ** 2)
     k = (k / k.sum(1, keepdim=True)).repeat_interleave(C, 0)            # [B * C, 2r + 1]
@@ -267,7 +267,7 @@ def main(argv: list[str], prog: str = "gabl train-depth") -> int:
     a = p.parse_args(argv)
     if min(a.steps, a.batch, a.width) < 1 or not (a.lr > 0) or a.threads < 0 or not (0 <= a.blur_max_px <= 8):
         raise GablError("--steps, --batch and --width must be >= 1, --lr > 0, --threads >= 0, --blur-max-px in [0, 8]",
-                        "pass positive numbers")
+                        "pass positive numbers (--blur-max-px from 0, none, to 8 px)")
     import torch
     if a.threads:
         torch.set_num_threads(a.threads)

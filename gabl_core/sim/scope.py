@@ -42,7 +42,7 @@ def render_geometry(mesh: trimesh.Trimesh, conf: ScopeConf) -> tuple[trimesh.Tri
     normals; splitting does not move the surface).
     The colour mesh is never decimated: a decimated one (0.3 mm for the large CT trees) lost the
     fine texture and terraces, so a tree's size changed how its wall looks, and the depth network
-    saw those tracheas 20-30% too near (docs/model.md, "The depth match").
+    saw those tracheas too near (docs/model.md, "The depth match").
     -> (depth mesh, colour mesh, decimation tolerance used in mm, 0 when not decimated)."""
     import manifold3d
 
