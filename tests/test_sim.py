@@ -300,12 +300,14 @@ def test_parallel_cases_match_the_serial_ones(tmp_path, y_case):
 
 
 def test_specialised_shader_renders_as_pyrenders_own(y_case):
-    """gabl_core.render swaps pyrender's PBR mesh.frag for a point-light specialisation: same image."""
+    """gabl_core.render swaps pyrender's PBR mesh.frag for a point-light specialisation: same image
+    (vertex colours, as pyrender's shader knows no procedural albedo)."""
+    import pyrender
     from pyrender.shader_program import ShaderProgramCache
 
     from gabl_core.camera import Intrinsics
     from gabl_core.render.renderer import Renderer
-    from gabl_core.sim.appearance import render_mesh_for, sample_appearance
+    from gabl_core.sim.appearance import mucosa_albedo, ring_coordinates, sample_appearance
     from gabl_core.sim.trajectory import LumenClearance, sample_trajectory
 
     _, mesh, tree = y_case
@@ -313,9 +315,16 @@ def test_specialised_shader_renders_as_pyrenders_own(y_case):
     K = Intrinsics.snrlab().scaled(SIZE)
     for seed in (0, 1):  # two appearances (roughness, metallic, light)
         a = sample_appearance(seed)
+        colours = mucosa_albedo(a).albedo(mesh.vertices, ring_coordinates(mesh, tree))
+        material = pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0] * 4, metallicFactor=a.metallic,
+                                                      roughnessFactor=a.roughness)
+        prim = pyrender.Primitive(positions=mesh.vertices.astype(np.float32),
+                                  normals=-mesh.vertex_normals.astype(np.float32),
+                                  color_0=colours.astype(np.float32), indices=mesh.faces[:, ::-1].astype(np.uint32),
+                                  material=material)
         imgs = []
         for own in (False, True):
-            with Renderer(render_mesh_for(mesh, tree, a), K, light_intensity=a.light_intensity) as r:
+            with Renderer(pyrender.Mesh([prim]), K, light_intensity=a.light_intensity) as r:
                 if own:
                     r._r._renderer._program_cache = ShaderProgramCache()  # pyrender's shaders
                 imgs.append(np.stack([r.render(T)[0] for T in poses]).astype(int))

@@ -12,6 +12,7 @@ import pyrender
 import trimesh
 from pyrender.shader_program import ShaderProgramCache
 
+from . import albedo as _albedo
 from ..camera import Intrinsics
 from ..errors import GablError
 
@@ -22,18 +23,41 @@ PYRENDER_VERSION = "0.1.45"
 _POINT_LIGHT_FRAG = Path(__file__).with_name("shaders") / "mesh_point_light.frag"
 
 
+class AlbedoPrimitive(pyrender.Primitive):
+    """A pyrender.Primitive whose colour is `albedo`, evaluated per fragment by Renderer's shader.
+    positions, normals: [V, 3]; texcoord_0: [V, 2] the ring coordinate (s mm, weight); indices: [F, 3]."""
+
+    def __init__(self, *args, albedo: _albedo.ProceduralAlbedo, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.albedo = albedo
+
+
 class _ShaderCache(ShaderProgramCache):
     """pyrender's shader cache with its PBR mesh.frag swapped for shaders/mesh_point_light.frag
     (same formulas and output, half the per-pixel cost on llvmpipe) where that specialisation
     holds: metallic-roughness material with normals, no textures, no shadow maps. It has no
-    directional or spot lights: only Renderer uses it, and its scene has one point light."""
+    directional or spot lights: only Renderer uses it, and its scene has one point light.
+    For an AlbedoPrimitive (`procedural_albedo` set while its program is looked up) the shader computes
+    its albedo per fragment; such a program is marked `procedural_albedo`."""
+
+    procedural_albedo = False
 
     def get_program(self, vertex_shader, fragment_shader, geometry_shader=None, defines=None):
-        d = defines or {}
-        if (fragment_shader == "mesh.frag" and "USE_METALLIC_MATERIAL" in d and "NORMAL_LOC" in d
-                and not any(k.startswith("HAS_") or k.endswith("_SHADOWS") for k in d)):
+        d = dict(defines or {})
+        if fragment_shader != "mesh.frag":
+            return super().get_program(vertex_shader, fragment_shader, geometry_shader, d)
+        if "USE_METALLIC_MATERIAL" in d and "NORMAL_LOC" in d and not any(
+                k.startswith("HAS_") or k.endswith("_SHADOWS") for k in d):
             fragment_shader = str(_POINT_LIGHT_FRAG)  # absolute: os.path.join keeps it
-        return super().get_program(vertex_shader, fragment_shader, geometry_shader, defines)
+        elif self.procedural_albedo:
+            raise GablError("a procedural albedo needs a metallic-roughness material with normals, no textures "
+                            "and no shadows", "give the AlbedoPrimitive a MetallicRoughnessMaterial and no textures")
+        if self.procedural_albedo:  # pyrender substitutes define names in the shader's text
+            d.update(PROCEDURAL_ALBEDO=1, MAX_WAVES=_albedo.MAX_WAVES, MAX_VESSELS=_albedo.MAX_VESSELS,
+                     SIGMA_PX=float(_albedo.SIGMA_PX), RING_BAND_MEAN=float(_albedo.RING_BAND_MEAN))
+        program = super().get_program(vertex_shader, fragment_shader, geometry_shader, d)
+        program.procedural_albedo = self.procedural_albedo
+        return program
 
 
 class _FramebufferRenderer(pyrender.renderer.Renderer):
@@ -43,7 +67,7 @@ class _FramebufferRenderer(pyrender.renderer.Renderer):
       frame's cost on llvmpipe; with 0 every pixel is one sample at its centre;
     - one framebuffer pair is kept per viewport size, so one context renders 256x256 colour and
       64x64 depth in turn without pyrender reallocating its buffers on every size change.
-    Its shaders come from _ShaderCache.
+    Its shaders come from _ShaderCache, and an AlbedoPrimitive's albedo is uploaded before it is drawn.
     pyrender's _read_main_framebuffer is kept: it blits the render target (`_main_fb_ms`, sampled
     `samples` times) into a single-sample one (`_main_fb`) and reads that."""
 
@@ -52,6 +76,18 @@ class _FramebufferRenderer(pyrender.renderer.Renderer):
         self.samples = samples
         self._program_cache = _ShaderCache()
         self._fbs: dict[tuple[int, int], tuple[int, ...]] = {}  # (w, h) -> (fb, cb, db, fb_ms, cb_ms, db_ms)
+
+    def _get_primitive_program(self, primitive, flags, program_flags):
+        self._program_cache.procedural_albedo = isinstance(primitive, AlbedoPrimitive)
+        try:
+            return super()._get_primitive_program(primitive, flags, program_flags)
+        finally:
+            self._program_cache.procedural_albedo = False
+
+    def _bind_and_draw_primitive(self, primitive, pose, program, flags):
+        if getattr(program, "procedural_albedo", False):
+            primitive.albedo.set_uniforms(program._program_id)
+        super()._bind_and_draw_primitive(primitive, pose, program, flags)
 
     @staticmethod
     def _new_framebuffer(width: int, height: int, samples: int) -> tuple[int, int, int]:

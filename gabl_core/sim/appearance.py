@@ -1,8 +1,9 @@
 """Mucosa appearance of the airway wall, randomised per case (domain randomisation).
 
-The wall is coloured per vertex: a pink-red base (hue and saturation drawn per case), a smooth
-procedural texture, dark-red vessels (zero crossings of smooth random fields), and cartilage rings
-in the trachea and main bronchi (bands in arc length along the nearest centerline branch). The
+The wall's albedo is a function of the surface point, evaluated per fragment (gabl_core.render.albedo):
+a pink-red base (hue and saturation drawn per case), a smooth procedural texture, dark-red vessels
+(zero crossings of smooth random fields), and cartilage rings in the trachea and main bronchi (bands
+in arc length along the nearest centerline branch, carried per vertex). The
 material is wet (low roughness, a little metallic: specular highlights from the tip light).
 """
 from __future__ import annotations
@@ -15,6 +16,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from ..airway.tree import CenterlineTree
+from ..render.albedo import ProceduralAlbedo
 
 
 @dataclass(frozen=True)
@@ -78,13 +80,31 @@ def sample_appearance(seed: int, conf: AppearanceConf = AppearanceConf()) -> App
     return Appearance(**vals, seed=int(seed))
 
 
-def _fourier_field(xyz: np.ndarray, rng: np.random.Generator, wavelength: float, k: int = 16) -> np.ndarray:
-    """A smooth random scalar field at points xyz: [V, 3] -> [V], about unit variance."""
+def _waves(rng: np.random.Generator, wavelength: float, k: int, gain: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """k random plane waves of a smooth field of about unit variance (times gain) ->
+    (waves [k, 4]: wave vector rad/mm, phase; amps [k])."""
     dirs = rng.standard_normal((k, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     freq = 2 * np.pi / (wavelength * rng.uniform(0.6, 1.6, k))
     phase = rng.uniform(0, 2 * np.pi, k)
-    return np.cos(xyz @ (dirs * freq[:, None]).T + phase).sum(axis=1) * np.sqrt(2.0 / k)
+    return np.concatenate([dirs * freq[:, None], phase[:, None]], 1), np.full(k, gain * np.sqrt(2.0 / k))
+
+
+def mucosa_albedo(app: Appearance) -> ProceduralAlbedo:
+    """The wall's albedo as a function of the surface point (gabl_core.render.albedo): a mottled texture
+    (two octaves), cartilage rings, and vessel lines where smooth wiggled fields cross zero."""
+    rng = np.random.default_rng(app.seed + 7919)
+    parts = [_waves(rng, app.texture_scale_mm, 16), _waves(rng, app.texture_scale_mm / 2.5, 16, 0.5)]
+    n_fields = int(np.ceil(app.vessel_density))
+    for _ in range(n_fields):
+        parts += [_waves(rng, app.vessel_scale_mm, 8), _waves(rng, app.vessel_scale_mm / 3, 8, 0.3)]  # + wiggle
+    weights = [min(app.vessel_density - i, 1.0) * app.vessel_strength for i in range(n_fields)]
+    base = np.array(colorsys.hsv_to_rgb((app.hue_deg % 360) / 360.0, app.saturation, app.value))
+    return ProceduralAlbedo(base_rgb=base, texture_strength=app.texture_strength,
+                            waves=np.concatenate([w for w, _ in parts]), amps=np.concatenate([a for _, a in parts]),
+                            n_texture=32, n_vessel=16, vessel_weights=np.asarray(weights),
+                            vessel_width=app.vessel_width, ring_frequency=2 * np.pi / app.ring_spacing_mm,
+                            ring_strength=app.ring_strength)
 
 
 def _branch_arclength(tree: CenterlineTree) -> np.ndarray:
@@ -101,43 +121,26 @@ def _branch_arclength(tree: CenterlineTree) -> np.ndarray:
     return s
 
 
-def mucosa_colors(mesh: trimesh.Trimesh, tree: CenterlineTree, app: Appearance,
-                  conf: AppearanceConf = AppearanceConf()) -> np.ndarray:
-    """-> vertex colours [V, 4] uint8 for mesh."""
-    rng = np.random.default_rng(app.seed + 7919)
-    xyz = mesh.vertices
-    base = np.array(colorsys.hsv_to_rgb((app.hue_deg % 360) / 360.0, app.saturation, app.value))
-    tex = np.tanh(_fourier_field(xyz, rng, app.texture_scale_mm)
-                  + 0.5 * _fourier_field(xyz, rng, app.texture_scale_mm / 2.5))
-    rgb = base[None] * (1.0 + app.texture_strength * tex)[:, None]
-
-    # Cartilage rings: paler bands across the trachea and main bronchi.
+def ring_coordinates(mesh: trimesh.Trimesh, tree: CenterlineTree,
+                     conf: AppearanceConf = AppearanceConf()) -> np.ndarray:
+    """-> [V, 2] per vertex: arc length along the nearest centerline branch (mm), and 1 where that branch
+    has cartilage rings (generation <= conf.ring_max_generation), else 0."""
+    uv = np.zeros((len(mesh.vertices), 2))
     if tree.branches:
-        node = cKDTree(tree.points).query(xyz)[1]
+        node = cKDTree(tree.points).query(mesh.vertices)[1]
         gen = np.array([b.generation for b in tree.branches])[tree.node_branch[node]]
-        s = _branch_arclength(tree)[node]
-        band = np.clip(np.cos(2 * np.pi * s / app.ring_spacing_mm) * 1.6 - 0.3, 0, 1)
-        ring = app.ring_strength * band * (gen <= conf.ring_max_generation)
-        rgb = rgb * (1 - ring[:, None]) + np.array([0.95, 0.8, 0.75])[None] * ring[:, None]
-
-    # Vessels: thin dark-red lines where smooth fields cross zero.
-    vessel_rgb = np.array([0.45, 0.05, 0.08])
-    n_fields = int(np.ceil(app.vessel_density))
-    for i in range(n_fields):
-        amount = min(app.vessel_density - i, 1.0)
-        f = _fourier_field(xyz, rng, app.vessel_scale_mm, k=8)
-        f += 0.3 * _fourier_field(xyz, rng, app.vessel_scale_mm / 3, k=8)  # wiggle
-        line = np.exp(-(f / app.vessel_width) ** 2) * amount * app.vessel_strength
-        rgb = rgb * (1 - line[:, None]) + vessel_rgb[None] * line[:, None]
-    rgba = np.concatenate([np.clip(rgb, 0, 1), np.ones((len(xyz), 1))], axis=1)
-    return (rgba * 255).round().astype(np.uint8)
+        uv[:, 0] = _branch_arclength(tree)[node]
+        uv[:, 1] = gen <= conf.ring_max_generation
+    return uv
 
 
 def render_mesh_for(mesh: trimesh.Trimesh, tree: CenterlineTree, app: Appearance,
                     conf: AppearanceConf = AppearanceConf()):
-    """-> a pyrender.Mesh of the airway seen from inside: faces turned to the lumen, coloured,
-    with a wet metallic-roughness material."""
+    """-> a pyrender.Mesh of the airway seen from inside: faces turned to the lumen, its albedo
+    (mucosa_albedo) evaluated per fragment, with a wet metallic-roughness material."""
     import pyrender
+
+    from ..render.renderer import AlbedoPrimitive
 
     inner = trimesh.Trimesh(mesh.vertices, mesh.faces[:, ::-1], process=False)  # normals into the lumen
     # Shade with the normals of a smoothed copy (voxel terraces of CT masks, cylinder facets) while
@@ -146,9 +149,8 @@ def render_mesh_for(mesh: trimesh.Trimesh, tree: CenterlineTree, app: Appearance
     material = pyrender.MetallicRoughnessMaterial(
         baseColorFactor=[1.0, 1.0, 1.0, 1.0], metallicFactor=app.metallic,
         roughnessFactor=app.roughness, doubleSided=False)  # faces point into the lumen
-    # Built by hand: pyrender.Mesh.from_trimesh drops vertex colours when a material is given.
-    prim = pyrender.Primitive(positions=inner.vertices.astype(np.float32),
-                              normals=smooth.vertex_normals.astype(np.float32),
-                              color_0=mucosa_colors(mesh, tree, app, conf)[:, :3].astype(np.float32) / 255.0,  # RGB: RGBA takes pyrender's slow blended path
-                              indices=inner.faces.astype(np.uint32), material=material)
+    prim = AlbedoPrimitive(positions=inner.vertices.astype(np.float32),
+                           normals=smooth.vertex_normals.astype(np.float32),
+                           texcoord_0=ring_coordinates(mesh, tree, conf).astype(np.float32),
+                           indices=inner.faces.astype(np.uint32), material=material, albedo=mucosa_albedo(app))
     return pyrender.Mesh([prim])
