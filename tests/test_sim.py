@@ -553,3 +553,51 @@ def test_rebuilt_priors_of_ct_cases_are_of_the_airway_the_video_shows(tmp_path):
     (tmp_path / "src" / "case_0000" / "meta.json").write_text(json.dumps(meta))
     bad = run("dst2")
     assert bad.returncode == 2 and "no longer generates the airway its video shows" in bad.stderr
+
+
+def test_rerender_renders_what_simulate_renders_and_copies_the_rest(tmp_path, y_case, capsys):
+    """A dataset of an older renderer (here: its videos blanked, no "renderer" in meta.json) re-rendered
+    by `gabl simulate --rerender` has the videos a fresh simulation has, and the same everything else."""
+    import shutil
+
+    from gabl_core.sim.dataset import RENDERER_VERSION, kept_case_differs, simulate_dataset
+
+    spec, _, _ = y_case
+    specs = [replace(spec, index=i, seed=20 + i, frames=4) for i in range(2)]
+    conf = _conf(bag=True, compressed=True)
+    fresh = simulate_dataset(specs, tmp_path / "fresh", conf, workers=1, progress=False)
+    old = tmp_path / "old"
+    shutil.copytree(tmp_path / "fresh", old)
+    for c in old.iterdir():
+        np.save(c / "rgb.npy", np.zeros_like(np.load(c / "rgb.npy")))
+        meta = json.loads((c / "meta.json").read_text())
+        assert meta.pop("renderer") == RENDERER_VERSION
+        (c / "meta.json").write_text(json.dumps(meta))
+    assert "renderer 1 (now 2" in kept_case_differs(old / "case_0000", specs[0], conf)   # --resume will not mix them
+
+    new = tmp_path / "new"
+    assert _cli(["--rerender", str(old), "--out", str(new), "--workers", "2", "--quiet"]) == 0
+    assert "2 case(s) re-rendered" in capsys.readouterr().out
+    for f in fresh:
+        n = new / f.name
+        for name in ("rgb.npy", "depth.npy", "poses.npy", "branch.npy", "prior.npz", "airway.ply"):
+            assert (n / name).read_bytes() == (f / name).read_bytes(), name
+        meta = json.loads((n / "meta.json").read_text())
+        assert meta["renderer"] == RENDERER_VERSION and meta["rerendered_from"] == str((old / f.name).resolve())
+        assert {k: v for k, v in meta.items() if k != "rerendered_from"} == json.loads((f / "meta.json").read_text())
+        assert (n / "bag" / "metadata.yaml").read_text() == (f / "bag" / "metadata.yaml").read_text()
+    assert not list(old.glob(".*")) and not list(new.glob(".*"))   # no partial folder left
+
+    # A finished re-render is kept with --resume and refused without it; bad input names the fix.
+    mtime = (new / "case_0000" / "rgb.npy").stat().st_mtime_ns
+    assert _cli(["--rerender", str(old), "--out", str(new), "--resume", "--quiet"]) == 0
+    assert (new / "case_0000" / "rgb.npy").stat().st_mtime_ns == mtime
+    assert _cli(["--rerender", str(old), "--out", str(new), "--quiet"]) == 2
+    assert "--resume" in capsys.readouterr().err
+    assert _cli(["--rerender", str(old), "--out", str(tmp_path / "x"), "--size", "32"]) == 2
+    assert "--size does not go with --rerender" in capsys.readouterr().err
+    assert _cli(["--rerender", str(old), "--out", str(old)]) == 2
+    assert "is the dataset being re-rendered" in capsys.readouterr().err
+    assert _cli(["--rerender", str(tmp_path / "fresh" / "case_0000"), "--out", str(tmp_path / "y")]) == 2
+    assert "holds no complete case_*" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()

@@ -48,6 +48,9 @@ def parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="finish an interrupted run (complete cases are kept)")
     p.add_argument("--contact-sheet", metavar="IMAGE", help="write a grid of frames of the first case (.png, or "
                    ".jpg/.jpeg; an existing file is replaced only with --overwrite)")
+    p.add_argument("--rerender", metavar="SRC", help="render the videos of dataset SRC again with this simulator "
+                   "(after a change of its look, meta.json's \"renderer\") into --out: poses, depth, priors and "
+                   "airways are copied, not made again; takes --workers, --resume, --overwrite, --quiet")
     p.add_argument("--demo", action="store_true",
                    help="write the bundled demo (procedural airway, prior, 25 s compressed bag) to --out "
                         "(default bags/demo)")
@@ -144,9 +147,29 @@ def make_demo(out: Path, overwrite: bool, progress: bool) -> None:
     print(f"demo written to {out}: airway/, prior.npz, bag/ ({len(case['rgb'])} frames)")
 
 
+def rerender(args: argparse.Namespace, progress: bool) -> int:
+    """--rerender SRC --out DST: refuses the options that make new cases (the source's settings stay)."""
+    from .rerender import rerender_dataset
+
+    defaults = parser("x").parse_args([])
+    keep = {"rerender", "out", "workers", "resume", "overwrite", "quiet"}
+    other = [k for k, v in vars(args).items() if k not in keep and v != getattr(defaults, k)]
+    if other:
+        raise GablError(f"--{other[0].replace('_', '-')} does not go with --rerender (a re-render keeps each case's "
+                        "airway, poses, size and appearance)", "drop it, or simulate a new dataset without --rerender")
+    done = rerender_dataset(args.rerender, args.out, workers=args.workers, resume=args.resume,
+                            overwrite=args.overwrite, progress=progress)
+    print(f"{len(done)} case(s) re-rendered in {args.out}")
+    return 0
+
+
 def main(argv: list[str], prog: str = "gabl simulate") -> int:
     args = parser(prog).parse_args(argv)
     progress = not args.quiet
+    if args.rerender:
+        if args.out is None:
+            raise GablError("--rerender needs --out", "pass --out DIR for the re-rendered cases")
+        return rerender(args, progress)
     if args.demo and args.surface != "union":
         raise GablError("--surface does not go with --demo (the bundled demo's airway is fixed)",
                         "drop --surface, or simulate --cases N --surface ct")

@@ -28,6 +28,10 @@ if TYPE_CHECKING:
     from ..prior.bundle import PriorBundle
 
 DATASET_VERSION = 1
+# How the video looks, recorded as meta.json's "renderer" (absent = 1). 1: wall colours per vertex (their
+# detail followed the mesh's vertex spacing); 2: the wall's albedo per fragment (gabl_core/render/albedo.py).
+# `gabl simulate --rerender` brings a dataset's videos to this one.
+RENDERER_VERSION = 2
 FIRST_STAMP_NS = 1_000_000_000  # stamps start at 1 s (0 reads as "unset" in ROS tools)
 # Rendered image size. Above 1024 the pixels are only cost: the models take 128 (shipped) or 256 (paper)
 # and the runtime resizes every frame to that; llvmpipe's render time and the video held in memory grow
@@ -111,6 +115,9 @@ def kept_case_differs(case_dir: Path, spec: CaseSpec, conf: SimConf) -> str:
             diffs.append(f"size {meta[key].get('width')} (now {K.width})")
         else:
             diffs += _differences(names.get(key, key), meta[key], value)
+    if meta.get("renderer", 1) != RENDERER_VERSION:
+        diffs.append(f"renderer {meta.get('renderer', 1)} (now {RENDERER_VERSION}; `gabl simulate --rerender` "
+                     "renders its videos again)")
     src = meta.get("airway", {})
     if spec.airway is None:
         if (src.get("path"), src.get("seed")) != (None, spec.airway_seed):
@@ -211,7 +218,7 @@ def render_case(spec: CaseSpec, conf: SimConf, progress: bool = False) -> dict:
         rgb = scope.rgb(traj.poses, spec.seed, progress)
     n, tol = len(traj.poses), scope.tolerance_mm
     branch = prior.tree.nearest_branch(traj.poses[:, :3, 3]).astype(np.int64)
-    meta = {"version": DATASET_VERSION, "intrinsics": K.to_dict(), "depth_intrinsics": Kd.to_dict(),
+    meta = {"version": DATASET_VERSION, "renderer": RENDERER_VERSION, "intrinsics": K.to_dict(), "depth_intrinsics": Kd.to_dict(),
             "fps": conf.fps, "num_frames": n, "seed": int(spec.seed), "airway": source,
             "depth_size": [Kd.height, Kd.width], "stamps_ns": FIRST_STAMP_NS, "appearance": app.to_dict(),
             "target": None if spec.target is None else list(map(float, spec.target)),
@@ -422,10 +429,16 @@ def _simulate_cases(specs: list[CaseSpec], out: Path, conf: SimConf, workers: in
             done.append(simulate_case(s, out, conf, overwrite, progress=progress and len(todo) == 1))
         return sorted(done)
     jobs = [(s, str(out), conf, overwrite) for s in todo]
+    return sorted(done + [Path(p) for p in run_jobs(_worker, jobs, workers, progress)])
+
+
+def run_jobs(worker, jobs: list, workers: int, progress: bool) -> list:
+    """worker(job) for each job, in this process (one job, or workers <= 1) or in a spawn-context pool of
+    `workers` processes (one renderer each) -> results (in completion order)."""
+    if len(jobs) <= 1 or workers <= 1:
+        return [worker(j) for j in tqdm(jobs, desc="cases", unit="case", disable=not progress or len(jobs) <= 1)]
     # A thread lock keeps tqdm from creating a process semaphore (terminated workers leak it).
     tqdm.set_lock(threading.RLock())
-    with mp.get_context("spawn").Pool(min(workers, len(todo)), initializer=_init_worker) as pool:
-        for p in tqdm(pool.imap_unordered(_worker, jobs), total=len(jobs), desc="cases", unit="case",
-                      disable=not progress):
-            done.append(Path(p))
-    return sorted(done)
+    with mp.get_context("spawn").Pool(min(workers, len(jobs)), initializer=_init_worker) as pool:
+        return list(tqdm(pool.imap_unordered(worker, jobs), total=len(jobs), desc="cases", unit="case",
+                         disable=not progress))
