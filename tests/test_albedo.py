@@ -147,3 +147,20 @@ def test_a_procedural_albedo_needs_the_point_light_shader():
     with Renderer(pyrender.Mesh([prim]), Intrinsics.snrlab().scaled(32)) as r:
         with pytest.raises(GablError, match="procedural albedo needs"):
             r.render(_look_at_wall(4.0))
+
+
+def test_smoothed_normals_never_turn_away_from_the_wall():
+    """The shading normals of a procedural tube tree (long thin faces after refinement) stay on their faces'
+    side: Taubin smoothing of the positions folded some faces, turning 4.6% of the corner normals past 90 degrees
+    from their face, some all the way round (which drew black seams). What is left is at the branch junctions'
+    creases, where a vertex normal averages faces on both sides (plain vertex normals reach -0.51 there)."""
+    from gabl_core.airway.procedural import generate_airway
+    from gabl_core.sim.appearance import AppearanceConf, smooth_normals
+    from gabl_core.sim.scope import ScopeConf, render_geometry
+
+    mesh, _ = generate_airway(3)
+    _, colour, _ = render_geometry(mesh, ScopeConf())
+    n = smooth_normals(colour, AppearanceConf().normal_smoothing_iterations)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-9)
+    along = np.einsum("fkj,fj->fk", n[colour.faces], colour.face_normals)   # each corner's normal on its face's
+    assert along.min() > -0.5 and (along < 0).mean() < 0.005, (along.min(), (along < 0).mean())

@@ -40,7 +40,7 @@ class AppearanceConf:
     gain: tuple[float, float] = (0.85, 1.15)               # camera gain on top of auto-exposure
     noise_std: tuple[float, float] = (0.005, 0.02)         # sensor noise (fraction of full scale)
     jpeg_quality: tuple[int, int] = (60, 95)
-    normal_smoothing_iterations: int = 10                  # Taubin smoothing of the shading normals
+    normal_smoothing_iterations: int = 4                   # neighbour averages of the shading normals (smooth_normals)
 
 
 @dataclass
@@ -134,6 +134,24 @@ def ring_coordinates(mesh: trimesh.Trimesh, tree: CenterlineTree,
     return uv
 
 
+def smooth_normals(mesh: trimesh.Trimesh, iterations: int) -> np.ndarray:
+    """-> [V, 3] unit shading normals: the mesh's vertex normals averaged with their neighbours' `iterations`
+    times (the voxel terraces of CT masks and the facets of tubes shade smoothly). The normals are smoothed,
+    not the surface: Taubin smoothing of the positions folded the long thin faces of the tubes, and their
+    normals, turned away from the light, drew black seams."""
+    import scipy.sparse as sp
+
+    n = np.asarray(mesh.vertex_normals, np.float64)
+    e = mesh.edges_unique
+    V = len(mesh.vertices)
+    adj = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(V, V))
+    adj = (adj + sp.identity(V)).tocsr()
+    for _ in range(iterations):
+        n = adj @ n
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    return n
+
+
 def render_mesh_for(mesh: trimesh.Trimesh, tree: CenterlineTree, app: Appearance,
                     conf: AppearanceConf = AppearanceConf()):
     """-> a pyrender.Mesh of the airway seen from inside: faces turned to the lumen, its albedo
@@ -143,14 +161,11 @@ def render_mesh_for(mesh: trimesh.Trimesh, tree: CenterlineTree, app: Appearance
     from ..render.renderer import AlbedoPrimitive
 
     inner = trimesh.Trimesh(mesh.vertices, mesh.faces[:, ::-1], process=False)  # normals into the lumen
-    # Shade with the normals of a smoothed copy (voxel terraces of CT masks, cylinder facets) while
-    # the positions, and so the depth, stay exact.
-    smooth = trimesh.smoothing.filter_taubin(inner.copy(), iterations=conf.normal_smoothing_iterations)
     material = pyrender.MetallicRoughnessMaterial(
         baseColorFactor=[1.0, 1.0, 1.0, 1.0], metallicFactor=app.metallic,
         roughnessFactor=app.roughness, doubleSided=False)  # faces point into the lumen
     prim = AlbedoPrimitive(positions=inner.vertices.astype(np.float32),
-                           normals=smooth.vertex_normals.astype(np.float32),
+                           normals=smooth_normals(inner, conf.normal_smoothing_iterations).astype(np.float32),
                            texcoord_0=ring_coordinates(mesh, tree, conf).astype(np.float32),
                            indices=inner.faces.astype(np.uint32), material=material, albedo=mucosa_albedo(app))
     return pyrender.Mesh([prim])
