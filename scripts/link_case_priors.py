@@ -39,10 +39,12 @@ def main(new: Path, old: Path, dst: Path) -> int:
         d = dst / case.name
         d.mkdir(parents=True, exist_ok=True)
         for f in case.iterdir():
-            if f.name != "prior.npz" and not (d / f.name).exists():
+            if f.name not in ("prior.npz", "meta.json") and not (d / f.name).exists():
                 os.symlink(f.resolve(), d / f.name)
         if not (d / "prior.npz").exists():
             os.symlink((old / case.name / "prior.npz").resolve(), d / "prior.npz")
+        if not (d / "meta.json").exists():   # last: a case is complete once its meta.json is there
+            os.symlink((case / "meta.json").resolve(), d / "meta.json")
         print(f"{d}: {case.name}'s files, {old / case.name}'s prior")
     return 0
 

@@ -111,22 +111,28 @@ def test_what_is_finer_than_a_pixel_fades_to_its_mean():
 
 def test_the_wall_looks_the_same_whatever_the_vertex_spacing():
     """The defect this fixed: per-vertex colours on 4 mm faces and on 0.5 mm faces were two looks of one
-    appearance. Per fragment, the albedo of a coarse and a fine mesh of the same wall agree."""
+    appearance. A procedural airway rendered as the simulator renders it (render_mesh_for: albedo, rings,
+    normals), once from its mesh split to 4 mm edges and once to 1 mm, gives the same frames."""
+    from gabl_core.airway.procedural import generate_airway
     from gabl_core.camera import Intrinsics
+    from gabl_core.render.renderer import Renderer
+    from gabl_core.sim.appearance import render_mesh_for, sample_appearance
+    from gabl_core.sim.scope import ScopeConf, render_geometry
+    from gabl_core.sim.trajectory import LumenClearance, sample_trajectory
 
+    mesh, tree = generate_airway(3)
+    poses = sample_trajectory(tree, LumenClearance(mesh), 90, 3).poses[::15]
     K = Intrinsics.snrlab().scaled(SIZE)
-    alb = _albedo()
-    T = _look_at_wall(4.0)
-    seen = []
-    for edge in (4.0, 0.5):
-        v, f, n = _tube(edge)
-        uv = np.column_stack([v[:, 2], np.ones(len(v))])
-        (c, depth), (w, _) = _render(v, f, n, uv, [alb, _white(alb)], T, K)
-        seen.append((c / np.maximum(w, 1e-6), (depth > 0) & (w.min(-1) > 0.15)))
-    ok = seen[0][1] & seen[1][1]
-    assert ok.mean() > 0.5
-    err = np.abs(seen[0][0] - seen[1][0])[ok]
-    assert np.percentile(err, 95) < 0.02, np.percentile(err, 95)
+    a = sample_appearance(5)
+    frames = []
+    for edge in (4.0, 1.0):
+        _, colour, _ = render_geometry(mesh, ScopeConf(max_edge_mm=edge))
+        with Renderer(render_mesh_for(colour, tree, a), K, light_intensity=a.light_intensity) as r:
+            frames.append(np.stack([r.render(T)[0] for T in poses]).astype(float))
+    assert frames[0].std() > 10                                # a textured, lit wall
+    err = np.abs(frames[0] - frames[1])
+    # per-vertex colours (the old way, same normals): mean 2.1, 99th percentile 12 grey levels
+    assert err.mean() < 0.5 and np.percentile(err, 99) < 4, (err.mean(), np.percentile(err, 99))
 
 
 def test_a_procedural_albedo_needs_the_point_light_shader():
@@ -160,7 +166,7 @@ def test_smoothed_normals_never_turn_away_from_the_wall():
 
     mesh, _ = generate_airway(3)
     _, colour, _ = render_geometry(mesh, ScopeConf())
-    n = smooth_normals(colour, AppearanceConf().normal_smoothing_iterations)
+    n = smooth_normals(colour, AppearanceConf().normal_smoothing_mm)
     np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-9)
     along = np.einsum("fkj,fj->fk", n[colour.faces], colour.face_normals)   # each corner's normal on its face's
     assert along.min() > -0.5 and (along < 0).mean() < 0.005, (along.min(), (along < 0).mean())

@@ -568,12 +568,17 @@ def test_rerender_renders_what_simulate_renders_and_copies_the_rest(tmp_path, y_
     fresh = simulate_dataset(specs, tmp_path / "fresh", conf, workers=1, progress=False)
     old = tmp_path / "old"
     shutil.copytree(tmp_path / "fresh", old)
+    from gabl_core.camera import Intrinsics
+    from gabl_core.sim.dataset import write_bag
     for c in old.iterdir():
-        np.save(c / "rgb.npy", np.zeros_like(np.load(c / "rgb.npy")))
+        blank = np.zeros_like(np.load(c / "rgb.npy"))
+        np.save(c / "rgb.npy", blank)
         meta = json.loads((c / "meta.json").read_text())
+        write_bag(c / "bag", blank, np.load(c / "poses.npy"), Intrinsics(**meta["intrinsics"]), meta["fps"], True,
+                  overwrite=True)
         assert meta.pop("renderer") == RENDERER_VERSION
         (c / "meta.json").write_text(json.dumps(meta))
-    assert "renderer 1 (now 2" in kept_case_differs(old / "case_0000", specs[0], conf)   # --resume will not mix them
+    assert f"renderer 1 (now {RENDERER_VERSION}" in kept_case_differs(old / "case_0000", specs[0], conf)  # no mixing
 
     new = tmp_path / "new"
     assert _cli(["--rerender", str(old), "--out", str(new), "--workers", "2", "--quiet"]) == 0
@@ -585,7 +590,8 @@ def test_rerender_renders_what_simulate_renders_and_copies_the_rest(tmp_path, y_
         meta = json.loads((n / "meta.json").read_text())
         assert meta["renderer"] == RENDERER_VERSION and meta["rerendered_from"] == str((old / f.name).resolve())
         assert {k: v for k, v in meta.items() if k != "rerendered_from"} == json.loads((f / "meta.json").read_text())
-        assert (n / "bag" / "metadata.yaml").read_text() == (f / "bag" / "metadata.yaml").read_text()
+        for b in (f / "bag").iterdir():   # the bag too: its images are the new video's
+            assert (n / "bag" / b.name).read_bytes() == b.read_bytes(), b.name
     assert not list(old.glob(".*")) and not list(new.glob(".*"))   # no partial folder left
 
     # A finished re-render is kept with --resume and refused without it; bad input names the fix.
@@ -600,4 +606,14 @@ def test_rerender_renders_what_simulate_renders_and_copies_the_rest(tmp_path, y_
     assert "is the dataset being re-rendered" in capsys.readouterr().err
     assert _cli(["--rerender", str(tmp_path / "fresh" / "case_0000"), "--out", str(tmp_path / "y")]) == 2
     assert "holds no complete case_*" in capsys.readouterr().err
-    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+    assert _cli(["--rerender", str(old), "--out", str(tmp_path / "fresh"), "--resume", "--quiet"]) == 2
+    assert "is not a re-render of" in capsys.readouterr().err          # --resume does not mix datasets
+    shutil.copytree(old, tmp_path / "partial")
+    (tmp_path / "partial" / "case_0001" / "airway.ply").unlink()
+    assert _cli(["--rerender", str(tmp_path / "partial"), "--out", str(tmp_path / "z"), "--quiet"]) == 2
+    assert "case_0001 has no airway.ply" in capsys.readouterr().err     # refused before anything is rendered
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists() and not (tmp_path / "z").exists()
+    (new / "case_0009").mkdir()
+    (new / "case_0009" / "meta.json").write_text("{}")
+    assert _cli(["--rerender", str(old), "--out", str(new), "--overwrite", "--quiet", "--workers", "1"]) == 0
+    assert sorted(p.name for p in new.iterdir()) == ["case_0000", "case_0001"]   # --overwrite replaces the dataset

@@ -51,6 +51,8 @@ class ProceduralAlbedo:
                              f"holds {MAX_WAVES} and {MAX_VESSELS}")
         if len(self.waves) != self.n_texture + self.n_vessel * len(self.vessel_weights):
             raise ValueError("waves must be n_texture + n_vessel per vessel field")
+        if len(self.amps) != len(self.waves):
+            raise ValueError(f"{len(self.amps)} amps for {len(self.waves)} waves")
 
     def albedo(self, xyz: np.ndarray, uv: np.ndarray) -> np.ndarray:
         """xyz: [N, 3] mm, uv: [N, 2] ring coordinate -> unfiltered albedo [N, 3] in [0, 1]."""

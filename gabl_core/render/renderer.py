@@ -52,6 +52,9 @@ class _ShaderCache(ShaderProgramCache):
         elif self.procedural_albedo:
             raise GablError("a procedural albedo needs a metallic-roughness material with normals, no textures "
                             "and no shadows", "give the AlbedoPrimitive a MetallicRoughnessMaterial and no textures")
+        if self.procedural_albedo and "TEXCOORD_0_LOC" not in d:
+            raise GablError("an AlbedoPrimitive has no texcoord_0", "give it texcoord_0: [V, 2] the ring "
+                            "coordinate (arc length mm, ring weight); zeros for no rings")
         if self.procedural_albedo:  # pyrender substitutes define names in the shader's text
             d.update(PROCEDURAL_ALBEDO=1, MAX_WAVES=_albedo.MAX_WAVES, MAX_VESSELS=_albedo.MAX_VESSELS,
                      SIGMA_PX=float(_albedo.SIGMA_PX), RING_BAND_MEAN=float(_albedo.RING_BAND_MEAN))

@@ -40,7 +40,7 @@ class AppearanceConf:
     gain: tuple[float, float] = (0.85, 1.15)               # camera gain on top of auto-exposure
     noise_std: tuple[float, float] = (0.005, 0.02)         # sensor noise (fraction of full scale)
     jpeg_quality: tuple[int, int] = (60, 95)
-    normal_smoothing_iterations: int = 4                   # neighbour averages of the shading normals (smooth_normals)
+    normal_smoothing_mm: float = 0.75                      # Gaussian sigma of the shading normals' average (smooth_normals)
 
 
 @dataclass
@@ -73,7 +73,7 @@ def sample_appearance(seed: int, conf: AppearanceConf = AppearanceConf()) -> App
     rng = np.random.default_rng(seed)
     vals = {}
     for name, rng_ in asdict(conf).items():
-        if name in ("ring_max_generation", "normal_smoothing_iterations"):
+        if name in ("ring_max_generation", "normal_smoothing_mm"):
             continue
         lo, hi = rng_
         vals[name] = int(rng.integers(lo, hi + 1)) if isinstance(lo, int) else float(rng.uniform(lo, hi))
@@ -107,49 +107,76 @@ def mucosa_albedo(app: Appearance) -> ProceduralAlbedo:
                             ring_strength=app.ring_strength)
 
 
-def _branch_arclength(tree: CenterlineTree) -> np.ndarray:
-    """[N] arc length of each centerline node from the start of its branch (mm)."""
-    s = np.zeros(len(tree.points))
+def _branch_segments(tree: CenterlineTree) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per node n: (prev [N], next [N], s [N]): the node before n on its branch (the branch's parent node for
+    its first node; n itself at the root), the node after it (-1 at the branch's end), and n's arc length from
+    the start of its branch (mm)."""
+    N = len(tree.points)
+    prev, nxt, s = np.arange(N), np.full(N, -1), np.zeros(N)
     parent = tree.parent_of()
     for b in tree.branches:
-        prev = parent[b.nodes[0]] if parent[b.nodes[0]] >= 0 else b.nodes[0]
+        p = parent[b.nodes[0]] if parent[b.nodes[0]] >= 0 else b.nodes[0]
         acc = 0.0
         for n in b.nodes:
-            acc += float(np.linalg.norm(tree.points[n] - tree.points[prev]))
-            s[n] = acc
-            prev = n
-    return s
+            acc += float(np.linalg.norm(tree.points[n] - tree.points[p]))
+            prev[n], s[n] = p, acc
+            if p != n and tree.node_branch[p] == tree.node_branch[n]:
+                nxt[p] = n
+            p = n
+    return prev, nxt, s
 
 
 def ring_coordinates(mesh: trimesh.Trimesh, tree: CenterlineTree,
                      conf: AppearanceConf = AppearanceConf()) -> np.ndarray:
-    """-> [V, 2] per vertex: arc length along the nearest centerline branch (mm), and 1 where that branch
-    has cartilage rings (generation <= conf.ring_max_generation), else 0."""
+    """-> [V, 2] per vertex: arc length along its branch (mm), and 1 where that branch has cartilage rings
+    (generation <= conf.ring_max_generation), else 0. The arc length is the vertex's projection onto the
+    nearer of the two centerline segments at its nearest node, so it is continuous along the wall: a node's
+    own value (nodes are 0.75 mm apart, rings 3.5-5 mm) would step the rings on fine meshes and not on coarse."""
     uv = np.zeros((len(mesh.vertices), 2))
-    if tree.branches:
-        node = cKDTree(tree.points).query(mesh.vertices)[1]
-        gen = np.array([b.generation for b in tree.branches])[tree.node_branch[node]]
-        uv[:, 0] = _branch_arclength(tree)[node]
-        uv[:, 1] = gen <= conf.ring_max_generation
+    if not tree.branches:
+        return uv
+    x = np.asarray(mesh.vertices, np.float64)
+    node = cKDTree(tree.points).query(x)[1]
+    prev, nxt, s = _branch_segments(tree)
+    P = tree.points
+
+    def along(a: np.ndarray, b: np.ndarray, sa: np.ndarray, sb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Projection of x onto segment a-b -> (arc length there, distance)."""
+        d = P[b] - P[a]
+        t = np.clip(np.einsum("ij,ij->i", x - P[a], d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-12), 0, 1)
+        return sa + t * (sb - sa), np.linalg.norm(P[a] + t[:, None] * d - x, axis=1)
+
+    p = prev[node]
+    s_before, d_before = along(p, node, s[node] - np.linalg.norm(P[node] - P[p], axis=1), s[node])
+    n2 = np.where(nxt[node] >= 0, nxt[node], node)
+    s_after, d_after = along(node, n2, s[node], s[n2])
+    uv[:, 0] = np.where(d_after < d_before, s_after, s_before)
+    gen = np.array([b.generation for b in tree.branches])[tree.node_branch[node]]
+    uv[:, 1] = gen <= conf.ring_max_generation
     return uv
 
 
-def smooth_normals(mesh: trimesh.Trimesh, iterations: int) -> np.ndarray:
-    """-> [V, 3] unit shading normals: the mesh's vertex normals averaged with their neighbours' `iterations`
-    times (the voxel terraces of CT masks and the facets of tubes shade smoothly). The normals are smoothed,
-    not the surface: Taubin smoothing of the positions folded the long thin faces of the tubes, and their
-    normals, turned away from the light, drew black seams."""
+def smooth_normals(mesh: trimesh.Trimesh, sigma_mm: float) -> np.ndarray:
+    """-> [V, 3] unit shading normals: the vertex normals averaged over the surface with Gaussian weights of
+    sigma_mm (within 3 sigma), each neighbour weighted by its area and only where it faces the same way (not the
+    opposite wall of a thin bronchus). The voxel terraces of CT masks shade smoothly. The normals are smoothed,
+    not the surface: Taubin smoothing of the positions folded the tubes' long thin faces, and their normals,
+    turned from the light, drew black seams. In mm, so a mesh's vertex spacing does not set how far it reaches."""
     import scipy.sparse as sp
 
-    n = np.asarray(mesh.vertex_normals, np.float64)
-    e = mesh.edges_unique
-    V = len(mesh.vertices)
-    adj = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(V, V))
-    adj = (adj + sp.identity(V)).tocsr()
-    for _ in range(iterations):
-        n = adj @ n
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-    return n
+    n0 = np.asarray(mesh.vertex_normals, np.float64)
+    x = np.asarray(mesh.vertices, np.float64)
+    V = len(x)
+    area = np.zeros(V)
+    np.add.at(area, mesh.faces.ravel(), np.repeat(mesh.area_faces / 3.0, 3))
+    if sigma_mm <= 0:
+        return n0
+    ij = cKDTree(x).query_pairs(3.0 * sigma_mm, output_type="ndarray")
+    i, j = np.r_[ij[:, 0], ij[:, 1], np.arange(V)], np.r_[ij[:, 1], ij[:, 0], np.arange(V)]
+    w = (np.exp(-np.sum((x[i] - x[j]) ** 2, axis=1) / (2 * sigma_mm ** 2)) * area[j]
+         * np.clip(np.einsum("ij,ij->i", n0[i], n0[j]), 0, None))
+    n = sp.csr_matrix((w, (i, j)), shape=(V, V)) @ n0
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
 def render_mesh_for(mesh: trimesh.Trimesh, tree: CenterlineTree, app: Appearance,
@@ -165,7 +192,7 @@ def render_mesh_for(mesh: trimesh.Trimesh, tree: CenterlineTree, app: Appearance
         baseColorFactor=[1.0, 1.0, 1.0, 1.0], metallicFactor=app.metallic,
         roughnessFactor=app.roughness, doubleSided=False)  # faces point into the lumen
     prim = AlbedoPrimitive(positions=inner.vertices.astype(np.float32),
-                           normals=smooth_normals(inner, conf.normal_smoothing_iterations).astype(np.float32),
+                           normals=smooth_normals(inner, conf.normal_smoothing_mm).astype(np.float32),
                            texcoord_0=ring_coordinates(mesh, tree, conf).astype(np.float32),
                            indices=inner.faces.astype(np.uint32), material=material, albedo=mucosa_albedo(app))
     return pyrender.Mesh([prim])

@@ -166,7 +166,7 @@ def rerender(args: argparse.Namespace, progress: bool) -> int:
 def main(argv: list[str], prog: str = "gabl simulate") -> int:
     args = parser(prog).parse_args(argv)
     progress = not args.quiet
-    if args.rerender:
+    if args.rerender is not None:
         if args.out is None:
             raise GablError("--rerender needs --out", "pass --out DIR for the re-rendered cases")
         return rerender(args, progress)

@@ -29,9 +29,11 @@ if TYPE_CHECKING:
 
 DATASET_VERSION = 1
 # How the video looks, recorded as meta.json's "renderer" (absent = 1). 1: wall colours per vertex (their
-# detail followed the mesh's vertex spacing); 2: the wall's albedo per fragment (gabl_core/render/albedo.py).
+# detail followed the mesh's vertex spacing) and Taubin-smoothed normals; 2 (2026-12-18, 10:17-10:38 UTC, no
+# dataset kept): the albedo per fragment (gabl_core/render/albedo.py); 3: and normals smoothed in mm, rings
+# continuous along the wall (appearance.smooth_normals, ring_coordinates).
 # `gabl simulate --rerender` brings a dataset's videos to this one.
-RENDERER_VERSION = 2
+RENDERER_VERSION = 3
 FIRST_STAMP_NS = 1_000_000_000  # stamps start at 1 s (0 reads as "unset" in ROS tools)
 # Rendered image size. Above 1024 the pixels are only cost: the models take 128 (shipped) or 256 (paper)
 # and the runtime resizes every frame to that; llvmpipe's render time and the video held in memory grow
@@ -368,10 +370,10 @@ def check_memory(specs: list[CaseSpec], conf: SimConf, workers: int, depth_hw: t
                     + (", or fewer --workers" if at_once > 1 else ""))
 
 
-def _remove_stale_cases(out: Path, specs: list[CaseSpec]) -> None:
-    """--overwrite replaces the dataset: no case of the old one stays beside the new ones. Called once
-    the new cases are written, so a failed run leaves the old dataset's other cases as they were."""
-    wanted = {case_name(s.index) for s in specs}
+def _remove_stale_cases(out: Path, names: list[str]) -> None:
+    """--overwrite replaces the dataset: no case of the old one stays beside the new ones (`names`). Called
+    once the new cases are written, so a failed run leaves the old dataset's other cases as they were."""
+    wanted = set(names)
     for old in out.glob("case_*"):
         if old.is_dir() and old.name not in wanted:
             shutil.rmtree(old)
@@ -414,7 +416,7 @@ def simulate_dataset(specs: list[CaseSpec], out: str | Path, conf: SimConf, work
             out.rmdir()   # nothing was written: no empty folder is left behind
         raise
     if overwrite:
-        _remove_stale_cases(out, specs)
+        _remove_stale_cases(out, [case_name(s.index) for s in specs])
     return done
 
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..errors import GablError
 from ..fileio import atomic_path, check_folder_writable
-from .dataset import RENDERER_VERSION, SimConf, _clean_partials, is_complete, run_jobs, write_bag
+from .dataset import RENDERER_VERSION, SimConf, _clean_partials, _remove_stale_cases, is_complete, run_jobs, write_bag
 
 
 def _case_scope(case_dir: Path, meta: dict, conf: SimConf):
@@ -39,15 +39,28 @@ def _case_scope(case_dir: Path, meta: dict, conf: SimConf):
     return scope, np.load(case_dir / "poses.npy")
 
 
+NEEDED = ("meta.json", "rgb.npy", "poses.npy", "airway.ply", "prior.npz")
+
+
+def check_case(case: Path) -> None:
+    """Refuse a case that cannot be re-rendered, naming what it lacks."""
+    missing = [n for n in NEEDED if not (case / n).is_file()]
+    if missing:
+        raise GablError(f"{case} has no {', '.join(missing)}" + (" (a bag-only case)" if "rgb.npy" in missing else ""),
+                        "re-render cases simulated with their arrays (the default of `gabl simulate`), whole")
+    meta = json.loads((case / "meta.json").read_text())
+    lacks = [k for k in ("intrinsics", "appearance", "fps", "seed") if k not in meta]
+    if lacks:
+        raise GablError(f"{case}/meta.json has no {', '.join(lacks)}", "simulate the case again with `gabl simulate`")
+
+
 def rerender_case(src: Path, dst: Path, conf: SimConf = SimConf(), overwrite: bool = False,
                   progress: bool = False) -> Path:
     """src: a complete case folder -> dst with its rgb.npy (and bag/) rendered again, the rest copied,
     meta.json's "renderer" set to RENDERER_VERSION. Written atomically: dst is whole or absent."""
     src = Path(src).resolve()
+    check_case(src)
     meta = json.loads((src / "meta.json").read_text())
-    if not (src / "rgb.npy").is_file() or not (src / "poses.npy").is_file():
-        raise GablError(f"{src} has no rgb.npy/poses.npy (a bag-only case)",
-                        "re-render cases simulated with their arrays (the default of `gabl simulate`)")
     scope, poses = _case_scope(src, meta, conf)
     with scope:
         rgb = scope.rgb(poses, int(meta["seed"]), progress)
@@ -55,13 +68,14 @@ def rerender_case(src: Path, dst: Path, conf: SimConf = SimConf(), overwrite: bo
         tmp.mkdir()
         for f in src.iterdir():
             if f.name not in ("rgb.npy", "bag", "meta.json"):
-                shutil.copy2(f, tmp / f.name)
+                (shutil.copytree if f.is_dir() else shutil.copy2)(f, tmp / f.name)
         np.save(tmp / "rgb.npy", rgb)
         if (src / "bag").is_dir():
             from ..camera import Intrinsics
             compressed = "/compressed" in (src / "bag" / "metadata.yaml").read_text()
             write_bag(tmp / "bag", rgb, poses, Intrinsics(**meta["intrinsics"]), meta["fps"], compressed,
-                      max(int(meta["appearance"]["jpeg_quality"]), 80), distortion=tuple(meta["distortion"]))
+                      max(int(meta["appearance"]["jpeg_quality"]), 80),
+                      distortion=tuple(meta.get("distortion", (0.0, 0.0))))
         meta = {**meta, "renderer": RENDERER_VERSION, "rerendered_from": str(src)}
         (tmp / "meta.json").write_text(json.dumps(meta, indent=1))  # last: marks the case whole
     return Path(dst)
@@ -74,8 +88,9 @@ def _worker(job: tuple[str, str, bool]) -> str:
 
 def rerender_dataset(src: str | Path, out: str | Path, workers: int = 2, resume: bool = False,
                      overwrite: bool = False, progress: bool = True) -> list[Path]:
-    """Every complete case_* under src, re-rendered into out (same names). Bad input is refused before
-    out is made; --resume keeps out's complete cases of this renderer."""
+    """Every complete case_* under src, re-rendered into out (same names). Bad input is refused before out is
+    made or touched; --resume keeps only out's cases re-rendered from these very cases by this renderer, and
+    --overwrite replaces out (its other cases go once the new ones are written)."""
     src, out = Path(src), Path(out)
     if not src.is_dir():
         raise GablError(f"--rerender {src} is not a folder", "pass a dataset folder written by `gabl simulate`")
@@ -83,6 +98,8 @@ def rerender_dataset(src: str | Path, out: str | Path, workers: int = 2, resume:
     if not cases:
         raise GablError(f"--rerender {src} holds no complete case_* folder", "pass a dataset folder written by "
                         "`gabl simulate` (a case is complete once its meta.json is written)")
+    for c in cases:
+        check_case(c.resolve())
     if out.resolve() == src.resolve():
         raise GablError(f"--out {out} is the dataset being re-rendered",
                         "pass another --out: the dataset stays as it was until the re-render is whole")
@@ -92,7 +109,14 @@ def rerender_dataset(src: str | Path, out: str | Path, workers: int = 2, resume:
         raise GablError(f"output {out} exists and is not empty",
                         "pass --resume to finish it (complete cases are kept), --overwrite to replace it, "
                         "or choose another --out")
+    if resume and not overwrite and out.is_dir():
+        for c in cases:
+            d = out / c.name
+            if is_complete(d) and (m := json.loads((d / "meta.json").read_text())).get("rerendered_from") != str(c.resolve()):
+                raise GablError(f"{d} is not a re-render of {c} (it is from {m.get('rerendered_from') or 'a simulation'})",
+                                "--resume finishes the same re-render; pass --overwrite to replace it, or another --out")
     check_folder_writable(out)
+    made = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     _clean_partials(out)
 
@@ -103,5 +127,12 @@ def rerender_dataset(src: str | Path, out: str | Path, workers: int = 2, resume:
 
     todo = [c for c in cases if not kept(c)]
     jobs = [(str(c), str(out / c.name), overwrite or (out / c.name).exists()) for c in todo]
-    run_jobs(_worker, jobs, workers, progress)
+    try:
+        run_jobs(_worker, jobs, workers, progress)
+    except BaseException:
+        if made and not any(out.iterdir()):
+            out.rmdir()   # nothing was written: no empty folder is left behind
+        raise
+    if overwrite:
+        _remove_stale_cases(out, [c.name for c in cases])
     return [out / c.name for c in cases]

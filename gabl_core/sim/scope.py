@@ -18,7 +18,7 @@ from .camera_effects import CameraEffects, EffectsConf
 @dataclass(frozen=True)
 class ScopeConf:
     max_render_faces: int = 60_000   # llvmpipe cost grows with faces: decimate the depth mesh above this
-    max_edge_mm: float = 4.0         # then split longer edges: vertex colours and normals need density
+    max_edge_mm: float = 4.0         # then split longer edges: the shading normals and ring coordinate are per vertex
     # Decimation tolerances tried in turn (mm): the rendered surface stays within this of the mesh.
     simplify_tolerance_mm: tuple[float, ...] = (0.02, 0.05, 0.1, 0.2, 0.3)
     samples: int = 0                 # multisampling of colour (0 = none: 4x made a frame 1.7x slower on
@@ -38,8 +38,8 @@ def _trimesh(m) -> trimesh.Trimesh:
 def render_geometry(mesh: trimesh.Trimesh, conf: ScopeConf) -> tuple[trimesh.Trimesh, trimesh.Trimesh, float]:
     """The meshes to render: error-bounded decimation (manifold3d simplify) to at most
     conf.max_render_faces where the tolerances allow, for depth only, and the whole surface with
-    edges split to <= conf.max_edge_mm for colour (long thin triangles would smear vertex colours and
-    normals; splitting does not move the surface).
+    edges split to <= conf.max_edge_mm for colour (long thin triangles would smear the per-vertex
+    normals and ring coordinate; splitting does not move the surface; the albedo itself is per fragment).
     The colour mesh is never decimated: a decimated one (0.3 mm for the large CT trees) lost the
     fine texture and terraces, so a tree's size changed how its wall looks, and the depth network
     saw those tracheas too near (docs/model.md, "The depth match").
