@@ -1,0 +1,79 @@
+#!/usr/bin/env bash
+# Every dataset the shipped depth network was trained, chosen and tested on (docs/model_card.md), made again
+# from seeds with this version's simulator: one command instead of the model card's scattered ones.
+#   bash scripts/make_depth_data.sh [GROUP...]   GROUP: val3 train val2 test (default: all four, in that order)
+# Run it again after an interruption: airways and cases already complete are kept (`gabl simulate --resume`,
+# `rebuild_case_priors.sh`), so it goes on where it stopped. OUT=DIR puts everything under DIR (default data).
+#   val3:  data/val3_ct_20s (+ _views, 9-view priors): 8 CT-surface airways, 20 s each
+#   train: data/depthnet/train_{g6,g6b,deep,deepb,ct_g6,ct_deep,start,ct_start}: 540 airways, 8 s each
+#   val2:  data/val2_{procedural,deep}_60s (+ _views): 24 airways, 30 s each
+#   test:  data/eval_{procedural,real}_60s (+ _v9): 4 procedural and the 7 real CT airways, 60 s each
+# Deeper trees take generation 7 for an even seed and 8 for an odd one.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source scripts/env.sh
+out=${OUT:-data}
+export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}
+sim=(gabl simulate --size 128 --resume --quiet)
+
+# airways NAME SURFACE GEN FIRST LAST: procedural airways FIRST..LAST under $out/airways/NAME and their
+# list.txt; GEN is 6, 7, 8 or "deep" (7 or 8 by the seed's parity).
+airways() {
+  local name=$1 surface=$2 gen=$3 first=$4 last=$5 dir=$out/airways/$1 s g
+  mkdir -p "$dir"
+  : > "$dir/list.txt.partial"
+  for ((s = first; s <= last; s++)); do
+    g=$gen; [[ $gen == deep ]] && g=$((7 + s % 2))
+    [[ -f $dir/$s/meta.json ]] ||
+      gabl airway generate --seed "$s" --generations "$g" --surface "$surface" --out "$dir/$s" --overwrite > /dev/null
+    echo "$s" >> "$dir/list.txt.partial"
+  done
+  mv "$dir/list.txt.partial" "$dir/list.txt"
+}
+# joined LIST NAME...: one list of the airways of several airways() folders
+joined() {
+  local list=$out/airways/$1; shift
+  for name in "$@"; do sed "s|^|$name/|" "$out/airways/$name/list.txt"; done > "$list.partial"
+  mv "$list.partial" "$list"
+}
+views() { bash scripts/rebuild_case_priors.sh "$out/$1" "$out/$2" --views 12x4,24x4 > /dev/null; }
+
+make_val3() {
+  airways val3 ct 6 57000 57003; airways val3b ct deep 57100 57103; joined val3_all.txt val3 val3b
+  "${sim[@]}" --airways "$out/airways/val3_all.txt" --frames 600 --seed 57000 --start-s 0,60 --out "$out/val3_ct_20s"
+  views val3_ct_20s val3_ct_20s_views
+}
+make_train() {
+  local d=$out/depthnet
+  "${sim[@]}" --cases 60 --frames 240 --seed 50000 --start-s 0,60 --out "$d/train_g6"
+  "${sim[@]}" --cases 60 --frames 240 --seed 50060 --start-s 0,60 --out "$d/train_g6b"
+  airways deep union deep 52000 52029; airways deepb union deep 52030 52059
+  "${sim[@]}" --airways "$out/airways/deep/list.txt" --frames 240 --seed 52000 --start-s 0,60 --out "$d/train_deep"
+  "${sim[@]}" --airways "$out/airways/deepb/list.txt" --frames 240 --seed 52030 --start-s 0,60 --out "$d/train_deepb"
+  airways ct_g6 ct 6 54000 54119; airways ct_deep ct deep 56000 56059
+  "${sim[@]}" --airways "$out/airways/ct_g6/list.txt" --frames 240 --seed 54000 --start-s 0,60 --out "$d/train_ct_g6"
+  "${sim[@]}" --airways "$out/airways/ct_deep/list.txt" --frames 240 --seed 56000 --start-s 0,60 --out "$d/train_ct_deep"
+  "${sim[@]}" --cases 90 --frames 240 --seed 58000 --out "$d/train_start"
+  "${sim[@]}" --cases 90 --surface ct --frames 240 --seed 59000 --out "$d/train_ct_start"
+}
+make_val2() {
+  airways val2_g7 union 7 31100 31105; airways val2_g8 union 8 31106 31111
+  joined val2_deep.txt val2_g7 val2_g8
+  "${sim[@]}" --cases 12 --frames 900 --seed 6100 --out "$out/val2_procedural_60s"
+  "${sim[@]}" --airways "$out/airways/val2_deep.txt" --frames 900 --seed 31100 --out "$out/val2_deep_60s"
+  views val2_procedural_60s val2_procedural_60s_views; views val2_deep_60s val2_deep_60s_views
+}
+make_test() {
+  "${sim[@]}" --cases 4 --frames 1800 --seed 5000 --out "$out/eval_procedural_60s"
+  "${sim[@]}" --airways config/real_airways.txt --frames 1800 --seed 7000 --out "$out/eval_real_60s"
+  views eval_procedural_60s eval_procedural_60s_v9; views eval_real_60s eval_real_60s_v9
+}
+
+groups=("$@"); (( ${#groups[@]} )) || groups=(val3 train val2 test)
+for g in "${groups[@]}"; do
+  case $g in
+    val3|train|val2|test) echo "make_depth_data: $g ($(date -u '+%H:%M UTC'))"; "make_$g" ;;
+    *) echo "make_depth_data: unknown group '$g' (val3, train, val2 or test)" >&2; exit 2 ;;
+  esac
+done
+echo "make_depth_data: done ($(date -u '+%H:%M UTC'))"
