@@ -21,13 +21,14 @@ sim=(gabl simulate --size 128 --resume --quiet)
 airways() {
   local name=$1 surface=$2 gen=$3 first=$4 last=$5 dir=$out/airways/$1 s g
   mkdir -p "$dir"
-  : > "$dir/list.txt.partial"
+  # two at a time (JOBS): one airway is one process, and a CT surface takes seconds of one core
   for ((s = first; s <= last; s++)); do
     g=$gen; [[ $gen == deep ]] && g=$((7 + s % 2))
-    [[ -f $dir/$s/meta.json ]] ||
-      gabl airway generate --seed "$s" --generations "$g" --surface "$surface" --out "$dir/$s" --overwrite > /dev/null
-    echo "$s" >> "$dir/list.txt.partial"
-  done
+    [[ -f $dir/$s/meta.json ]] || echo "$s $g"
+  done | xargs -r -P "${JOBS:-2}" -n 2 sh -c \
+    'gabl airway generate --seed "$2" --generations "$3" --surface "$0" --out "$1/$2" --overwrite > /dev/null' \
+    "$surface" "$dir"
+  seq "$first" "$last" > "$dir/list.txt.partial"
   mv "$dir/list.txt.partial" "$dir/list.txt"
 }
 # joined LIST NAME...: one list of the airways of several airways() folders
