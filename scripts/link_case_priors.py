@@ -2,7 +2,7 @@
 the same cases (a prior depends on the airway alone, not on how the video was rendered).
 
     python scripts/link_case_priors.py NEW OLD_VIEWS DST
-    e.g. python scripts/link_case_priors.py data/r2/val3_ct_20s data/val3_ct_20s_views data/r2/val3_ct_20s_views
+    e.g. python scripts/link_case_priors.py data/r3/val3_ct_20s data/val3_ct_20s_views data/r3/val3_ct_20s_views
 
 Each case is checked first: the same airway (sha256) in NEW's meta.json, OLD_VIEWS' meta.json and the prior's
 source, and the same poses. The reproducible way, without OLD_VIEWS, is scripts/rebuild_case_priors.sh (it builds
@@ -28,6 +28,10 @@ def main(new: Path, old: Path, dst: Path) -> int:
         sys.exit(f"{new} holds no case_* folder")
     for case in cases:   # every check before anything is written
         o = old / case.name
+        missing = [str(f) for f in (case / "meta.json", case / "poses.npy", o / "meta.json", o / "poses.npy",
+                                    o / "prior.npz") if not f.is_file()]
+        if missing:
+            sys.exit(f"missing: {', '.join(missing)} (NEW and OLD_VIEWS must hold the same complete cases)")
         sha = json.loads((case / "meta.json").read_text())["airway"]["sha256"]
         if json.loads((o / "meta.json").read_text())["airway"]["sha256"] != sha:
             sys.exit(f"{case} and {o} show other airways")

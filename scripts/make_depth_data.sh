@@ -71,10 +71,10 @@ make_test() {
 }
 
 groups=("$@"); (( ${#groups[@]} )) || groups=(val3 train val2 test)
+for g in "${groups[@]}"; do   # all checked before any is made
+  case $g in val3|train|val2|test) ;; *) echo "make_depth_data: unknown group '$g' (val3, train, val2 or test)" >&2; exit 2 ;; esac
+done
 for g in "${groups[@]}"; do
-  case $g in
-    val3|train|val2|test) echo "make_depth_data: $g ($(date -u '+%H:%M UTC'))"; "make_$g" ;;
-    *) echo "make_depth_data: unknown group '$g' (val3, train, val2 or test)" >&2; exit 2 ;;
-  esac
+  echo "make_depth_data: $g ($(date -u '+%H:%M UTC'))"; "make_$g"
 done
 echo "make_depth_data: done ($(date -u '+%H:%M UTC'))"
