@@ -44,9 +44,13 @@ class Network:
             if loaded is None:
                 raise SystemExit(f"{path}: no depth_net.onnx there; pass a checkpoint.pt, a depth_net.onnx or a model folder")
             self.sess, self.conf = loaded
+            self.size = rgb.shape[1:3]   # checked per case: the session was loaded for this frame size
 
     def __call__(self, rgb: np.ndarray, batch: int = 64) -> np.ndarray:
         if self.sess is not None:   # exported with a batch of one, as the runtime feeds it
+            if rgb.shape[1:3] != self.size:
+                raise SystemExit(f"frames of {rgb.shape[1:3]} px, but the network was loaded for the first case's "
+                                 f"{self.size}: pass SETs simulated at one --size")
             return np.concatenate([self.sess.run(["log_depth"], {"rgb": to_model_input(np.asarray(f))})[0][:, 0]
                                    for f in rgb])
         import torch
