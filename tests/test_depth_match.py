@@ -42,6 +42,27 @@ def test_distances_are_zero_for_an_anchors_own_map_and_grow_with_scale():
         match.distances(np.ones((1, 8, 8)))
 
 
+def test_offset_invariance_leaves_out_the_share_lam_of_the_mean_offset():
+    """lam 1: a map offset by a constant (in log(1 + d / 10)) from an anchor's is at distance 0 from it; lam 0:
+    n c^2; lam 0.5: half of that. The best roll does not change."""
+    bundle = fx.make_bundle()
+    log_d = depth_target(bundle.anchor_depths[:2]) - 0.2      # read nearer, everywhere
+    top = np.log1p(DepthMatchConfig().no_hit_mm / DepthMatchConfig().depth_scale_mm)
+    assert log_d.min() > 0 and log_d.max() < top                # inside the descriptor's clip
+    d2 = {lam: DepthMatch(bundle.anchor_depths, bundle.intrinsics, DepthMatchConfig(offset_invariance=lam))
+          .distances_log(log_d) for lam in (0.0, 0.5, 1.0)}
+    n = DepthMatchConfig().rings * DepthMatchConfig().angles
+    own = d2[0.0][0][[0, 1], [0, 1]]
+    assert np.allclose(own, n * 0.04, rtol=1e-3)
+    assert np.allclose(d2[0.5][0][[0, 1], [0, 1]], n * 0.02, rtol=1e-3)
+    assert np.allclose(d2[1.0][0][[0, 1], [0, 1]], 0, atol=1e-3) and list(d2[1.0][0].argmin(1)) == [0, 1]
+    assert np.array_equal(d2[0.0][1], d2[1.0][1])
+    assert np.all(d2[1.0][0] <= d2[0.0][0] + 1e-9)
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="offset_invariance"):
+            DepthMatchConfig(offset_invariance=bad)
+
+
 def test_no_hit_and_bad_numbers_read_as_far():
     bundle = fx.make_bundle()
     match = DepthMatch(bundle.anchor_depths, bundle.intrinsics)
@@ -186,6 +207,32 @@ def test_the_blur_augmentation_is_a_gaussian_per_image_and_resumes(depth_run, tm
     for bad in ("-1", "9", "nan"):
         assert main(["train-depth", "--data", str(data), "--out", str(tmp_path / "bad"), "--blur-max-px", bad]) == 2
     assert not (tmp_path / "bad").exists()
+
+
+def test_init_starts_a_fine_tune_from_another_runs_weights(depth_run, tmp_path):
+    """--init: the weights of another run, a fresh optimiser and step 0 (recorded, so a resume keeps it); a
+    network of another width or an unreadable file is refused before any frame is read."""
+    import torch
+
+    import training.train_depth as td
+    data, run = depth_run
+    conf = td.DepthTrainConf(steps=1, batch=4, lr=1e-12, warmup=1, init=str(run / "checkpoint.pt"))
+    td.train([data], tmp_path / "ft", conf, TINY, progress=False)
+    a = torch.load(run / "checkpoint.pt", weights_only=False)
+    b = torch.load(tmp_path / "ft" / "checkpoint.pt", weights_only=False)
+    assert b["step"] == 1 and b["train_conf"]["init"] == conf.init
+    weights = [k for k in a["model"] if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
+    assert all(torch.allclose(a["model"][k].float(), b["model"][k].float(), atol=1e-6) for k in weights)
+    fresh = td.DepthTrainConf(steps=1, batch=4, lr=1e-12, warmup=1)
+    td.train([data], tmp_path / "fresh", fresh, TINY, progress=False)
+    c = torch.load(tmp_path / "fresh" / "checkpoint.pt", weights_only=False)["model"]
+    assert not all(torch.allclose(a["model"][k].float(), c[k].float()) for k in c)
+    from dataclasses import replace
+    with pytest.raises(GablError, match="network of other settings.*width 4 here 8"):
+        td.train([data], tmp_path / "wide", conf, replace(TINY, width=8), progress=False)
+    with pytest.raises(GablError, match="not a readable `gabl train-depth` checkpoint"):
+        td.train([data], tmp_path / "none", replace(conf, init=str(tmp_path / "missing.pt")), TINY, progress=False)
+    assert not (tmp_path / "wide").exists() and not (tmp_path / "none").exists()
 
 
 def test_train_depth_refuses_cases_of_other_sizes(depth_run, tmp_path):
@@ -363,6 +410,10 @@ def test_evaluate_passes_the_depth_flags_and_refuses_bad_ones(depth_model, tmp_p
     pos = {k: [r["ATE_trans"] for r in v["rows"] if r["estimate"] == "detect"][0] for k, v in runs.items()}
     assert rot[""] != rot["--depth-roll"] and pos[""] == pos["--depth-roll"]
     assert main(["evaluate", "--model", str(depth_model), "--data", str(case), "--depth-tau", "-1"]) == 2
+    assert main(["evaluate", "--model", str(depth_model), "--data", str(case), "--depth-offset-invariance", "2"]) == 2
+    assert main(["evaluate", "--model", str(depth_model), "--data", str(case), "--json", "--no-depth-views-only",
+                 "--depth-offset-invariance", "0.5"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["depth_match"]["offset_invariance"] == 0.5
     assert main(["evaluate", "--model", str(depth_model), "--data", str(case), "--depth-roll", "--roll-filter"]) == 2
     assert "--roll-filter filters the photometric match's roll" in capsys.readouterr().err
 

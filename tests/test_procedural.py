@@ -201,3 +201,34 @@ def test_ct_surface_keeps_thin_deep_branches_and_a_flat_top():
     # centreline point (without it, 37 points of this tree fall outside and generation refuses)
     coarse, _ = generate_airway(56001, {"max_generation": 8, "surface": {"kind": "ct", "voxel_mm": [1.2, 1.2]}})
     assert coarse.is_watertight and coarse.body_count == 1
+
+
+def test_size_scale_scales_the_whole_patient_and_leaves_the_default_seed_as_it_was(airways, tmp_path):
+    """size_scale draws one factor per patient from its own stream: the tree and mesh are the unscaled ones
+    times it about the trachea top; [1, 1] (the default) is the airway every seed always gave."""
+    mesh, tree = airways[1]
+    big, big_tree = generate_airway(1, {"size_scale": [1.25, 1.25]})
+    top, big_top = tree.points[tree.root], big_tree.points[big_tree.root]
+    np.testing.assert_array_equal(top, big_top)
+    ends = lambda t: np.array([t.points[b.nodes[-1]] for b in t.branches])   # noqa: E731 (nodes resample 0.75 mm)
+    assert len(big_tree.branches) == len(tree.branches)
+    np.testing.assert_allclose(ends(big_tree) - big_top, 1.25 * (ends(tree) - top), atol=1e-6)
+    np.testing.assert_allclose([big_tree.radii[b.nodes[0]] for b in big_tree.branches],
+                               [1.25 * tree.radii[b.nodes[0]] for b in tree.branches])
+    assert big.volume == pytest.approx(1.25 ** 3 * mesh.volume, rel=0.02)
+    assert _hash(generate_airway(1, {"size_scale": [1.0, 1.0]})[0]) == _hash(mesh)
+    drawn = [generate_airway(s, {"max_generation": 2, "size_scale": [0.8, 1.3]})[1].radii[0] /
+             generate_airway(s, {"max_generation": 2})[1].radii[0] for s in range(4)]
+    assert all(0.8 <= k <= 1.3 for k in drawn) and np.ptp(drawn) > 0.05
+    with pytest.raises(GablError, match="size_scale 1.2, 0.9 is not a range"):
+        generate_airway(0, {"max_generation": 2, "size_scale": [1.2, 0.9]})
+    # the CLI: recorded in meta.json; a bad range is a usage error before anything is written
+    from gabl_core.cli import main
+    out = tmp_path / "big"
+    assert main(["airway", "generate", "--seed", "1", "--generations", "2", "--size-scale", "1.1,1.2",
+                 "--out", str(out)]) == 0
+    assert load_generated(out)[2]["conf"]["size_scale"] == [1.1, 1.2]
+    for bad in ("0,1", "1.3,1.1", "x", "1,2,3"):
+        with pytest.raises(SystemExit):
+            main(["airway", "generate", "--seed", "1", "--size-scale", bad, "--out", str(tmp_path / "bad")])
+    assert not (tmp_path / "bad").exists()

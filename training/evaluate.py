@@ -258,6 +258,9 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     p.add_argument("--depth-roll", action=argparse.BooleanOptionalAction, default=dd.roll,
                    help=f"detected rotation: the selected anchor turned by the depth match's roll, not the "
                         f"photometric match's (default {dd.roll})")
+    p.add_argument("--depth-offset-invariance", type=float, default=dd.offset_invariance, metavar="LAM",
+                   help=f"depth match: the share (0-1) of the frame's and anchor's mean depth offset left out of "
+                        f"their distance (default {dd.offset_invariance})")
     p.add_argument("--depth-views-only", action=argparse.BooleanOptionalAction, default=dd.views_only,
                    help=f"depth match: only on priors with view sets (default {dd.views_only})")
     p.add_argument("--pose-topic", default="/bronchoscope/pose")
@@ -293,9 +296,11 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     except ValueError as e:
         raise GablError(str(e), "pass --roll-sharpness > 0 and --roll-diffusion-deg > 0") from None
     try:
-        depth_match = DepthMatchConfig(tau=a.depth_tau, roll=a.depth_roll, views_only=a.depth_views_only)
+        depth_match = DepthMatchConfig(tau=a.depth_tau, roll=a.depth_roll, views_only=a.depth_views_only,
+                                       offset_invariance=a.depth_offset_invariance)
     except ValueError as e:
-        raise GablError(str(e), "pass --depth-tau >= 0 (0 turns the depth match off)") from None
+        raise GablError(str(e), "pass --depth-tau >= 0 (0 turns the depth match off) and "
+                        "--depth-offset-invariance in [0, 1]") from None
     if roll_filter.enabled and (depth_match.roll or not (photometric.weight > 0 and photometric.roll)):
         raise GablError("--roll-filter filters the photometric match's roll, which is off here (or replaced by "
                         "--depth-roll)", "drop --no-photometric-roll, --photometric-weight 0 and --depth-roll, or "

@@ -37,6 +37,7 @@ class DepthTrainConf:
     checkpoint_every: int = 250
     log_every: int = 25
     seed: int = 0
+    init: str = ""                  # start from this checkpoint's weights (a fine-tune: fresh optimiser, step 0)
 
 
 def lr_at(step: int, conf: DepthTrainConf) -> float:
@@ -149,6 +150,22 @@ def load_net(path: Path):
     return net.eval()
 
 
+def _init_weights(path: Path, net_conf) -> dict:
+    """A checkpoint's model weights for a fine-tune, refused with the fix unless its network is this one."""
+    import torch
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        model, saved = state["model"], state.get("net_conf", {})
+    except Exception as e:  # noqa: BLE001 - torch raises several types for a missing or damaged file
+        raise GablError(f"--init {path} is not a readable `gabl train-depth` checkpoint ({type(e).__name__})",
+                        "pass a run's checkpoint.pt") from None
+    asked = net_conf.to_dict()
+    if differ := sorted(k for k in asked if k in saved and saved[k] != asked[k]):
+        raise GablError(f"--init {path} is a network of other settings ({', '.join(f'{k} {saved[k]} here {asked[k]}' for k in differ)})",
+                        "pass the same --width and data of the same --size as that run")
+    return model
+
+
 def train(folders: list[Path], out: Path, conf: DepthTrainConf, net_conf, resume: bool = False,
           progress: bool = True) -> Path:
     """-> OUT/depth_net.onnx, after conf.steps steps (from OUT/checkpoint.pt with resume)."""
@@ -175,10 +192,13 @@ def train(folders: list[Path], out: Path, conf: DepthTrainConf, net_conf, resume
             raise GablError(f"{ckpt} was trained with other settings ({', '.join(f'{k} {saved.get(k, was.get(k))} now {asked[k]}' for k in differ)}), "
                             "so a resumed run would not be the run it continues",
                             "resume with the run's own options, or start a new --out")
+    init = _init_weights(Path(conf.init), net_conf) if conf.init and state is None else None
     rgb, target, camera = load_frames(folders, net_conf)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(conf.seed)
     net = DepthNet(net_conf).train()
+    if init is not None:
+        net.load_state_dict(init)
     optim = torch.optim.AdamW(net.parameters(), lr=conf.lr, weight_decay=conf.weight_decay)
     start, run, elapsed = 0, None, 0.0
     if state is not None:
@@ -263,6 +283,8 @@ def main(argv: list[str], prog: str = "gabl train-depth") -> int:
                    help="blur each training frame by a Gaussian of sigma ~ U(0, this) px (default 0: none)")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     p.add_argument("--resume", action="store_true", help="go on from OUT/checkpoint.pt")
+    p.add_argument("--init", type=Path, default=None, metavar="CHECKPOINT",
+                   help="start from another run's weights (a fine-tune: its optimiser and step are not taken)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     if min(a.steps, a.batch, a.width) < 1 or not (a.lr > 0) or a.threads < 0 or not (0 <= a.blur_max_px <= 8):
@@ -272,7 +294,7 @@ def main(argv: list[str], prog: str = "gabl train-depth") -> int:
     if a.threads:
         torch.set_num_threads(a.threads)
     conf = replace(d, steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed, warmup=min(d.warmup, a.steps),
-                   blur_max_px=a.blur_max_px)
+                   blur_max_px=a.blur_max_px, init=str(a.init.absolute()) if a.init else "")
     from gabl_core.fileio import check_folder_writable
     check_folder_writable(a.out)
     folders = [Path(x) for x in a.data]

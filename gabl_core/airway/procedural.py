@@ -49,6 +49,12 @@ default_conf = {
     "length_sigma": 0.25,
     "angle_sigma": 0.15,
     "patient_scale_sd": 0.06,
+    # The whole patient (every length and radius; the CT voxels stay in mm) times a factor drawn uniformly
+    # from this range, from its own random stream: [1, 1] leaves every seed's airway as it was. Adult
+    # tracheas span about 10-25 mm (Breatnach et al. 1984), wider than trachea_diameter_mm's 14.5-21.5;
+    # the depth network reads size from the shape more than from the wall's mm texture
+    # (docs/model.md, "Twenty-sixth session").
+    "size_scale": [1.0, 1.0],
     # Trachea (issue range: 90-130 mm long, 14-22 mm wide); normal, clipped.
     "trachea_length_mm": {"mean": 110.0, "sd": 9.0, "min": 92.0, "max": 128.0},
     "trachea_diameter_mm": {"mean": 17.5, "sd": 1.8, "min": 14.5, "max": 21.5},
@@ -466,6 +472,13 @@ def generate_airway(seed: int, conf: dict | None = None) -> tuple["trimesh.Trime
         raise GablError(f"unknown procedural airway surface '{kind}'", f"use one of: {', '.join(SURFACES)}")
     rng = np.random.default_rng(int(seed))
     segs, _ = _grow(conf, rng)
+    lo, hi = conf["size_scale"]
+    if not 0 < lo <= hi:
+        raise GablError(f"size_scale {lo}, {hi} is not a range of positive factors", "give LO,HI with 0 < LO <= HI")
+    if (lo, hi) != (1.0, 1.0):   # about the trachea top (the origin here)
+        k = float(np.random.default_rng([int(seed), 3]).uniform(lo, hi))
+        for s in segs:
+            s.start, s.end, s.radius = s.start * k, s.end * k, s.radius * k
     # Place the patient in a CT-like frame: small yaw, random offset of the trachea top.
     from scipy.spatial.transform import Rotation
     R = Rotation.from_euler("z", rng.normal(0.0, conf["yaw_deg"]), degrees=True).as_matrix()
@@ -519,6 +532,19 @@ def load_generated(path: str | Path) -> tuple["trimesh.Trimesh", CenterlineTree,
     return trimesh.load(path / "airway.ply", process=False), tree, json.loads((path / "meta.json").read_text())
 
 
+def _scale_range(text: str) -> list[float]:
+    """'LO,HI' (or one factor) -> [LO, HI], 0 < LO <= HI; argparse turns the error into a usage message."""
+    try:
+        v = [float(x) for x in text.split(",")]
+    except ValueError:
+        v = []
+    if len(v) == 1:
+        v = v * 2
+    if len(v) != 2 or not (0 < v[0] <= v[1] and np.isfinite(v[1])):
+        raise argparse.ArgumentTypeError(f"'{text}' is not LO,HI with 0 < LO <= HI (e.g. 0.8,1.3)")
+    return v
+
+
 def add_generate_parser(subparsers) -> argparse.ArgumentParser:
     """`gabl airway generate`: for the airway CLI's subparsers."""
     from .io import seed_arg
@@ -531,6 +557,8 @@ def add_generate_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--surface", choices=SURFACES, default=default_conf["surface"]["kind"],
                    help="union: exact smooth tubes (default); ct: the same tree as a CT segmentation shows it "
                         "(voxel mask with an irregular wall, through marching cubes)")
+    p.add_argument("--size-scale", type=_scale_range, default=None, metavar="LO,HI",
+                   help="the whole patient times a factor drawn uniformly from LO..HI (default 1,1: as drawn)")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     p.set_defaults(func=main_generate)
     return p
@@ -548,6 +576,8 @@ def main_generate(args: argparse.Namespace) -> int:
     over = {"surface": {"kind": getattr(args, "surface", None) or default_conf["surface"]["kind"]}}
     if gens is not None:
         over["max_generation"] = gens
+    if getattr(args, "size_scale", None) is not None:
+        over["size_scale"] = list(args.size_scale)
     conf = merge_conf(over)
     mesh, tree = generate_airway(args.seed, conf)
     meta = {"version": FORMAT_VERSION, "kind": "procedural", "seed": int(args.seed), "units": "mm",

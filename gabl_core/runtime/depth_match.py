@@ -5,7 +5,13 @@ every anchor's (the prior's), is sampled as log(1 + d / 10 mm) on polar rings ar
 A frame's distance to anchor k is the squared difference of the two at the best roll (one FFT over the
 angle gives every roll at once):
 
-    d2[k] = min_m  sum_r,a (Q[r, a + m] - A_k[r, a])^2     and     score[k] = -d2[k] / tau
+    d2[k] = min_m  sum_r,a (Q[r, a + m] - A_k[r, a])^2  -  lam * R * M * (mean Q - mean A_k)^2
+    score[k] = -d2[k] / tau
+
+lam (`offset_invariance`) 0 keeps the whole difference; 1 drops the mean offset of the two maps (the mean
+does not depend on the roll, so the best roll is the same), which is what a depth network that misjudges the
+airway's size gets wrong most: it reads a wide real trachea as a narrow one nearer (docs/model.md,
+"Twenty-sixth session").
 
 The score is a log likelihood added to the model's anchor logits before the anchor filter. Unlike the
 photometric match (photometric.py), which must drop the shading's unknown offset, this keeps the depth's
@@ -36,6 +42,7 @@ class DepthMatchConfig:
                                  # measured to help (docs/model.md, "The depth match")
     rings: int = 12              # polar rings from 2 px to the edge of the depth map
     angles: int = 64             # samples per ring: the roll resolution is 360 / angles degrees
+    offset_invariance: float = 0.0  # lam in [0, 1]: the share of the maps' mean offset that d2 leaves out
     no_hit_mm: float = 200.0     # a ray that hits nothing counts as this far (beyond the airway's far end)
     depth_scale_mm: float = 10.0  # log(1 + d / scale), as the depth encoder sees depth
     chunk: int = 64              # frames per batch in `distances` (memory: chunk x K x angles)
@@ -43,6 +50,8 @@ class DepthMatchConfig:
     def __post_init__(self):
         if not (np.isfinite(self.tau) and self.tau >= 0):
             raise ValueError(f"DepthMatchConfig.tau must be a finite number >= 0, got {self.tau}")
+        if not 0.0 <= self.offset_invariance <= 1.0:
+            raise ValueError(f"DepthMatchConfig.offset_invariance must be in [0, 1], got {self.offset_invariance}")
         if self.rings < 1 or self.angles < 4 or self.chunk < 1:
             raise ValueError(f"DepthMatchConfig needs rings >= 1, angles >= 4, chunk >= 1; got "
                              f"{self.rings}, {self.angles}, {self.chunk}")
@@ -62,6 +71,7 @@ class DepthMatch:
         A = self.descriptor(anchor_depths)                        # [K, R, M]
         self._FA = anchor_spectra(A).astype(np.complex64)
         self._a2 = (A.astype(np.float64) ** 2).sum((1, 2))        # [K]
+        self._am = A.astype(np.float64).mean((1, 2))              # [K]
 
     def descriptor(self, depth: np.ndarray) -> np.ndarray:
         """depth: [N, h, w] mm at the match's intrinsics (0, inf or NaN: no hit) -> [N, rings, angles]."""
@@ -95,7 +105,11 @@ class DepthMatch:
             m = corr.argmax(-1)                                                  # [n, K]
             best = np.take_along_axis(corr, m[..., None], -1)[..., 0]
             q2 = (Q.astype(np.float64) ** 2).sum((1, 2))[:, None]
-            d2.append(np.maximum(q2 + self._a2[None] - 2 * best, 0.0)), roll.append(roll_of_shift(m, self.conf.angles))
+            d = q2 + self._a2[None] - 2 * best
+            if self.conf.offset_invariance:   # sum((x - y) - mean)^2 = sum(x - y)^2 - n mean^2 >= 0 for lam <= 1
+                off = Q.astype(np.float64).mean((1, 2))[:, None] - self._am[None]
+                d -= self.conf.offset_invariance * Q[0].size * off ** 2
+            d2.append(np.maximum(d, 0.0)), roll.append(roll_of_shift(m, self.conf.angles))
         return np.concatenate(d2), np.concatenate(roll)
 
     def scores(self, log_depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,6 +1,6 @@
 """Probe: the depth network's depth alone (docs/results/selection_val2.md, "Eighteenth session", the gate).
 
-    python scripts/probes/depth_gate.py SET[,SET...] NETWORK TAU[,TAU...]
+    python scripts/probes/depth_gate.py SET[,SET...] NETWORK TAU[,TAU...] [LAM]
 
 NETWORK: a `gabl train-depth` checkpoint (OUT/checkpoint.pt), or its exported depth_net.onnx (a file, or a
 model folder holding one: the shipped network, whose checkpoint is not kept), run as the runtime runs it.
@@ -8,7 +8,8 @@ For each case of each SET (a `gabl simulate` folder whose priors have view sets)
 frame, matched against every anchor (gabl_core/runtime/depth_match.py), the
 minimum over each centre's views, then the anchor filter over the centres' tree with logits -d2 / TAU.
 Prints the network's L1 error (log(1 + d / 10 mm)) and the anchor centre's distance to the true camera
-centre: each frame alone ("single") and filtered, per case and pooled over all frames.
+centre: each frame alone ("single") and filtered, per case and pooled over all frames. LAM: the depth match's
+offset_invariance (default 0).
 """
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from gabl_core.model.depth_conf import depth_target  # noqa: E402
 from gabl_core.prior.bundle import PriorBundle  # noqa: E402
 from gabl_core.runtime.anchor_filter import AnchorFilter, AnchorFilterConfig  # noqa: E402
-from gabl_core.runtime.depth_match import DepthMatch  # noqa: E402
+from gabl_core.runtime.depth_match import DepthMatch, DepthMatchConfig  # noqa: E402
 from gabl_core.runtime.onnx_model import load_depth_net  # noqa: E402
 from gabl_core.runtime.preprocess import to_model_input  # noqa: E402
 from training.data import find_cases  # noqa: E402
@@ -59,14 +60,14 @@ class Network:
                               for s in range(0, len(rgb), batch)])[:, 0].numpy()
 
 
-def case_errors(case: Path, net, taus: list[float]) -> tuple[float, dict]:
+def case_errors(case: Path, net, taus: list[float], lam: float = 0.0) -> tuple[float, dict]:
     """-> (the network's L1 error, {"single" or tau: [N] anchor-centre errors, mm})."""
     b = PriorBundle.load(case / "prior.npz")
     rgb, t_gt = np.load(case / "rgb.npy", mmap_mode="r"), np.load(case / "poses.npy")[:, :3, 3]
     out = net(rgb)
     l1 = float(np.abs(out - depth_target(np.load(case / "depth.npy"), net.conf)).mean())
     V, K = b.view_sets, b.anchors_per_view
-    d2 = DepthMatch(b.anchor_depths, b.intrinsics).distances_log(out)[0].reshape(len(out), V, K).min(1)
+    d2 = DepthMatch(b.anchor_depths, b.intrinsics, DepthMatchConfig(offset_invariance=lam)).distances_log(out)[0].reshape(len(out), V, K).min(1)
     P = b.anchor_positions[:K]
     err = {"single": np.linalg.norm(P[d2.argmin(1)] - t_gt, axis=1)}
     for tau in taus:   # view set 0's tree: the centres' (PriorBundle.anchor_edges, set 0 first)
@@ -77,15 +78,16 @@ def case_errors(case: Path, net, taus: list[float]) -> tuple[float, dict]:
 
 def main(argv: list[str]) -> int:
     import torch
-    if len(argv) != 3:
+    if len(argv) not in (3, 4):
         print(__doc__, file=sys.stderr)
         return 2
     torch.set_num_threads(2)
     cases = [c for data in argv[0].split(",") for c in find_cases(Path(data))]
     net, taus = Network(Path(argv[1]), cases[0]), [float(t) for t in argv[2].split(",")]
+    lam = float(argv[3]) if len(argv) == 4 else 0.0
     pooled, l1s = {}, []
     for case in cases:
-        l1, err = case_errors(case, net, taus)
+        l1, err = case_errors(case, net, taus, lam)
         l1s.append(l1)
         for k, e in err.items():
             pooled.setdefault(k, []).append(e)
