@@ -58,6 +58,8 @@
     depth_match_roll: false
     # depth match: only on a prior with view sets (`gabl prior build --views`)
     depth_match_views_only: true
+    # depth match: the share of the frame's and each anchor's mean depth offset left out of their distance (0: the whole difference; 1: the shape alone) [0.0, 1.0]
+    depth_match_offset_invariance: 0.0
     # onnxruntime intra-op threads [1, 64]
     threads: 2
     # image subscription reliability: best_effort (sensor data) or reliable

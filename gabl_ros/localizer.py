@@ -86,6 +86,10 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
                                                 "roll (false: the photometric match's)", None),
     "depth_match_views_only": (DepthMatchConfig.views_only, "depth match: only on a prior with view sets "
                                                             "(`gabl prior build --views`)", None),
+    "depth_match_offset_invariance": (DepthMatchConfig.offset_invariance,
+                                      "depth match: the share of the frame's and each anchor's mean depth offset "
+                                      "left out of their distance (0: the whole difference; 1: the shape alone)",
+                                      (0.0, 1.0)),
     "threads": (2, "onnxruntime intra-op threads", (1, 64)),
     "qos_reliability": ("best_effort", "image subscription reliability: best_effort (sensor data) or reliable", None),
     "qos_depth": (5, "image subscription queue depth", (1, 1000)),
@@ -228,7 +232,8 @@ def _load_node_class():
                                                            roll=bool(p["photometric_roll"])),
                              depth_match=DepthMatchConfig(tau=float(p["depth_match_tau"]),
                                                           roll=bool(p["depth_match_roll"]),
-                                                          views_only=bool(p["depth_match_views_only"])))
+                                                          views_only=bool(p["depth_match_views_only"]),
+                                                          offset_invariance=float(p["depth_match_offset_invariance"])))
 
         def _create_io(self, p):
             from diagnostic_msgs.msg import DiagnosticArray

@@ -1,10 +1,13 @@
 #!/usr/bin/env bash
 # Every dataset the shipped depth network was trained, chosen and tested on (docs/model_card.md), made again
 # from seeds with this version's simulator: one command instead of the model card's scattered ones.
-#   bash scripts/make_depth_data.sh [GROUP...]   GROUP: val3 train val2 test (default: all four, in that order)
+#   bash scripts/make_depth_data.sh [GROUP...]   GROUP: val3 train val2 test val4 train_size
+#   (default: all, in that order)
 # Run it again after an interruption: airways and cases already complete are kept (`gabl simulate --resume`,
 # `rebuild_case_priors.sh`), so it goes on where it stopped. OUT=DIR puts everything under DIR (default data).
 #   val3:  data/val3_ct_20s (+ _views, 9-view priors): 8 CT-surface airways, 20 s each
+#   val4:  data/val4_size_20s (+ _views): 8 CT-surface airways of adult sizes (--size-scale 0.8,1.3), 20 s each
+#   train_size: data/depthnet/train_size_{start,deep}: 100 CT-surface airways of adult sizes, 8 s each
 #   train: data/depthnet/train_{g6,g6b,deep,deepb,ct_g6,ct_deep,start,ct_start}: 540 airways, 8 s each
 #   val2:  data/val2_{procedural,deep}_60s (+ _views): 24 airways, 30 s each
 #   test:  data/eval_{procedural,real}_60s (+ _v9): 4 procedural and the 7 real CT airways, 60 s each
@@ -16,18 +19,18 @@ out=${OUT:-data}
 export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}
 sim=(gabl simulate --size 128 --resume --quiet)
 
-# airways NAME SURFACE GEN FIRST LAST: procedural airways FIRST..LAST under $out/airways/NAME and their
-# list.txt; GEN is 6, 7, 8 or "deep" (7 or 8 by the seed's parity).
+# airways NAME SURFACE GEN FIRST LAST [SIZE]: procedural airways FIRST..LAST under $out/airways/NAME and
+# their list.txt; GEN is 6, 7, 8 or "deep" (7 or 8 by the seed's parity); SIZE: --size-scale (default 1,1).
 airways() {
-  local name=$1 surface=$2 gen=$3 first=$4 last=$5 dir=$out/airways/$1 s g
+  local name=$1 surface=$2 gen=$3 first=$4 last=$5 size=${6:-1,1} dir=$out/airways/$1 s g
   mkdir -p "$dir"
   # two at a time (JOBS): one airway is one process, and a CT surface takes seconds of one core
   for ((s = first; s <= last; s++)); do
     g=$gen; [[ $gen == deep ]] && g=$((7 + s % 2))
     [[ -f $dir/$s/meta.json ]] || echo "$s $g"
   done | xargs -r -P "${JOBS:-2}" -n 2 sh -c \
-    'gabl airway generate --seed "$2" --generations "$3" --surface "$0" --out "$1/$2" --overwrite > /dev/null' \
-    "$surface" "$dir"
+    'gabl airway generate --seed "$3" --generations "$4" --surface "$0" --size-scale "$1" --out "$2/$3" --overwrite > /dev/null' \
+    "$surface" "$size" "$dir"
   seq "$first" "$last" > "$dir/list.txt.partial"
   mv "$dir/list.txt.partial" "$dir/list.txt"
 }
@@ -43,6 +46,17 @@ make_val3() {
   airways val3 ct 6 57000 57003; airways val3b ct deep 57100 57103; joined val3_all.txt val3 val3b
   "${sim[@]}" --airways "$out/airways/val3_all.txt" --frames 600 --seed 57000 --start-s 0,60 --out "$out/val3_ct_20s"
   views val3_ct_20s val3_ct_20s_views
+}
+make_val4() {   # the twenty-sixth session's: adult sizes, starting in the trachea (docs/results/selection_val2.md)
+  airways val4 ct 6 62000 62003 0.8,1.3; airways val4b ct deep 62100 62103 0.8,1.3; joined val4_all.txt val4 val4b
+  "${sim[@]}" --airways "$out/airways/val4_all.txt" --frames 600 --seed 62000 --out "$out/val4_size_20s"
+  views val4_size_20s val4_size_20s_views
+}
+make_train_size() {   # the twenty-sixth session's run 9
+  local d=$out/depthnet
+  airways size_start ct 6 63000 63059 0.8,1.3; airways size_deep ct deep 63100 63139 0.8,1.3
+  "${sim[@]}" --airways "$out/airways/size_start/list.txt" --frames 240 --seed 63000 --out "$d/train_size_start"
+  "${sim[@]}" --airways "$out/airways/size_deep/list.txt" --frames 240 --seed 63100 --start-s 0,60 --out "$d/train_size_deep"
 }
 make_train() {
   local d=$out/depthnet
@@ -70,9 +84,9 @@ make_test() {
   views eval_procedural_60s eval_procedural_60s_v9; views eval_real_60s eval_real_60s_v9
 }
 
-groups=("$@"); (( ${#groups[@]} )) || groups=(val3 train val2 test)
+groups=("$@"); (( ${#groups[@]} )) || groups=(val3 train val2 test val4 train_size)
 for g in "${groups[@]}"; do   # all checked before any is made
-  case $g in val3|train|val2|test) ;; *) echo "make_depth_data: unknown group '$g' (val3, train, val2 or test)" >&2; exit 2 ;; esac
+  case $g in val3|train|val2|test|val4) ;; *) echo "make_depth_data: unknown group '$g' (val3, train, val2, test or val4)" >&2; exit 2 ;; esac
 done
 for g in "${groups[@]}"; do
   echo "make_depth_data: $g ($(date -u '+%H:%M UTC'))"; "make_$g"
