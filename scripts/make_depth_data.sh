@@ -86,7 +86,8 @@ make_test() {
 
 groups=("$@"); (( ${#groups[@]} )) || groups=(val3 train val2 test val4 train_size)
 for g in "${groups[@]}"; do   # all checked before any is made
-  case $g in val3|train|val2|test|val4) ;; *) echo "make_depth_data: unknown group '$g' (val3, train, val2, test or val4)" >&2; exit 2 ;; esac
+  case $g in val3|train|val2|test|val4|train_size) ;;
+    *) echo "make_depth_data: unknown group '$g' (val3, train, val2, test, val4 or train_size)" >&2; exit 2 ;; esac
 done
 for g in "${groups[@]}"; do
   echo "make_depth_data: $g ($(date -u '+%H:%M UTC'))"; "make_$g"
