@@ -4,8 +4,9 @@
 
 NETWORK as in depth_gate.py (a checkpoint, a depth_net.onnx or a model folder). Every STRIDE-th frame
 (default 10) of every case. Per case: the lumen's scale (median true depth over hit pixels, mm), the share of
-pixels with no hit, the L1 error and the signed bias (network - truth) in log(1 + d / 10 mm); then, pooled per
-SET, the L1 and bias per band of true depth, so a shortfall at far range shows as a negative bias there.
+pixels with no hit, the L1 error and the signed bias (network - truth) in log(1 + d / 10 mm), overall and in the
+frames whose camera is in the trachea (the prior tree's generation 0); then, pooled per SET, the L1 and bias per
+band of true depth, so a shortfall at far range shows as a negative bias there.
 """
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from gabl_core.model.depth_conf import depth_target  # noqa: E402
+from gabl_core.prior.bundle import PriorBundle  # noqa: E402
 from scripts.probes.depth_gate import Network  # noqa: E402
 from training.data import find_cases  # noqa: E402
 
@@ -40,11 +42,15 @@ def main(argv: list[str]) -> int:
             out = net(rgb)
             err = out - depth_target(d, net.conf)
             hit = np.isfinite(d) & (d > 0)
+            tree = PriorBundle.load(case / "prior.npz").tree
+            trachea = np.isin(np.load(case / "branch.npy")[::stride], [b.id for b in tree.branches if b.generation == 0])
+            tr = (f"trachea {100 * trachea.mean():3.0f}% of frames, bias {err[trachea].mean():+.3f}" if trachea.any()
+                  else "trachea -")
             band = np.where(hit, np.digitize(np.where(hit, d, 0), BANDS_MM[1:-1]), len(BANDS_MM) - 1)
             for k in rows:
                 rows[k].append(err[band == k])
             print(f"{Path(data).name} {case.name} median depth {np.median(d[hit]):5.1f} mm, no hit "
-                  f"{100 * (1 - hit.mean()):4.1f}%, L1 {np.abs(err).mean():.3f}, bias {err.mean():+.3f}", flush=True)
+                  f"{100 * (1 - hit.mean()):4.1f}%, L1 {np.abs(err).mean():.3f}, bias {err.mean():+.3f}; {tr}", flush=True)
         print(f"{Path(data).name} pooled, per band of true depth:")
         for k, v in rows.items():
             e = np.concatenate(v)
