@@ -5,7 +5,8 @@
 Renders CASE's first trachea frames (up to 150 from the first in the trachea) again, as the simulator does
 (gabl_core/sim/scope.py), changing one thing at a time, and prints the shipped depth network's mean bias
 (network - truth, log(1 + d / 10 mm)) and L1 on each: as stored; rendered again (the same); OTHER_CASE's
-appearance; no cartilage rings; the mesh Taubin-smoothed (20 iterations); and, per SCALE, the whole geometry
+appearance; no cartilage rings; the mesh Taubin-smoothed (20 iterations); the geometry moved so that its centre
+is the origin (the texture is a function of the world position); and, per SCALE, the whole geometry
 (mesh, centreline, camera positions, true depth) times SCALE with the wall's texture kept in mm.
 """
 from __future__ import annotations
@@ -67,6 +68,12 @@ def main(argv: list[str]) -> int:
     smooth = mesh.copy()
     trimesh.smoothing.filter_taubin(smooth, iterations=20)
     render("Taubin-smoothed mesh", m=smooth)
+    c = mesh.vertices.mean(0)
+    m = mesh.copy()
+    m.vertices = mesh.vertices - c
+    P = poses.copy()
+    P[:, :3, 3] -= c
+    render("geometry moved to the origin", m=m, tree=replace(prior.tree, points=prior.tree.points - c), P=P)
     for s in (float(x) for x in argv[2:]):
         m = mesh.copy()
         m.vertices = mesh.vertices * s
