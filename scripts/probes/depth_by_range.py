@@ -5,7 +5,8 @@
 NETWORK as in depth_gate.py (a checkpoint, a depth_net.onnx or a model folder). Every STRIDE-th frame
 (default 10) of every case. Per case: the lumen's scale (median true depth over hit pixels, mm), the share of
 pixels with no hit, the L1 error and the signed bias (network - truth) in log(1 + d / 10 mm), overall and in the
-frames whose camera is in the trachea (the prior tree's generation 0); then, pooled per SET, the L1 and bias per
+frames whose camera is in the trachea (the prior tree's generation 0), and the trachea's mean wall radius (the
+mean distance of the wall's vertices nearest a trachea node from that node); then, pooled per SET, the L1 and bias per
 band of true depth, so a shortfall at far range shows as a negative bias there.
 """
 from __future__ import annotations
@@ -23,6 +24,17 @@ from scripts.probes.depth_gate import Network  # noqa: E402
 from training.data import find_cases  # noqa: E402
 
 BANDS_MM = [0, 10, 20, 40, 80, 200.01]   # the last band ends at the cap; no hit is its own row
+
+
+def wall_radius(case: Path, tree) -> float:
+    """The trachea's mean wall radius (mm): each wall vertex whose nearest centreline node is the trachea's, its
+    distance from that node, averaged (a skeleton's node radius is the inscribed one, smaller)."""
+    import trimesh
+    from scipy.spatial import cKDTree
+    x = np.asarray(trimesh.load(case / "airway.ply", process=False).vertices)
+    dist, node = cKDTree(tree.points).query(x)
+    on = np.isin(tree.node_branch[node], [b.id for b in tree.branches if b.generation == 0])
+    return float(dist[on].mean())
 
 
 def main(argv: list[str]) -> int:
@@ -45,7 +57,7 @@ def main(argv: list[str]) -> int:
             tree = PriorBundle.load(case / "prior.npz").tree
             trachea = np.isin(np.load(case / "branch.npy")[::stride], [b.id for b in tree.branches if b.generation == 0])
             tr = (f"trachea {100 * trachea.mean():3.0f}% of frames, bias {err[trachea].mean():+.3f}" if trachea.any()
-                  else "trachea -")
+                  else "trachea -") + f", wall radius {wall_radius(case, tree):.1f} mm"
             band = np.where(hit, np.digitize(np.where(hit, d, 0), BANDS_MM[1:-1]), len(BANDS_MM) - 1)
             for k in rows:
                 rows[k].append(err[band == k])
