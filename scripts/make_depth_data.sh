@@ -2,7 +2,7 @@
 # Every dataset the shipped depth network was trained, chosen and tested on (docs/model_card.md), made again
 # from seeds with this version's simulator: one command instead of the model card's scattered ones.
 #   bash scripts/make_depth_data.sh [GROUP...]   GROUP: val3 train val2 test val4 train_size
-#   (default: all, in that order)
+#   (default: val3 train val2 test, the shipped network's, in that order; val4 and train_size on request)
 # Run it again after an interruption: airways and cases already complete are kept (`gabl simulate --resume`,
 # `rebuild_case_priors.sh`), so it goes on where it stopped. OUT=DIR puts everything under DIR (default data).
 #   val3:  data/val3_ct_20s (+ _views, 9-view priors): 8 CT-surface airways, 20 s each
@@ -84,7 +84,7 @@ make_test() {
   views eval_procedural_60s eval_procedural_60s_v9; views eval_real_60s eval_real_60s_v9
 }
 
-groups=("$@"); (( ${#groups[@]} )) || groups=(val3 train val2 test val4 train_size)
+groups=("$@"); (( ${#groups[@]} )) || groups=(val3 train val2 test)
 for g in "${groups[@]}"; do   # all checked before any is made
   case $g in val3|train|val2|test|val4|train_size) ;;
     *) echo "make_depth_data: unknown group '$g' (val3, train, val2, test, val4 or train_size)" >&2; exit 2 ;; esac

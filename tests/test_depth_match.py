@@ -232,7 +232,12 @@ def test_init_starts_a_fine_tune_from_another_runs_weights(depth_run, tmp_path):
         td.train([data], tmp_path / "wide", conf, replace(TINY, width=8), progress=False)
     with pytest.raises(GablError, match="not a readable `gabl train-depth` checkpoint"):
         td.train([data], tmp_path / "none", replace(conf, init=str(tmp_path / "missing.pt")), TINY, progress=False)
-    assert not (tmp_path / "wide").exists() and not (tmp_path / "none").exists()
+    state = torch.load(run / "checkpoint.pt", weights_only=False)
+    state["model"] = {k: v for k, v in state["model"].items() if not k.startswith(next(iter(state["model"])))}
+    torch.save(state, tmp_path / "partial.pt")   # a layer missing: refused before any frame is read
+    with pytest.raises(GablError, match="its weights do not fit this network"):
+        td.train([data], tmp_path / "part", replace(conf, init=str(tmp_path / "partial.pt")), TINY, progress=False)
+    assert not any((tmp_path / d).exists() for d in ("wide", "none", "part"))
 
 
 def test_train_depth_refuses_cases_of_other_sizes(depth_run, tmp_path):

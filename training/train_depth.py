@@ -163,6 +163,12 @@ def _init_weights(path: Path, net_conf) -> dict:
     if differ := sorted(k for k in asked if k in saved and saved[k] != asked[k]):
         raise GablError(f"--init {path} is a network of other settings ({', '.join(f'{k} {saved[k]} here {asked[k]}' for k in differ)})",
                         "pass the same --width and data of the same --size as that run")
+    from gabl_core.model.depth_net import DepthNet
+    try:   # here, before the frames are read (gigabytes): weights of another layout fail now, not after
+        DepthNet(net_conf).load_state_dict(model)
+    except (RuntimeError, TypeError, AttributeError) as e:
+        raise GablError(f"--init {path}: its weights do not fit this network ({str(e).splitlines()[0][:120]})",
+                        "pass a checkpoint of this version's `gabl train-depth`") from None
     return model
 
 

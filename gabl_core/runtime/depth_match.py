@@ -10,7 +10,8 @@ angle gives every roll at once):
 
 lam (`offset_invariance`) 0 keeps the whole difference; 1 drops the mean offset of the two maps (the mean
 does not depend on the roll, so the best roll is the same), which is what a depth network that misjudges the
-airway's size gets wrong most: it reads a wide real trachea as a narrow one nearer (docs/model.md,
+airway's size gets wrong most: it reads a wide real trachea as a narrow one nearer. Measured with the shipped
+network it loses (val3: 28.99 mm at 1, 16.38 at 0.5, 14.10 at 0), so it is off by default (docs/model.md,
 "Twenty-sixth session").
 
 The score is a log likelihood added to the model's anchor logits before the anchor filter. Unlike the

@@ -84,7 +84,12 @@ def main(argv: list[str]) -> int:
     torch.set_num_threads(2)
     cases = [c for data in argv[0].split(",") for c in find_cases(Path(data))]
     net, taus = Network(Path(argv[1]), cases[0]), [float(t) for t in argv[2].split(",")]
-    lam = float(argv[3]) if len(argv) == 4 else 0.0
+    try:
+        lam = float(argv[3]) if len(argv) == 4 else 0.0
+    except ValueError:
+        lam = float("nan")
+    if not 0.0 <= lam <= 1.0:
+        raise SystemExit(f"LAM {argv[3]} is not in [0, 1] (the depth match's offset_invariance)")
     pooled, l1s = {}, []
     for case in cases:
         l1, err = case_errors(case, net, taus, lam)
