@@ -9,7 +9,7 @@ material is wet (low roughness, a little metallic: specular highlights from the 
 from __future__ import annotations
 
 import colorsys
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 import trimesh
@@ -21,7 +21,7 @@ from ..render.albedo import ProceduralAlbedo
 
 @dataclass(frozen=True)
 class AppearanceConf:
-    """Ranges (lo, hi) each case's appearance is drawn from uniformly."""
+    """Ranges (lo, hi) each case's appearance is drawn from uniformly; the plain numbers are settings."""
     hue_deg: tuple[float, float] = (-6.0, 6.0)            # base hue (0 = red, 8 = orange-pink)
     saturation: tuple[float, float] = (0.55, 0.75)
     value: tuple[float, float] = (0.75, 0.95)
@@ -34,6 +34,9 @@ class AppearanceConf:
     ring_spacing_mm: tuple[float, float] = (3.5, 5.0)      # tracheal cartilage ring spacing
     ring_strength: tuple[float, float] = (0.12, 0.3)
     ring_max_generation: int = 1                           # trachea (0) and main bronchi (1)
+    # Gaussian sigma (mm) of the smoothing of each branch's centerline before the rings are laid along it
+    # (ring_axis): a CT skeleton wiggles by a voxel or two, a cartilage ring does not. 0 = the raw centerline.
+    ring_axis_smoothing_mm: float = 5.0
     light_intensity: tuple[float, float] = (60.0, 160.0)     # tip point light (pyrender, 1/d^2 falloff)
     roughness: tuple[float, float] = (0.25, 0.5)
     metallic: tuple[float, float] = (0.0, 0.15)
@@ -73,7 +76,7 @@ def sample_appearance(seed: int, conf: AppearanceConf = AppearanceConf()) -> App
     rng = np.random.default_rng(seed)
     vals = {}
     for name, rng_ in asdict(conf).items():
-        if name in ("ring_max_generation", "normal_smoothing_mm"):
+        if not isinstance(rng_, tuple):     # settings, not ranges drawn per case
             continue
         lo, hi = rng_
         vals[name] = int(rng.integers(lo, hi + 1)) if isinstance(lo, int) else float(rng.uniform(lo, hi))
@@ -126,15 +129,49 @@ def _branch_segments(tree: CenterlineTree) -> tuple[np.ndarray, np.ndarray, np.n
     return prev, nxt, s
 
 
+def ring_axis(tree: CenterlineTree, sigma_mm: float) -> np.ndarray:
+    """-> [N, 3] the centerline the rings are laid along: per branch (from its parent's last node to its own
+    last node), the nodes' departure from the chord between its ends smoothed along it (Gaussian, sigma_mm),
+    its ends kept. A skeleton's voxel wiggle (0.9-1.8 mm std on the real airways, rings 3.5-5 mm apart) bent
+    and bunched the rings; a bowed trachea keeps its cm-scale bow, and a straight branch (every procedural
+    one) stays where it is."""
+    from scipy.ndimage import gaussian_filter1d
+
+    P = np.asarray(tree.points, np.float64)
+    out = P.copy()
+    if sigma_mm <= 0:
+        return out
+    parent = tree.parent_of()
+    for b in tree.branches:
+        chain = ([parent[b.nodes[0]]] if parent[b.nodes[0]] >= 0 else []) + list(b.nodes)
+        if len(chain) < 4:
+            continue
+        x = P[chain]
+        arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(x, axis=0), axis=1))]
+        t = (arc / max(arc[-1], 1e-12))[:, None]
+        chord = x[0] + t * (x[-1] - x[0])
+        sigma = sigma_mm / max(arc[-1] / (len(x) - 1), 1e-6)     # in nodes
+        m = int(np.ceil(4 * sigma))
+        # padded by point reflection about each end (the departure is 0 there), so that a bow's slope at the
+        # ends is kept and not pulled to 0 as zero padding would
+        dev = np.pad(x - chord, ((m, m), (0, 0)), mode="reflect", reflect_type="odd")
+        dev = gaussian_filter1d(dev, sigma, axis=0, mode="nearest")[m:-m]
+        dev -= dev[0] + t * (dev[-1] - dev[0])        # ends exactly where they were: branches still meet
+        out[b.nodes] = (chord + dev)[len(chain) - len(b.nodes):]
+    return out
+
+
 def ring_coordinates(mesh: trimesh.Trimesh, tree: CenterlineTree,
                      conf: AppearanceConf = AppearanceConf()) -> np.ndarray:
     """-> [V, 2] per vertex: arc length along its branch (mm), and 1 where that branch has cartilage rings
     (generation <= conf.ring_max_generation), else 0. The arc length is the vertex's projection onto the
     nearer of the two centerline segments at its nearest node, so it is continuous along the wall: a node's
-    own value (nodes are 0.75 mm apart, rings 3.5-5 mm) would step the rings on fine meshes and not on coarse."""
+    own value (nodes are 0.75 mm apart, rings 3.5-5 mm) would step the rings on fine meshes and not on coarse.
+    The centerline is the smoothed one of ring_axis (conf.ring_axis_smoothing_mm)."""
     uv = np.zeros((len(mesh.vertices), 2))
     if not tree.branches:
         return uv
+    tree = replace(tree, points=ring_axis(tree, conf.ring_axis_smoothing_mm))
     x = np.asarray(mesh.vertices, np.float64)
     node = cKDTree(tree.points).query(x)[1]
     prev, nxt, s = _branch_segments(tree)

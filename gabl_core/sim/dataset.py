@@ -31,9 +31,11 @@ DATASET_VERSION = 1
 # How the video looks, recorded as meta.json's "renderer" (absent = 1). 1: wall colours per vertex (their
 # detail followed the mesh's vertex spacing) and Taubin-smoothed normals; 2 (2026-12-18, 10:17-10:38 UTC, no
 # dataset kept): the albedo per fragment (gabl_core/render/albedo.py); 3: and normals smoothed in mm, rings
-# continuous along the wall (appearance.smooth_normals, ring_coordinates).
+# continuous along the wall (appearance.smooth_normals, ring_coordinates); 4 (2026-12-22): the rings laid
+# along a centreline smoothed over 5 mm (appearance.ring_axis), not along a CT skeleton's voxel wiggle; a
+# procedural airway's video is as at 3 (its branches are straight).
 # `gabl simulate --rerender` brings a dataset's videos to this one.
-RENDERER_VERSION = 3
+RENDERER_VERSION = 4
 FIRST_STAMP_NS = 1_000_000_000  # stamps start at 1 s (0 reads as "unset" in ROS tools)
 # Rendered image size. Above 1024 the pixels are only cost: the models take 128 (shipped) or 256 (paper)
 # and the runtime resizes every frame to that; llvmpipe's render time and the video held in memory grow

@@ -6,9 +6,10 @@ Renders CASE's first trachea frames (up to 150 from the first in the trachea) ag
 (gabl_core/sim/scope.py), changing one thing at a time, and prints the shipped depth network's mean bias
 (network - truth, log(1 + d / 10 mm)) and L1 on each: as stored; rendered again (the same); OTHER_CASE's
 appearance; no cartilage rings; the mesh Taubin-smoothed (20 iterations); the geometry moved so that its centre
-is the origin (the texture is a function of the world position); the rings laid along a centreline smoothed
-along each branch (Gaussian, sigma SMOOTH_MM: a skeleton's wiggle bends the rings); and, per SCALE, the whole geometry
-(mesh, centreline, camera positions, true depth) times SCALE with the wall's texture kept in mm.
+is the origin (the texture is a function of the world position); the rings laid along the raw centreline, as
+renderer 3 laid them (renderer 4 smooths it, appearance.ring_axis: a skeleton's wiggle bends the rings); and, per
+SCALE, the whole geometry (mesh, centreline, camera positions, true depth) times SCALE with the wall's texture
+kept in mm.
 """
 from __future__ import annotations
 
@@ -28,21 +29,6 @@ from gabl_core.sim.appearance import Appearance  # noqa: E402
 from gabl_core.sim.dataset import SimConf  # noqa: E402
 from gabl_core.sim.scope import VirtualScope  # noqa: E402
 from scripts.probes.depth_gate import Network  # noqa: E402
-
-SMOOTH_MM = 5.0
-
-
-def smoothed(tree):
-    """The tree with each branch's nodes smoothed along it (the ring coordinate's centreline only)."""
-    from scipy.ndimage import gaussian_filter1d
-    pts = tree.points.copy()
-    for b in tree.branches:
-        idx = np.asarray(b.nodes)
-        if len(idx) > 3:
-            step = np.median(np.linalg.norm(np.diff(tree.points[idx], axis=0), axis=1))
-            pts[idx] = gaussian_filter1d(tree.points[idx], SMOOTH_MM / max(step, 1e-6), axis=0, mode="nearest")
-    return replace(tree, points=pts)
-
 
 def main(argv: list[str]) -> int:
     import torch
@@ -89,7 +75,8 @@ def main(argv: list[str]) -> int:
     P = poses.copy()
     P[:, :3, 3] -= c
     render("geometry moved to the origin", m=m, tree=replace(prior.tree, points=prior.tree.points - c), P=P)
-    render(f"rings on a {SMOOTH_MM:g} mm-smoothed line", tree=smoothed(prior.tree))
+    raw = replace(conf, appearance=replace(conf.appearance, ring_axis_smoothing_mm=0.0))
+    render("rings on the raw centreline", sconf=raw)   # renderer 3's; renderer 4 smooths it (ring_axis)
     for s in (float(x) for x in argv[2:]):
         m = mesh.copy()
         m.vertices = mesh.vertices * s
