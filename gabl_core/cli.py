@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("training.export", "export a checkpoint to the two ONNX graphs"),
     "import": ("training.import_onnx", "an exported model's ONNX graphs back to a torch checkpoint (to train on)"),
     "evaluate": ("training.evaluate", "accuracy of a model on simulated cases or a recorded bag"),
+    "compare": ("training.compare", "two evaluations on the same cases: the paired difference and its interval"),
     "diagnose": ("training.diagnose", "does a trained checkpoint use the images (collapse, image gain)"),
     "replay": ("bags.replay", "publish a rosbag2 MCAP with its original timing"),
     "record": ("bags.record", "record topics to a rosbag2 MCAP"),
