@@ -132,9 +132,9 @@ def _branch_segments(tree: CenterlineTree) -> tuple[np.ndarray, np.ndarray, np.n
 def ring_axis(tree: CenterlineTree, sigma_mm: float) -> np.ndarray:
     """-> [N, 3] the centerline the rings are laid along: per branch (from its parent's last node to its own
     last node), the nodes' departure from the chord between its ends smoothed along it (Gaussian, sigma_mm),
-    its ends kept. A skeleton's voxel wiggle (0.9-1.8 mm std on the real airways, rings 3.5-5 mm apart) bent
-    and bunched the rings; a bowed trachea keeps its cm-scale bow, and a straight branch (every procedural
-    one) stays where it is."""
+    its ends kept. A CT skeleton's voxel wiggle (on the real test airways 0.2-0.4 mm RMS off this axis, its
+    steps tilted 9-13 deg: scripts/probes/skeleton_wiggle.py) tilted and bunched the rings (3.5-5 mm apart); a
+    bowed trachea keeps its cm-scale bow, and a straight branch (every procedural one) stays where it is."""
     from scipy.ndimage import gaussian_filter1d
 
     P = np.asarray(tree.points, np.float64)
@@ -156,8 +156,9 @@ def ring_axis(tree: CenterlineTree, sigma_mm: float) -> np.ndarray:
         # ends is kept and not pulled to 0 as zero padding would
         dev = np.pad(x - chord, ((m, m), (0, 0)), mode="reflect", reflect_type="odd")
         dev = gaussian_filter1d(dev, sigma, axis=0, mode="nearest")[m:-m]
-        dev -= dev[0] + t * (dev[-1] - dev[0])        # ends exactly where they were: branches still meet
+        dev -= dev[0] + t * (dev[-1] - dev[0])
         out[b.nodes] = (chord + dev)[len(chain) - len(b.nodes):]
+        out[chain[0]], out[chain[-1]] = P[chain[0]], P[chain[-1]]   # bit-exact ends: branches still meet
     return out
 
 
