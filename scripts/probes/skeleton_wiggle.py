@@ -6,7 +6,8 @@ For each case (a `gabl simulate` case folder, or every case of a set), over the 
 <= AppearanceConf.ring_max_generation): the RMS distance between the centreline's nodes and the rings' centreline
 (appearance.ring_axis) at each SIGMA_MM (default 3 5 10), and the RMS angle between their steps at the shipped
 smoothing (what tilts a ring: a ring is laid perpendicular to the centreline it follows). A procedural tree's
-straight branches give 0.
+straight branches give 0. Then the case's trajectory's jitter (poses.npy): the mean angle of the optical axis'
+second difference from frame to frame (degrees), as the scope's path follows the same centreline.
 """
 from __future__ import annotations
 
@@ -49,9 +50,11 @@ def main(argv: list[str]) -> int:
         smooth = ring_axis(tree, conf.ring_axis_smoothing_mm)
         tilt = np.concatenate([_step_angle_deg(np.diff(tree.points[b.nodes], axis=0), np.diff(smooth[b.nodes], axis=0))
                                for b in ringed])
+        z = np.load(case / "poses.npy")[:, :3, 2]
+        jitter = np.degrees(np.linalg.norm(z[2:] - 2 * z[1:-1] + z[:-2], axis=1)).mean()
         print(f"{case.parent.name} {case.name}: {len(ringed)} ringed branches, {len(nodes)} nodes; RMS departure "
               f"from the ring axis at {', '.join(parts)}; RMS step tilt at {conf.ring_axis_smoothing_mm:g} mm "
-              f"{np.sqrt(np.mean(tilt ** 2)):.1f} deg")
+              f"{np.sqrt(np.mean(tilt ** 2)):.1f} deg; optical axis jitter {jitter:.3f} deg")
     return 0
 
 
