@@ -37,9 +37,11 @@ def test_noise_gives_an_interval_around_zero_and_higher_is_better_flips_the_coun
     assert wide[0] < lo and wide[1] > hi
 
 
-def test_other_cases_are_refused():
+def test_other_cases_and_missing_figures_are_refused():
     with pytest.raises(GablError, match="only in the baseline: \\['b'\\]"):
         compare({"a": 1.0, "b": 2.0}, {"a": 1.0}, higher_is_better=False)
+    with pytest.raises(GablError, match="no finite figure for b"):     # evaluate writes NaN as null
+        compare({"a": 1.0, "b": 2.0}, {"a": 1.0, "b": float("nan")}, higher_is_better=False)
 
 
 def test_results_files_json_and_text(tmp_path, capsys):
@@ -52,6 +54,14 @@ def test_results_files_json_and_text(tmp_path, capsys):
     assert s["cases"] == ["a", "b"] and s["difference"] == [-2.0, 1.0] and (s["better"], s["worse"]) == (1, 1)
     assert s["baseline"] == str(tmp_path / "b.json") and s["candidate_figures"] == [8.0, 21.0]
     assert "mean difference -0.50 over 2 cases" in "\n".join(out)
+    # a rate: higher is better, so the same differences count the other way
+    for f, r in (("b.json", base), ("c.txt", cand)):
+        for row in r["rows"]:
+            row["SR-10"] = row["ATE_trans"]
+        (tmp_path / f).write_text(json.dumps(r))
+    main([str(tmp_path / "b.json"), str(tmp_path / "c.txt"), "--metric", "SR-10", "--json"])
+    s = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert s["higher_is_better"] and (s["better"], s["worse"]) == (1, 1) and s["difference"] == [-2.0, 1.0]
 
 
 def test_bad_inputs_name_the_problem(tmp_path):
@@ -60,6 +70,8 @@ def test_bad_inputs_name_the_problem(tmp_path):
     (tmp_path / "ok.json").write_text(json.dumps(_result({"a": 1.0})))
     with pytest.raises(GablError, match="no such file"):
         load_result(tmp_path / "missing.json")
+    with pytest.raises(GablError, match="a folder, not a file"):
+        load_result(tmp_path)
     with pytest.raises(GablError, match="no JSON result"):
         load_result(tmp_path / "empty.txt")
     with pytest.raises(GablError, match="does not parse"):

@@ -9,8 +9,8 @@ from gabl_core.sim.appearance import AppearanceConf, ring_axis, ring_coordinates
 
 
 def _wiggle(rng: np.random.Generator, n: int, std_mm: float) -> np.ndarray:
-    """[n, 3] a skeleton's lateral wiggle: noise correlated over ~1.5 mm, std_mm in x and y (patient 2's
-    trachea skeleton departs from itself smoothed over 5 mm by 0.48 mm rms)."""
+    """[n, 3] a skeleton's lateral wiggle: noise correlated over ~1.5 mm, std_mm in x and y (the real test
+    airways' ringed branches depart from their 5 mm ring axis by 0.21-0.38 mm RMS: scripts/probes/skeleton_wiggle.py)."""
     from scipy.ndimage import gaussian_filter1d
     w = gaussian_filter1d(rng.normal(size=(n, 2)), 2.0, axis=0)
     return np.c_[w / w.std(0) * std_mm, np.zeros(n)]

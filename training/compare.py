@@ -37,7 +37,7 @@ class CompareConf:
 def load_result(path: Path) -> dict:
     """A `gabl evaluate --json` result from a .json file or from a text file's last JSON line."""
     if not path.is_file():
-        raise GablError(f"{path}: no such file", "give the output of `gabl evaluate --json` (a .json or results .txt)")
+        raise GablError(f"{path}: {'a folder, not a file' if path.is_dir() else 'no such file'}", "give the output of `gabl evaluate --json` (a .json or results .txt)")
     for line in reversed(path.read_text(errors="replace").splitlines()):
         line = line.strip()
         if line.startswith("{"):

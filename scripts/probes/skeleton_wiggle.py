@@ -42,6 +42,9 @@ def main(argv: list[str]) -> int:
     for case in cases:
         tree = PriorBundle.load(case / "prior.npz").tree
         ringed = [b for b in tree.branches if b.generation <= conf.ring_max_generation and len(b.nodes) > 1]
+        if not ringed:
+            print(f"{case.parent.name} {case.name}: no branch with rings (generation <= {conf.ring_max_generation})")
+            continue
         nodes = np.concatenate([b.nodes for b in ringed])
         parts = []
         for s in sigmas:
