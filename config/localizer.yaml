@@ -60,6 +60,12 @@
     depth_match_views_only: true
     # depth match: the share of the frame's and each anchor's mean depth offset left out of their distance (0: the whole difference; 1: the shape alone) [0.0, 1.0]
     depth_match_offset_invariance: 0.0
+    # fit the depth network's depth to the prior's airway wall (where the model folder has depth_net.onnx and the prior its surface; `gabl prior add-surface` gives an older prior one)
+    wall_align: true
+    # wall alignment: the re-detected pose replaces the tracked one where its RMS residual is lower by this (mm) [0.0, 100.0]
+    wall_align_switch_margin_mm: 0.3
+    # wall alignment: depth beyond this is left out (mm) [1.0, 1000.0]
+    wall_align_max_depth_mm: 60.0
     # onnxruntime intra-op threads [1, 64]
     threads: 2
     # image subscription reliability: best_effort (sensor data) or reliable

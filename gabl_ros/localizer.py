@@ -21,6 +21,7 @@ from gabl_core.errors import GablError
 from gabl_core.runtime.anchor_filter import AnchorFilterConfig
 from gabl_core.runtime.covariance import CovarianceConfig
 from gabl_core.runtime.depth_match import DepthMatchConfig
+from gabl_core.runtime.wall_align import WallAlignConfig
 from gabl_core.runtime.photometric import PhotometricConfig
 from gabl_core.runtime.fusion import FusionConfig
 
@@ -90,6 +91,14 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
                                       "depth match: the share of the frame's and each anchor's mean depth offset "
                                       "left out of their distance (0: the whole difference; 1: the shape alone)",
                                       (0.0, 1.0)),
+    "wall_align": (WallAlignConfig.enabled, "fit the depth network's depth to the prior's airway wall (where the model "
+                                            "folder has depth_net.onnx and the prior its surface; `gabl prior "
+                                            "add-surface` gives an older prior one)", None),
+    "wall_align_switch_margin_mm": (WallAlignConfig.switch_margin_mm,
+                                    "wall alignment: the re-detected pose replaces the tracked one where its RMS "
+                                    "residual is lower by this (mm)", (0.0, 100.0)),
+    "wall_align_max_depth_mm": (WallAlignConfig.max_depth_mm, "wall alignment: depth beyond this is left out (mm)",
+                                (1.0, 1000.0)),
     "threads": (2, "onnxruntime intra-op threads", (1, 64)),
     "qos_reliability": ("best_effort", "image subscription reliability: best_effort (sensor data) or reliable", None),
     "qos_depth": (5, "image subscription queue depth", (1, 1000)),
@@ -170,6 +179,7 @@ def _load_node_class():
             self._path_period_ns = round(1e9 / float(p["path_rate_hz"]))
             self._path_stamp: int | None = None   # image stamp of the last published path
             self._mode, self._tau, self._branch = "-", float(p["fusion_base_mm"]), None
+            self._aligned, self._wall_rms = "-", float("nan")
             self._sigma_mm = float("nan")   # the last pose's position sigma per axis (covariance)
             self._create_io(p)
             self._worker = threading.Thread(target=self._work, name="gabl-inference", daemon=True)
@@ -180,7 +190,8 @@ def _load_node_class():
             self.get_logger().info(
                 f"localizing on {topics} with model "
                 f"{self.loc.info.preset} ({w}x{h}), prior {p['prior']} ({self.loc.bundle.num_anchors} anchors); "
-                f"poses on {p['pose_topic']} in frame '{p['frame_id']}'; {self.loc.depth_match_status()}")
+                f"poses on {p['pose_topic']} in frame '{p['frame_id']}'; {self.loc.depth_match_status()}; "
+                f"{self.loc.wall_align_status()}")
 
         # --- setup ---------------------------------------------------------------------
         def _declare(self, name: str, default, desc: str, rng) -> None:
@@ -233,7 +244,10 @@ def _load_node_class():
                              depth_match=DepthMatchConfig(tau=float(p["depth_match_tau"]),
                                                           roll=bool(p["depth_match_roll"]),
                                                           views_only=bool(p["depth_match_views_only"]),
-                                                          offset_invariance=float(p["depth_match_offset_invariance"])))
+                                                          offset_invariance=float(p["depth_match_offset_invariance"])),
+                             wall_align=WallAlignConfig(enabled=bool(p["wall_align"]),
+                                                        switch_margin_mm=float(p["wall_align_switch_margin_mm"]),
+                                                        max_depth_mm=float(p["wall_align_max_depth_mm"])))
 
         def _create_io(self, p):
             from diagnostic_msgs.msg import DiagnosticArray
@@ -416,6 +430,7 @@ def _load_node_class():
                 child = camera_frame(self.p["camera_frame_id"], image_frame_id)
                 self.tf.sendTransform(cv.transform_stamped(res.T_ct_cam, stamp, fid, child))
             self._mode, self._tau = res.mode, res.threshold_mm
+            self._aligned, self._wall_rms = res.aligned, res.wall_rms_mm
             self._sigma_mm = float(np.sqrt(np.trace(res.covariance[:3, :3]) / 3.0))
             if res.branch != self._branch:
                 self._branch = res.branch
@@ -438,6 +453,9 @@ def _load_node_class():
                       "lost_in_transport": s.lost,
                       "mode": self._mode,
                       "threshold_mm": f"{self._tau:.2f}",
+                      # which pose the wall alignment output (detect / previous / off) and its fit to the wall
+                      "wall_aligned": self._aligned,
+                      "wall_rms_mm": f"{self._wall_rms:.2f}",
                       # the last pose's RMS sigma over x, y, z, sqrt(trace / 3) of its covariance (mm): large
                       # when the anchor belief is split between branches
                       "position_sigma_mm": f"{self._sigma_mm:.2f}",

@@ -431,3 +431,58 @@ def test_by_default_the_match_runs_on_a_prior_with_view_sets(depth_model):
     assert loc.depth_match is not None and loc.depth_match._FA.shape[-1] == views.num_anchors
     out = loc.step(frames(1)[0])
     assert 0 <= out.anchor < views.num_anchors
+
+
+def _tube_bundle():
+    """fx.make_bundle() with a surface: a tube of 6 mm radius around the Y's trachea."""
+    from dataclasses import replace as dc_replace
+
+    import trimesh
+
+    from gabl_core.prior.build import surface_samples
+    tube = trimesh.creation.cylinder(radius=6.0, segment=[[0, 0, -5], [0, 0, 65]], sections=32)
+    return dc_replace(fx.make_bundle(), **dict(zip(("surface_points", "surface_normals"), surface_samples(tube))))
+
+
+def test_the_wall_alignment_runs_where_the_prior_has_a_surface_and_leaves_the_papers_path_as_it_was(depth_model):
+    """With a surface in the prior (a tube around the Y's trachea) and depth_net.onnx in the folder, each output
+    is the paper's fused pose or the previous output fitted to the wall (which one, and its residual, in the
+    result); the paper's fused pose is the one a Localizer without the alignment outputs, frame by frame; the
+    status says why the alignment is off where it is; reset forgets the tracked pose."""
+    from gabl_core.runtime.wall_align import WallAlignConfig
+    plain_bundle, bundle = fx.make_bundle(), _tube_bundle()
+    # The tiny network's depth is untrained: take every pixel of its 16 x 16 map, however far.
+    wide = WallAlignConfig(stride=1, max_depth_mm=1e3, max_distance_mm=1e3)
+    on = Localizer(depth_model, bundle, depth_match=ANY, wall_align=wide)
+    off = Localizer(depth_model, bundle, depth_match=ANY, wall_align=WallAlignConfig(enabled=False))
+    assert on.wall_align_status().startswith("wall alignment on") and off.wall_tracker is None
+    assert "(disabled)" in off.wall_align_status()
+    assert "gabl prior add-surface" in Localizer(depth_model, plain_bundle, depth_match=ANY).wall_align_status()
+    assert "no depth_net.onnx" in Localizer(fx.export_tiny_model(depth_model.parent / "bare2"), bundle,
+                                            depth_match=ANY).wall_align_status()
+    seen = set()
+    for rgb in frames(8, seed=4):
+        a, b = on.step(rgb), off.step(rgb)
+        assert np.allclose(a.T_fused, b.T_ct_cam) and b.aligned == "off" and np.isnan(b.wall_rms_mm)
+        seen.add(a.aligned)
+        if a.aligned != "off":
+            assert np.isfinite(a.wall_rms_mm) and np.allclose(a.T_ct_cam[:3, :3] @ a.T_ct_cam[:3, :3].T, np.eye(3))
+            assert on.wall_tracker.previous is not None and np.array_equal(on.wall_tracker.previous, a.T_ct_cam)
+    assert seen & {"detect", "previous"}
+    on.reset()
+    assert on.wall_tracker.previous is None
+
+
+def test_evaluate_reports_the_pose_before_the_alignment_where_it_ran(depth_model, tmp_path, capsys):
+    """`gabl evaluate`: an "unaligned" row (the paper's fused pose) beside the output where the alignment ran,
+    none with --no-wall-align; the JSON says whether it was active."""
+    from training.evaluate import main
+    fx.write_case(tmp_path / "set", _tube_bundle(), n=6, size=fx.INPUT)
+    rows = {}
+    for flag in ("--wall-align", "--no-wall-align"):
+        assert main(["--data", str(tmp_path / "set"), "--model", str(depth_model), "--json", flag,
+                     "--wall-max-depth-mm", "1000"]) == 0
+        out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        rows[flag] = ({r["estimate"] for r in out["rows"]}, out["wall_align"]["active"])
+    assert "unaligned" in rows["--wall-align"][0] and rows["--wall-align"][1] is True
+    assert "unaligned" not in rows["--no-wall-align"][0] and rows["--no-wall-align"][1] is False

@@ -130,6 +130,35 @@ def bench_depth(input_size: tuple[int, int], depth_size: tuple[int, int], anchor
             time_call(f"depth match vs K={anchors} anchors at {w}x{h}", lambda: match.scores(log_depth), n)]
 
 
+def bench_wall(n: int = 100) -> list[dict]:
+    """The wall alignment (gabl_core/runtime/wall_align.py) on the bundled demo airway: the exact depth of its
+    prior's anchors, the tracked pose 1 mm off (one fit: a re-detection near it), and also a re-detection 6 mm off
+    (two fits, the most a frame costs)."""
+    from gabl_core.airway.procedural import load_generated
+    from gabl_core.prior.build import surface_samples
+    from gabl_core.prior.bundle import PriorBundle
+    from gabl_core.runtime.wall_align import WallAlign, WallAlignConfig, WallTracker
+    demo = Path(__file__).resolve().parents[1] / "bags" / "demo"
+    bundle, (mesh, _, _) = PriorBundle.load(demo / "prior.npz"), load_generated(demo / "airway")
+    wall = WallAlign(*surface_samples(mesh), bundle.intrinsics)
+    tracker, rng = WallTracker(wall), np.random.default_rng(0)
+    ks = rng.choice(bundle.num_anchors, n + 1)
+
+    def moved(T, mm):
+        T = T.copy()
+        T[:3, 3] += mm * rng.normal(size=3) / np.sqrt(3)
+        return T
+
+    def frame(far: bool):
+        k = int(rng.choice(ks))
+        tracker.previous = moved(bundle.anchor_poses[k], 1.0)
+        tracker.update(moved(bundle.anchor_poses[k], 6.0 if far else 1.0), bundle.anchor_depths[k])
+    c = WallAlignConfig()
+    label = f"wall alignment, stride {c.stride} (~{len(wall._rays)} px), {len(wall.V)} surface points"
+    return [time_call(f"{label}: one fit", lambda: frame(False), n),
+            time_call(f"{label}: two fits", lambda: frame(True), n)]
+
+
 def main(argv: list[str], prog: str = "gabl bench model") -> int:
     d = BenchConf()
     p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
@@ -165,12 +194,13 @@ def main(argv: list[str], prog: str = "gabl bench model") -> int:
     prep = bench_prepare(size("input") or (128, 128))
     match = bench_photometric(size("input") or (128, 128), size("depth") or (64, 64), conf.anchors)
     depth = bench_depth(size("input") or (128, 128), size("depth") or (64, 64), conf.anchors, conf.threads)
+    wall = bench_wall()
     from gabl_core.report import emit, table
     text = table(rows, title=f"frame step, onnxruntime, {conf.threads} threads, batch 1, KV state carried "
                               f"(anchor encoder: K={conf.anchors}, once per patient)")
-    text += "\n\n" + table([prep, match, *depth], title="per frame, beside the model (numpy, one thread, unless said)")
+    text += "\n\n" + table([prep, match, *depth, *wall], title="per frame, beside the model (numpy, one thread, unless said)")
     if rt:
         ok = rt["step_p50_ms"] <= conf.target_ms
         text += f"\n\nrealtime target <= {conf.target_ms:g} ms per frame: p50 {rt['step_p50_ms']:.1f} ms -> {'met' if ok else 'NOT met'}"
-    emit({"conf": asdict(conf), "rows": rows, "prepare": prep, "photometric": match, "depth": depth}, text, a.json)
+    emit({"conf": asdict(conf), "rows": rows, "prepare": prep, "photometric": match, "depth": depth, "wall": wall}, text, a.json)
     return 0

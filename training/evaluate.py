@@ -5,7 +5,8 @@
 
 --data is one case or a folder of cases (docs/architecture.md, "Dataset on disk"). Each case runs
 through the onnxruntime Localizer frame by frame, exactly as the ROS node does (prepare_image ->
-step -> fusion). Rows per case: the fused output, and from the same run the detector alone, the
+step -> fusion -> wall alignment). Rows per case: the output ("fused"), and from the same run the paper's fusion
+output before the wall alignment ("unaligned", where the alignment ran), the detector alone, the
 detector on the model's own argmax anchor ("detect-argmax", the paper's detector: what the anchor filter
 changes; equal to detect with --no-anchor-filter), the tracker alone (the tracker's offsets chained from
 the first detection), and a model-free reference,
@@ -47,15 +48,18 @@ class CaseRun:
     bundle: object            # the case's PriorBundle
     T_oracle: np.ndarray | None = None   # the depth-oracle reference (--oracle)
     depth_active: bool = False           # the depth match ran (the model folder has its network, tau > 0)
+    T_unaligned: np.ndarray | None = None   # the paper's fusion output before the wall alignment (where it ran)
 
 
 def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_frames: int | None = None,
-             oracle: bool = False, anchor_filter=None, photometric=None, roll_filter=None, depth_match=None) -> CaseRun:
+             oracle: bool = False, anchor_filter=None, photometric=None, roll_filter=None, depth_match=None,
+             wall_align=None) -> CaseRun:
     """Run the Localizer over one case's rgb.npy, frame by frame (and, with oracle, the depth-oracle
     reference over its depth.npy)."""
     from gabl_core.prior.bundle import PriorBundle
     from gabl_core.runtime import AnchorFilterConfig, FusionConfig, Localizer, PhotometricConfig, RollFilterConfig, prepare_image
     from gabl_core.runtime.depth_match import DepthMatchConfig
+    from gabl_core.runtime.wall_align import WallAlignConfig
 
     require_case_files(case, CASE_FILES)
     rgb, T_gt = read_frames(case)
@@ -66,9 +70,10 @@ def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_
     bundle = PriorBundle.load(case / "prior.npz")
     loc = Localizer(model, bundle, threads=threads, fusion=fusion or FusionConfig(),
                     anchor_filter=anchor_filter or AnchorFilterConfig(), photometric=photometric or PhotometricConfig(),
-                    roll_filter=roll_filter or RollFilterConfig(), depth_match=depth_match or DepthMatchConfig())
+                    roll_filter=roll_filter or RollFilterConfig(), depth_match=depth_match or DepthMatchConfig(),
+                    wall_align=wall_align or WallAlignConfig())
     n = len(rgb) if max_frames is None else min(len(rgb), max_frames)
-    fused, det, det_model, trk, tracked = [], [], [], [], []
+    fused, det, det_model, trk, tracked, unaligned = [], [], [], [], [], []
     seconds = 0.0
     for i in range(n):
         t0 = time.perf_counter()
@@ -77,13 +82,14 @@ def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_
         # The tracker alone: its offset (T_prev_output^-1 @ T_track) chained onto its own previous pose.
         trk.append(out.T_detect if i == 0 else trk[-1] @ np.linalg.solve(fused[-1], out.T_track))
         fused.append(out.T_ct_cam), det.append(out.T_detect), det_model.append(out.T_detect_model)
+        unaligned.append(out.T_fused)
         tracked.append(out.mode == "track")
     if branch_gt is None:
         branch_gt = bundle.tree.nearest_branch(T_gt[:, :3, 3])
     return CaseRun(case.name, T_gt[:n], np.stack(fused), np.stack(det), np.stack(det_model), np.stack(trk),
                    np.asarray(tracked),
                    np.asarray(branch_gt[:n]), seconds, bundle, _oracle(case, bundle, n) if oracle else None,
-                   loc.depth_match is not None)
+                   loc.depth_match is not None, np.stack(unaligned) if loc.wall_tracker is not None else None)
 
 
 def _oracle(case: Path, bundle, n: int) -> np.ndarray:
@@ -100,10 +106,13 @@ def _oracle(case: Path, bundle, n: int) -> np.ndarray:
 
 
 def estimates(run: CaseRun) -> dict[str, np.ndarray]:
-    """name -> [N, 4, 4] poses: the four of the run, the constant carina reference (and the depth oracle)."""
+    """name -> [N, 4, 4] poses: the four of the run, the constant carina reference (and, where they ran, the
+    fused pose before the wall alignment and the depth oracle)."""
     carina = np.linalg.inv(run.bundle.canonical_from_ct)     # the canonical frame: at the carina, z distal
     out = {"fused": run.T_fused, "detect": run.T_detect, "detect-argmax": run.T_detect_model, "track": run.T_track_only,
            "carina": np.broadcast_to(carina, run.T_gt.shape)}
+    if run.T_unaligned is not None:
+        out["unaligned"] = run.T_unaligned
     if run.T_oracle is not None:
         out["depth-oracle"] = run.T_oracle
     return out
@@ -216,7 +225,9 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     from gabl_core.runtime.fusion import FusionConfig
     from gabl_core.runtime.photometric import PhotometricConfig
     from gabl_core.runtime.roll_filter import RollFilterConfig
+    from gabl_core.runtime.wall_align import WallAlignConfig
     d, df, dp, dr, dd = FusionConfig(), AnchorFilterConfig(), PhotometricConfig(), RollFilterConfig(), DepthMatchConfig()
+    dw = WallAlignConfig()
     p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--data", type=Path, help="a case folder, or a folder of cases (gabl simulate)")
@@ -263,6 +274,14 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
                         f"their distance (default {dd.offset_invariance})")
     p.add_argument("--depth-views-only", action=argparse.BooleanOptionalAction, default=dd.views_only,
                    help=f"depth match: only on priors with view sets (default {dd.views_only})")
+    p.add_argument("--wall-align", action=argparse.BooleanOptionalAction, default=dw.enabled,
+                   help=f"fit the network's depth to the prior's airway wall (wall_align.py; where the model folder has "
+                        f"depth_net.onnx and the prior its surface; default {dw.enabled})")
+    p.add_argument("--wall-margin-mm", type=float, default=dw.switch_margin_mm,
+                   help=f"wall alignment: the fused pose replaces the tracked one where its RMS residual is lower by "
+                        f"this (mm; default {dw.switch_margin_mm})")
+    p.add_argument("--wall-max-depth-mm", type=float, default=dw.max_depth_mm,
+                   help=f"wall alignment: depth beyond this is left out (mm; default {dw.max_depth_mm})")
     p.add_argument("--pose-topic", default="/bronchoscope/pose")
     p.add_argument("--gt-topic", default="/bronchoscope/pose_gt")
     p.add_argument("--prior", type=Path, default=None, help="with --bag: the prior bundle, for branch accuracy")
@@ -301,6 +320,11 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     except ValueError as e:
         raise GablError(str(e), "pass --depth-tau >= 0 (0 turns the depth match off) and "
                         "--depth-offset-invariance in [0, 1]") from None
+    try:
+        wall_align = WallAlignConfig(enabled=a.wall_align, switch_margin_mm=a.wall_margin_mm,
+                                     max_depth_mm=a.wall_max_depth_mm)
+    except ValueError as e:
+        raise GablError(str(e), "pass --wall-margin-mm >= 0 and --wall-max-depth-mm > 0") from None
     if roll_filter.enabled and (depth_match.roll or not (photometric.weight > 0 and photometric.roll)):
         raise GablError("--roll-filter filters the photometric match's roll, which is off here (or replaced by "
                         "--depth-roll)", "drop --no-photometric-roll, --photometric-weight 0 and --depth-roll, or "
@@ -311,7 +335,7 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     runs, rows = [], []
     for case in find_cases(a.data):
         run = run_case(case, a.model, a.threads, fusion, a.frames, a.oracle, anchor_filter, photometric, roll_filter,
-                       depth_match)
+                       depth_match, wall_align)
         runs.append(run)
         rows += case_rows(run)
         if a.plots is not None:
@@ -324,5 +348,6 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
         print(f"plots: {a.plots}/<case>_trajectory.png, <case>_error.png")
     emit({"model": model, "data": str(a.data), "fusion": asdict(fusion), "anchor_filter": asdict(anchor_filter),
           "photometric": asdict(photometric), "roll_filter": asdict(roll_filter), "depth_match": {**asdict(depth_match), "active": bool(runs) and all(r.depth_active for r in runs)},
+          "wall_align": {**asdict(wall_align), "active": bool(runs) and all(r.T_unaligned is not None for r in runs)},
           "rows": rows}, table(rows, title=title, columns=COLUMNS), a.json)
     return 0

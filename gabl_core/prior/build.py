@@ -70,6 +70,23 @@ def render_depths(mesh: trimesh.Trimesh, poses: np.ndarray, intrinsics: Intrinsi
     return out
 
 
+SURFACE_DENSITY_PER_MM2 = 2.0   # the wall alignment fits to the nearest sample's plane: ~0.7 mm apart
+
+
+def surface_samples(mesh: trimesh.Trimesh, density_per_mm2: float = SURFACE_DENSITY_PER_MM2,
+                    seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The airway's surface as the wall alignment reads it (runtime/wall_align.py): points drawn by area
+    (density per mm^2; a mesh's own vertices would leave gaps tens of mm wide on a CAD or procedural mesh's long
+    triangles, and crowd a marching-cubes one), with the vertex normals interpolated at each point (smooth where
+    the triangles are not). Seeded: the same mesh gives the same samples -> (points [P, 3], unit normals [P, 3]),
+    float32."""
+    n = max(1, int(np.ceil(density_per_mm2 * mesh.area)))
+    points, faces, bary = trimesh.sample.sample_surface(mesh, n, return_barycentric=True, seed=seed)
+    normals = np.einsum("nk,nkj->nj", bary, mesh.vertex_normals[mesh.faces[faces]])
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    return points.astype(np.float32), normals.astype(np.float32)
+
+
 def build_prior(airway: Any, conf: PriorConf = PriorConf(), tree: CenterlineTree | None = None,
                 timings: dict[str, float] | None = None, source: dict | None = None) -> PriorBundle:
     """An airway -> its PriorBundle.
@@ -120,6 +137,7 @@ def build_prior(airway: Any, conf: PriorConf = PriorConf(), tree: CenterlineTree
               **(source or {})}
     bundle = PriorBundle(tree=tree, anchor_positions=tree.points[nodes].astype(np.float64), anchor_poses=poses,
                          anchor_roll=roll, anchor_node=nodes, anchor_edges=edges, anchor_depths=depths,
-                         intrinsics=intr, canonical_from_ct=canonical, source=source, view_sets=view_sets)
+                         intrinsics=intr, canonical_from_ct=canonical, source=source, view_sets=view_sets,
+                         **dict(zip(("surface_points", "surface_normals"), surface_samples(mesh))))
     timings["total"] = time.perf_counter() - t0
     return bundle

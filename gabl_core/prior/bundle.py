@@ -46,6 +46,8 @@ class PriorBundle:
     embeddings: dict[str, np.ndarray] = field(default_factory=dict)  # model hash -> [K, d]
     version: int = BUNDLE_VERSION
     view_sets: int = 1
+    surface_points: np.ndarray | None = None    # [P, 3] float32 mm: the airway mesh's vertices (wall alignment)
+    surface_normals: np.ndarray | None = None   # [P, 3] float32: their unit normals (None: a prior built before them)
 
     def __post_init__(self):
         K, V = len(self.anchor_positions), self.view_sets
@@ -53,6 +55,18 @@ class PriorBundle:
             raise BundleError(f"prior bundle has {K} anchors in {V} view sets with {len(self.anchor_edges)} edges, "
                               f"expected a multiple of {V} anchors and one tree ({K // max(V, 1) - 1} edges) per set",
                               "rebuild it with `gabl prior build`")
+        if (self.surface_points is None) != (self.surface_normals is None) or (
+                self.surface_points is not None and (self.surface_points.ndim != 2 or self.surface_points.shape[1] != 3
+                                                     or self.surface_points.shape != self.surface_normals.shape)):
+            raise BundleError("prior bundle's surface points and normals do not match "
+                              f"({None if self.surface_points is None else list(self.surface_points.shape)} and "
+                              f"{None if self.surface_normals is None else list(self.surface_normals.shape)})",
+                              "rebuild it with `gabl prior build`")
+
+    @property
+    def has_surface(self) -> bool:
+        """Whether the bundle holds the airway's surface (priors built before the wall alignment do not)."""
+        return self.surface_points is not None
 
     @property
     def num_anchors(self) -> int:
@@ -100,6 +114,9 @@ class PriorBundle:
                       anchor_edges=self.anchor_edges.astype(np.int64),
                       anchor_depths=self.anchor_depths.astype(np.float32),
                       canonical_from_ct=self.canonical_from_ct.astype(np.float64))
+        if self.has_surface:
+            arrays.update(surface_points=self.surface_points.astype(np.float32),
+                          surface_normals=self.surface_normals.astype(np.float32))
         for i, key in enumerate(sorted(self.embeddings)):
             arrays[f"embedding_{i}"] = self.embeddings[key].astype(np.float32)
         arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
@@ -141,7 +158,8 @@ class PriorBundle:
                    intrinsics=Intrinsics.from_dict(meta["intrinsics"]),
                    canonical_from_ct=arrays["canonical_from_ct"], source=meta["source"],
                    embeddings={k: arrays[f"embedding_{i}"] for i, k in enumerate(meta["embeddings"])},
-                   version=meta["version"])
+                   version=meta["version"], surface_points=arrays.get("surface_points"),
+                   surface_normals=arrays.get("surface_normals"))
 
     def check_compatible(self, depth_size: tuple[int, int], intrinsics: Intrinsics, what: str = "the model") -> None:
         """Raise BundleError unless the anchor depth maps have the size and intrinsics `what` expects."""

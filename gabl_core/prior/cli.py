@@ -1,4 +1,5 @@
-"""`gabl prior build|info|show`: build a prior bundle from an airway, describe it, draw it."""
+"""`gabl prior build|add-surface|info|show`: build a prior bundle from an airway, give an older one the airway's
+surface, describe it, draw it."""
 from __future__ import annotations
 
 import argparse
@@ -83,6 +84,28 @@ def _build(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_surface(args: argparse.Namespace) -> int:
+    from ..airway.io import read_args
+    from .build import surface_samples
+    from .bundle import PriorBundle, mesh_sha256
+
+    path = Path(args.file)
+    bundle = PriorBundle.load(path)
+    airway, _, _ = load_source(args.airway, read_args(args))
+    mesh = getattr(airway, "mesh", airway)
+    sha = getattr(airway, "sha256", None) or mesh_sha256(mesh.vertices, mesh.faces)
+    if sha != bundle.source.get("sha256"):
+        raise GablError(f"{args.airway} is not the airway {path} was built from (mesh sha256 {sha[:16]}…, the "
+                        f"prior's {str(bundle.source.get('sha256'))[:16]}…)",
+                        "pass the airway the prior was built from"
+                        + (f" ({bundle.source['path']})" if bundle.source.get("path") else "")
+                        + " with the same reading options, or rebuild the prior with `gabl prior build`")
+    bundle.surface_points, bundle.surface_normals = surface_samples(mesh)
+    bundle.save(path, overwrite=True)   # atomic: the old file stays whole until the new one is
+    print(f"wrote {path}: surface of {len(bundle.surface_points)} points added")
+    return 0
+
+
 def describe(bundle) -> dict:
     """The facts `gabl prior info` prints, as a JSON-able dict."""
     tree, d = bundle.tree, bundle.anchor_depths
@@ -98,6 +121,7 @@ def describe(bundle) -> dict:
         "intrinsics": bundle.intrinsics.to_dict(),
         "canonical_from_ct": np.round(bundle.canonical_from_ct, 4).tolist(),
         "embeddings": {k: list(v.shape) for k, v in bundle.embeddings.items()},
+        "surface_vertices": None if bundle.surface_points is None else len(bundle.surface_points),
     }
 
 
@@ -120,6 +144,8 @@ def _info(args: argparse.Namespace) -> int:
     print(f"  depth maps  {d['size'][1]}x{d['size'][0]}, {100 * d['hit_share']:.1f}% pixels hit, "
           f"median {d['median_mm']} mm")
     print(f"  intrinsics  {info['intrinsics']}")
+    print(f"  surface     " + (f"{info['surface_vertices']} vertices" if info["surface_vertices"] is not None else
+                                "(none: built before the wall alignment; `gabl prior add-surface` adds it)"))
     print(f"  embeddings  {', '.join(f'{k} {v}' for k, v in info['embeddings'].items()) or '(none cached)'}")
     return 0
 
@@ -157,6 +183,11 @@ def main(argv: list[str], prog: str = "gabl prior") -> int:
     add_read_args(b)
     b.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     b.add_argument("--quiet", action="store_true", help="no progress bars")
+    s = sub.add_parser("add-surface", help="add the airway's surface (for the wall alignment) to a prior built "
+                                           "before it, in place, without rendering again")
+    s.add_argument("file", help="the prior bundle (.npz), rewritten whole")
+    s.add_argument("airway", help="the airway it was built from (as `gabl prior build` took it)")
+    add_read_args(s)
     i = sub.add_parser("info", help="describe a prior bundle")
     i.add_argument("file")
     i.add_argument("--json", action="store_true", help="one JSON object instead of text")
@@ -167,7 +198,7 @@ def main(argv: list[str], prog: str = "gabl prior") -> int:
     s.add_argument("--depths", type=int, default=32, help="anchor depth maps in the grid (1 to 256; default 32)")
     s.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     args = p.parse_args(argv)
-    return {"build": _build, "info": _info, "show": _show}[args.cmd](args)
+    return {"build": _build, "add-surface": _add_surface, "info": _info, "show": _show}[args.cmd](args)
 
 
 if __name__ == "__main__":

@@ -6,7 +6,8 @@ from .fusion import Fusion, FusionConfig
 from .localizer import Localizer, StepResult
 from .photometric import PhotometricConfig, PhotometricMatch
 from .roll_filter import RollFilter, RollFilterConfig
+from .wall_align import WallAlign, WallAlignConfig
 from .preprocess import ImageError, decode_compressed, decode_raw, fov_mask, prepare_image
 
-__all__ = ["AnchorFilter", "AnchorFilterConfig", "CovarianceConfig", "DepthMatch", "DepthMatchConfig", "Fusion", "FusionConfig", "Localizer", "PhotometricConfig", "PhotometricMatch", "RollFilter", "RollFilterConfig", "StepResult", "ImageError", "decode_compressed", "decode_raw",
+__all__ = ["AnchorFilter", "AnchorFilterConfig", "CovarianceConfig", "DepthMatch", "DepthMatchConfig", "Fusion", "FusionConfig", "Localizer", "PhotometricConfig", "PhotometricMatch", "RollFilter", "RollFilterConfig", "StepResult", "WallAlign", "WallAlignConfig", "ImageError", "decode_compressed", "decode_raw",
            "fov_mask", "prepare_image"]

@@ -29,6 +29,7 @@ from .onnx_model import DEPTH_FIX, DEPTH_NET, ModelInfo, load_depth_net, load_mo
 from .photometric import PhotometricConfig, PhotometricMatch, best_roll
 from .preprocess import ImageError, to_model_input
 from .roll_filter import RollFilter, RollFilterConfig
+from .wall_align import WallAlign, WallAlignConfig, WallTracker
 
 
 @dataclass
@@ -48,6 +49,9 @@ class StepResult:
     T_detect_model: np.ndarray   # T_frame[anchor_model] @ fine: the paper's detection (= T_detect with the filter
                                  # and the photometric match off)
     T_track: np.ndarray       # T_prev_output @ track (the detected pose on the first frame after a reset)
+    T_fused: np.ndarray       # the paper's fusion output (T_detect or T_track, by `mode`), before the wall alignment
+    aligned: str              # what T_ct_cam is: "detect" or "previous" (that pose aligned to the wall), "off" (T_fused)
+    wall_rms_mm: float        # the output's RMS point-to-plane residual against the wall (nan: not aligned)
     position: int             # frames seen since reset, as fed to the model
     latency_ms: float         # model + decode + fusion time of this step
 
@@ -60,14 +64,16 @@ class Localizer:
                  fusion: FusionConfig = FusionConfig(), anchor_filter: AnchorFilterConfig = AnchorFilterConfig(),
                  photometric: PhotometricConfig = PhotometricConfig(),
                  roll_filter: RollFilterConfig = RollFilterConfig(), covariance: CovarianceConfig = CovarianceConfig(),
-                 depth_match: DepthMatchConfig = DepthMatchConfig()):
+                 depth_match: DepthMatchConfig = DepthMatchConfig(), wall_align: WallAlignConfig = WallAlignConfig()):
         """model_dir: folder with anchor_encoder.onnx + frame_step.onnx (None: the shipped model);
         anchor_filter: the Bayes filter over the anchor tree (anchor_filter.py; enabled=False: the paper's argmax);
         photometric: the shading-vs-anchor-depth score added to the model's logits (photometric.py);
         roll_filter: the match's roll integrated over frames (roll_filter.py; only with photometric.roll);
         covariance: what the published covariance holds (covariance.py);
         depth_match: the depth network's depth map against the anchors' (depth_match.py; runs where the model
-        folder has depth_net.onnx and tau > 0, and with views_only only on a prior with view sets).
+        folder has depth_net.onnx and tau > 0, and with views_only only on a prior with view sets);
+        wall_align: the network's depth fitted to the airway's wall (wall_align.py; runs where the folder has
+        depth_net.onnx and the prior its surface).
         Raises ModelError (missing / corrupt model) or BundleError (bundle made for another model)."""
         self.anchor_sess, self.frame_sess, self.info = load_model(model_dir, threads)
         info: ModelInfo = self.info
@@ -80,14 +86,23 @@ class Localizer:
         self.photometric = (PhotometricMatch(bundle.anchor_depths, bundle.intrinsics, photometric)
                             if photometric.weight > 0 else None)
         self.depth_config = depth_match   # what was asked (the match runs only where the folder has the network)
-        wanted = depth_match.tau > 0 and (bundle.view_sets > 1 or not depth_match.views_only)
+        self.wall_config = wall_align
+        wanted_align = wall_align.enabled and bundle.has_surface
+        wanted = wanted_align or (depth_match.tau > 0 and (bundle.view_sets > 1 or not depth_match.views_only))
         camera = {"intrinsics": info.intrinsics.to_dict(), "depth_intrinsics": info.depth_intrinsics.to_dict()}
         depth_net = load_depth_net(model_dir, info.input_size, info.depth_size, threads, camera) if wanted else None
         self.depth_sess, self.depth_match = None, None
+        self.wall_tracker = None
         if depth_net is not None:   # the network's encoding of depth (scale, no-hit depth) is the one matched
             self.depth_sess, net = depth_net
-            self.depth_match = DepthMatch(bundle.anchor_depths, bundle.intrinsics,
-                                          replace(depth_match, depth_scale_mm=net.depth_scale_mm, no_hit_mm=net.no_hit_mm))
+            self.depth_scale_mm = net.depth_scale_mm
+            if depth_match.tau > 0 and (bundle.view_sets > 1 or not depth_match.views_only):
+                self.depth_match = DepthMatch(bundle.anchor_depths, bundle.intrinsics,
+                                              replace(depth_match, depth_scale_mm=net.depth_scale_mm,
+                                                      no_hit_mm=net.no_hit_mm))
+            if wanted_align:
+                self.wall_tracker = WallTracker(WallAlign(bundle.surface_points, bundle.surface_normals,
+                                                          bundle.intrinsics, wall_align))
         self.roll_filter = (RollFilter(photometric.angles, roll_filter)
                             if self.photometric is not None and photometric.roll and roll_filter.enabled else None)
         self._branches = {b.id: b for b in bundle.tree.branches}
@@ -109,6 +124,17 @@ class Localizer:
             return ("depth match off: the prior has no view sets (rebuild it with `gabl prior build --views 12x4,24x4`, "
                     "or set depth_match_views_only:=false)")
         return f"depth match off: the model folder has no {DEPTH_NET}"
+
+    def wall_align_status(self) -> str:
+        """Whether the wall alignment runs, and if not, why (for the node's start-up line)."""
+        if self.wall_tracker is not None:
+            return f"wall alignment on (switch margin {self.wall_config.switch_margin_mm:g} mm)"
+        if not self.wall_config.enabled:
+            return "wall alignment off (disabled)"
+        if not self.bundle.has_surface:
+            return ("wall alignment off: the prior has no surface (built before it; add it with "
+                    "`gabl prior add-surface PRIOR AIRWAY`)")
+        return f"wall alignment off: the model folder has no {DEPTH_NET}"
 
     @property
     def input_size(self) -> tuple[int, int]:
@@ -150,6 +176,8 @@ class Localizer:
             self.anchor_filter.reset()
         if self.roll_filter is not None:
             self.roll_filter.reset()
+        if self.wall_tracker is not None:
+            self.wall_tracker.reset()
         self.T_prev: np.ndarray | None = None
         self.cov_prev: np.ndarray | None = None
 
@@ -175,9 +203,10 @@ class Localizer:
                 raise ModelError(f"the depth network ({DEPTH_NET}) returned non-finite depth",
                                  DEPTH_FIX)
         position = self.position
-        # The filter and the fusion move on inside; put them back if the frame fails before its end.
+        # The filters, the fusion and the wall tracker move on inside; put them back if the frame fails before its end.
         saved = (None if self.anchor_filter is None else self.anchor_filter.belief,
                  None if self.roll_filter is None else self.roll_filter.state(),
+                 None if self.wall_tracker is None else self.wall_tracker.previous,
                  self.fusion.threshold_mm, self.fusion.started)
         try:
             return self._decode(out, rgb, position, t0)
@@ -186,7 +215,9 @@ class Localizer:
                 self.anchor_filter.belief = saved[0]
             if self.roll_filter is not None:
                 self.roll_filter.restore(saved[1])
-            self.fusion.threshold_mm, self.fusion.started = saved[2:]
+            if self.wall_tracker is not None:
+                self.wall_tracker.previous = saved[2]
+            self.fusion.threshold_mm, self.fusion.started = saved[3:]
             raise
 
     def _decode(self, out: dict, rgb: np.ndarray, position: int, t0: float) -> StepResult:
@@ -226,8 +257,11 @@ class Localizer:
             T_track = T_detect
         else:
             T_track = self.T_prev @ pose_from_offset_vector(out["track_pose"].reshape(9), info.track_scale_mm)
-        T_out, mode, tau = self.fusion.update(T_detect, None if self.T_prev is None else T_track)
-        # Tracking composes the previous output with an offset: their variances add.
+        T_fused, mode, tau = self.fusion.update(T_detect, None if self.T_prev is None else T_track)
+        T_out, aligned, wall_rms = T_fused, "off", float("nan")
+        if self.wall_tracker is not None:   # the depth fitted to the wall (wall_align.py)
+            depth_mm = self.depth_scale_mm * np.expm1(out["log_depth"][0, 0].astype(np.float64))
+            T_out, wall_rms, aligned = self.wall_tracker.update(T_fused, depth_mm)
         cov = cov_detect if mode == "detect" else self.cov_prev + cov_offset
         branch = int(self.bundle.tree.node_branch[self._nodes.query(T_out[:3, 3])[1]])
         b = self._branches.get(branch)
@@ -236,8 +270,10 @@ class Localizer:
         self.past_key, self.past_value = out["present_key"], out["present_value"]
         self.position += 1
         # cov_prev stays unscaled: the published c (C_prev + Q) is what the calibration measured.
-        self.T_prev, self.cov_prev = T_out.copy(), cov
-        return StepResult(T_ct_cam=T_out, mode=mode, threshold_mm=float(tau),
+        # The paper's fusion goes on from its own output: the wall tracker keeps the aligned one.
+        self.T_prev, self.cov_prev = T_fused.copy(), cov
+        return StepResult(T_ct_cam=T_out, mode=mode, threshold_mm=float(tau), T_fused=T_fused, aligned=aligned,
+                          wall_rms_mm=wall_rms,
                           covariance=scale_blocks(cov, self.covariance.translation_scale,
                                                   self.covariance.rotation_scale), anchor=k,
                           anchor_model=k_model, branch=branch, branch_name=name, T_detect=T_detect,

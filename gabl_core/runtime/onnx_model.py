@@ -21,8 +21,8 @@ ANCHOR_ENCODER = "anchor_encoder.onnx"
 FRAME_STEP = "frame_step.onnx"
 DEPTH_NET = "depth_net.onnx"     # optional: the depth match's network (gabl_core/model/depth_net.py)
 DEPTH_FIX = (f"train one with `gabl train-depth` and put it in with `gabl export --depth OUT/{DEPTH_NET}`, or "
-             f"remove {DEPTH_NET} from the model folder, or turn the match off (the node's depth_match_tau:=0, "
-             "gabl evaluate --depth-tau 0)")
+             f"remove {DEPTH_NET} from the model folder, or turn off what reads it (the node's depth_match_tau:=0 "
+             "and wall_align:=false; gabl evaluate --depth-tau 0 --no-wall-align)")
 DEPTH_CAMERA_KEY = "gabl_depth_camera"   # the depth network's training camera (json of CAMERA_KEYS)
 CAMERA_KEYS = ("intrinsics", "depth_intrinsics")
 REQUIRED_META = ("gabl_version", "preset", "input_size", "depth_size", "intrinsics", "depth_intrinsics",

@@ -1,0 +1,148 @@
+"""Wall alignment: the frame's depth, lifted to 3D, fitted to the CT airway's wall (not in the paper).
+
+The anchors place the scope to within an anchor (or a branch off, when two bronchi look alike); the depth
+network's depth map says much more: where the wall is, in mm, around the camera. Lifted to points in the
+camera frame (z-buffer depth along the optical axis) and put in the CT frame by a pose T, they should lie on
+the airway's surface. Point-to-plane ICP (nearest surface vertex, its normal; damped Gauss-Newton with a Huber
+weight) moves T until they do:
+
+    r_i = n_i . (T p_i - q_i),   min_T  sum_i huber(r_i),   T <- exp(dx) T (about the points' centroid),   dx = -(J^T W J + D)^-1 J^T W r
+
+Per frame the Localizer fits two starting poses and keeps one:
+    fused    the paper's fusion output (detection or tracker), aligned: re-detection
+    previous the previous output, aligned: tracking against the wall (the scope moves ~0.5 mm a frame)
+The previous one is kept unless the fused one fits the wall better by `switch_margin_mm` (RMS residual), so a
+good lock is not given up for a look-alike bronchus, and a wrong start is left as soon as a detection fits.
+A tube's wall does not fix the position along its axis nor the roll about it; the damping D keeps the fit
+where it started in those directions, and the far wall (a bend, a bifurcation) fixes them where it is seen.
+
+Shared by the node and the evaluator through the Localizer. Needs the prior's surface (`gabl prior build`
+writes it) and the depth network (the model folder's depth_net.onnx). Measured in docs/model.md, "Wall
+alignment".
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from ..camera import Intrinsics, fov_radius_map
+
+
+@dataclass(frozen=True)
+class WallAlignConfig:
+    """Numbers of the wall alignment (docs/model.md, "Wall alignment"; chosen on validation airways)."""
+    enabled: bool = True
+    switch_margin_mm: float = 0.3   # the fused pose replaces the tracked one only if its RMS residual is lower by this
+    max_depth_mm: float = 60.0      # depth beyond this is left out: the network's depth is worst far away
+    redetect_beyond_mm: float = 3.0  # a re-detection nearer the previous output than this is not fitted on its own
+                                     # (the two would fit to the same pose; it halves the time on most frames)
+    stride: int = 3                 # every stride-th depth pixel in u and v (64 x 64 -> ~330 points)
+    fov: float = 0.95               # pixels within this fraction of the image's half size (the scope's circle)
+    iterations: int = 6             # Gauss-Newton steps at most (one nearest-vertex query each, ~0.4 ms)
+    tolerance_mm: float = 0.05      # stop when a step moves no point by more than about this
+    huber_mm: float = 1.0           # residuals beyond this weigh as |r| (a wrong depth pixel does not pull)
+    max_distance_mm: float = 8.0    # points farther than this from the surface take no part (another branch)
+    damping_rotation: float = 100.0     # D's rotation entries (mm^2 / rad^2; J^T J's are ~1e4-1e5)
+    damping_translation: float = 0.01   # D's translation entries (J^T J's ~1e2): holds only what the wall leaves free
+    min_points: int = 20            # fewer valid depth points: no alignment this frame
+
+    def __post_init__(self):
+        for name in ("switch_margin_mm", "redetect_beyond_mm", "max_depth_mm", "fov", "tolerance_mm", "huber_mm", "max_distance_mm",
+                     "damping_rotation", "damping_translation"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"WallAlignConfig.{name} must be a finite number >= 0, got {v}")
+        if self.stride < 1 or self.iterations < 1 or self.min_points < 1:
+            raise ValueError(f"WallAlignConfig needs stride, iterations and min_points >= 1; got {self.stride}, "
+                             f"{self.iterations}, {self.min_points}")
+        if self.max_depth_mm <= 0 or self.huber_mm <= 0:
+            raise ValueError(f"WallAlignConfig.max_depth_mm and huber_mm must be > 0, got {self.max_depth_mm}, "
+                             f"{self.huber_mm}")
+
+
+class WallAlign:
+    """Per patient: the surface's KD-tree, once. Per frame: `points(depth)`, then `align(T, points)`. Stateless."""
+
+    def __init__(self, surface_points: np.ndarray, surface_normals: np.ndarray, intrinsics: Intrinsics,
+                 conf: WallAlignConfig = WallAlignConfig()):
+        """surface_points, surface_normals: [P, 3] mm and unit (the prior's); intrinsics: the depth maps' camera."""
+        self.conf = conf
+        self.V = np.asarray(surface_points, np.float64)
+        self.N = np.asarray(surface_normals, np.float64)
+        self.tree = cKDTree(self.V)
+        c = conf.stride
+        v, u = np.mgrid[0:intrinsics.height:c, 0:intrinsics.width:c]
+        keep = fov_radius_map(intrinsics.height, intrinsics.width)[v, u] < conf.fov
+        self._pix = (v[keep], u[keep])
+        self._rays = np.stack([(u[keep] - intrinsics.cx) / intrinsics.fx, (v[keep] - intrinsics.cy) / intrinsics.fy,
+                               np.ones(keep.sum())], 1)                                    # [P, 3], z = 1
+        self._damp = np.diag([conf.damping_rotation] * 3 + [conf.damping_translation] * 3)
+
+    def points(self, depth_mm: np.ndarray) -> np.ndarray:
+        """depth_mm: [h, w] z-buffer depth (mm; <= 0, inf or NaN: none) -> [P, 3] camera points (REP-103 optical)."""
+        d = np.asarray(depth_mm, np.float64)[self._pix]
+        ok = np.isfinite(d) & (d > 0) & (d < self.conf.max_depth_mm)
+        return self._rays[ok] * d[ok, None]
+
+    def align(self, T: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, float]:
+        """T: [4, 4] T_ct_cam; points: [P, 3] camera points -> (the aligned T [4, 4], RMS point-to-plane residual
+        in mm of the points within max_distance_mm, Huber-weighted; inf where too few points take part)."""
+        c = self.conf
+        T = np.array(T, np.float64)
+        if len(points) < c.min_points:
+            return T, np.inf
+        rms = np.inf
+        for _ in range(c.iterations):
+            pw = points @ T[:3, :3].T + T[:3, 3]
+            dist, idx = self.tree.query(pw)
+            n = self.N[idx]
+            r = np.einsum("ij,ij->i", pw - self.V[idx], n)
+            w = np.where(np.abs(r) < c.huber_mm, 1.0, c.huber_mm / np.maximum(np.abs(r), 1e-12)) * (dist < c.max_distance_mm)
+            if w.sum() < c.min_points:
+                return T, np.inf
+            rms = float(np.sqrt((w * r * r).sum() / w.sum()))
+            # Turned about the points' centroid, not the CT origin: rotation and translation stay apart.
+            o = pw.mean(0)
+            J = np.concatenate([np.cross(pw - o, n), n], 1)      # d r / d (omega, v): p -> o + exp(omega)(p - o) + v
+            Jw = J * w[:, None]
+            dx = -np.linalg.solve(Jw.T @ J + self._damp, Jw.T @ r)
+            dR = Rotation.from_rotvec(dx[:3]).as_matrix()
+            T[:3, :3] = dR @ T[:3, :3]
+            T[:3, 3] = dR @ (T[:3, 3] - o) + o + dx[3:]
+            if np.linalg.norm(dx[3:]) + np.linalg.norm(dx[:3]) * np.linalg.norm(pw - o, axis=1).max() < c.tolerance_mm:
+                break
+        return T, rms
+
+
+class WallTracker:
+    """The Localizer's rule over frames: the previous output, aligned, unless the aligned re-detection (the
+    paper's fused pose; fitted only where it is `redetect_beyond_mm` or more from the previous output) fits the
+    wall better by `switch_margin_mm`. `update` once per frame, `reset` at a new
+    video. State: the previous output, nothing else (the paper's fusion keeps its own)."""
+
+    def __init__(self, align: WallAlign):
+        self.wall = align
+        self.reset()
+
+    def reset(self) -> None:
+        self.previous: np.ndarray | None = None   # [4, 4] the last output
+
+    def update(self, T_redetect: np.ndarray, depth_mm: np.ndarray) -> tuple[np.ndarray, float, str]:
+        """T_redetect: [4, 4] this frame's re-detection; depth_mm: [h, w] -> (T_out [4, 4], its RMS residual mm,
+        "detect" | "previous" | "off"). "off": too few depth points; T_out is T_redetect as given and the
+        state does not move (the next frame tracks from the last aligned output)."""
+        pts, c = self.wall.points(depth_mm), self.wall.conf
+        near = self.previous is not None and (
+            np.linalg.norm(T_redetect[:3, 3] - self.previous[:3, 3]) < c.redetect_beyond_mm)
+        T, rms, which = (None, np.inf, "detect") if near else (*self.wall.align(T_redetect, pts), "detect")
+        if self.previous is not None:
+            T_kept, rms_kept = self.wall.align(self.previous, pts)
+            if not rms < rms_kept - c.switch_margin_mm:   # kept unless the re-detection fits better
+                T, rms, which = T_kept, rms_kept, "previous"
+        if not np.isfinite(rms):
+            return np.array(T_redetect, np.float64), float("nan"), "off"
+        self.previous = T
+        return T, rms, which

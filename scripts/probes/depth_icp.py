@@ -1,0 +1,110 @@
+"""Probe: wall-alignment rules (gabl_core/runtime/wall_align.py) replayed on the shipped runtime's poses.
+
+    python scripts/probes/depth_icp.py CASE [CASE...] [--frames N] [--cache DIR]
+
+For each case (a `gabl simulate` folder with airway.ply and a prior with view sets): the shipped runtime without
+the wall alignment (fused and detected pose per frame) and the depth network's depth, cached in DIR. Then rules
+that choose, per frame, between the previous output and a re-detection, each aligned to the wall (airway.ply's
+vertices and normals), replayed on the cached poses. "trackgt" starts at the true first pose and only tracks
+(what the alignment does from a known start); "exact-" rules use the simulator's depth. Prints the translation
+error (mean, SR-10, SR-5) per rule and case, and pooled.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from gabl_core.prior.bundle import PriorBundle  # noqa: E402
+from gabl_core.prior.build import surface_samples  # noqa: E402
+from gabl_core.runtime.wall_align import WallAlign, WallAlignConfig, WallTracker  # noqa: E402
+
+
+def cached_run(case: Path, frames: int | None, cache: Path) -> dict:
+    f = cache / f"{case.parent.name}_{case.name}_{frames}.npz"
+    if f.is_file():
+        return dict(np.load(f))
+    from training.evaluate import run_case
+    from scripts.probes.depth_gate import Network
+    run = run_case(case, None, max_frames=frames, wall_align=WallAlignConfig(enabled=False))
+    n = len(run.T_gt)
+    net = Network(Path("gabl_core/models/realtime"), case)
+    d = dict(T_gt=run.T_gt, T_fused=run.T_fused, T_detect=run.T_detect,
+             net=net.conf.depth_scale_mm * np.expm1(net(np.load(case / "rgb.npy", mmap_mode="r")[:n])),
+             exact=np.load(case / "depth.npy")[:n].astype(np.float32))
+    cache.mkdir(parents=True, exist_ok=True)
+    np.savez(f, **d)
+    return d
+
+
+def replay(wall: WallAlign, depth: np.ndarray, redetect: np.ndarray) -> np.ndarray:
+    """The Localizer's rule (WallTracker) over a case: [N, 4, 4] outputs."""
+    tracker = WallTracker(wall)
+    return np.stack([tracker.update(T, D)[0] for T, D in zip(redetect, depth)])
+
+
+def track_only(wa, depth, start):
+    out = [start]
+    for i in range(1, len(depth)):
+        out.append(wa.align(out[-1], wa.points(depth[i]))[0])
+    return np.stack(out)
+
+
+def variants(text: str) -> dict[str, WallAlignConfig]:
+    """'margin=0.1,0.3;stride=2' -> one WallAlignConfig per value, each one change from the defaults."""
+    out = {"default": WallAlignConfig()}
+    for part in filter(None, text.split(";")):
+        name, _, values = part.partition("=")
+        for v in values.split(","):
+            field = {"margin": "switch_margin_mm", "beyond": "redetect_beyond_mm", "depth": "max_depth_mm"}.get(name, name)
+            cast = type(getattr(WallAlignConfig(), field))
+            out[f"{name}={v}"] = replace(WallAlignConfig(), **{field: cast(float(v))})
+    return out
+
+
+def main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("cases", nargs="+", type=Path)
+    p.add_argument("--frames", type=int, default=None)
+    p.add_argument("--cache", type=Path, default=Path("/tmp/depth_icp_cache"))
+    p.add_argument("--vary", default="", help="e.g. 'margin=0,0.1;stride=2': WallAlignConfig fields, one at a time")
+    p.add_argument("--source", default="fused", choices=("fused", "detect"), help="the re-detection (default fused)")
+    p.add_argument("--exact", action="store_true", help="also the rules on the simulator's exact depth")
+    a = p.parse_args(argv)
+    confs = variants(a.vary)
+    pooled: dict[str, list] = {}
+    for case in a.cases:
+        b = PriorBundle.load(case / "prior.npz")
+        surface = surface_samples(trimesh.load(case / "airway.ply", process=False))
+        d = cached_run(case, a.frames, a.cache)
+        res = {"unaligned": (d["T_fused"], 0.0)}
+        for depth in ["net"] + ["exact"] * a.exact:
+            for name, conf in confs.items():
+                wall = WallAlign(*surface, b.intrinsics, conf)
+                t0 = time.perf_counter()
+                T = replay(wall, d[depth], d["T_" + a.source])
+                res[f"{depth}-{name}"] = (T, (time.perf_counter() - t0) / len(T))
+            res[f"{depth}-trackgt"] = (track_only(WallAlign(*surface, b.intrinsics), d[depth], d["T_gt"][0]), 0.0)
+        row = []
+        for name, (T, sec) in res.items():
+            e = np.linalg.norm(T[:, :3, 3] - d["T_gt"][:, :3, 3], axis=1)
+            pooled.setdefault(name, []).append(e)
+            row.append(f"  {name:22s} {e.mean():6.2f} mm  SR-10 {100 * (e < 10).mean():5.1f}%  SR-5 "
+                       f"{100 * (e < 5).mean():5.1f}%  {1e3 * sec:4.1f} ms/frame")
+        print(case, *row, sep="\n", flush=True)
+    print(f"pooled over {len(a.cases)} cases")
+    for k, v in pooled.items():
+        e = np.concatenate(v)
+        print(f"  {k:22s} {e.mean():6.2f} mm  SR-10 {100 * (e < 10).mean():5.1f}%  SR-5 {100 * (e < 5).mean():5.1f}%")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

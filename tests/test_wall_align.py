@@ -1,0 +1,165 @@
+"""The wall alignment (gabl_core/runtime/wall_align.py): the frame's depth fitted to the airway's wall, the
+rule that keeps or replaces the tracked pose, the prior's surface and `gabl prior add-surface`."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from gabl_core.errors import BundleError, GablError
+from gabl_core.prior.bundle import PriorBundle
+from gabl_core.runtime.wall_align import WallAlign, WallAlignConfig, WallTracker
+
+
+def _wall(y_prior, **conf):
+    """The Y airway's surface as `gabl prior build` samples it (its tubes' triangles are 60 mm long: their
+    vertices alone would leave the wall between them empty)."""
+    from gabl_core.prior.build import surface_samples
+    mesh, bundle = y_prior
+    return WallAlign(*surface_samples(mesh), bundle.intrinsics, WallAlignConfig(**conf))
+
+
+def _moved(T, shift_cam_mm, tilt_deg, axis=(1.0, 0.0, 0.0)):
+    """T moved by shift_cam_mm (in its own camera frame) and turned by tilt_deg about a camera axis."""
+    M = np.eye(4)
+    M[:3, :3] = Rotation.from_rotvec(np.radians(tilt_deg) * np.asarray(axis)).as_matrix()
+    M[:3, 3] = shift_cam_mm
+    return T @ M
+
+
+def _anchor_near(bundle, z_mm):
+    """The index of the anchor whose camera centre is nearest the trachea point at height z_mm."""
+    return int(np.argmin(np.linalg.norm(bundle.anchor_positions - [0.0, 0.0, z_mm], axis=1)))
+
+
+def test_exact_depth_brings_a_moved_pose_back_to_the_wall(y_prior):
+    """An anchor's own rendered depth, its pose moved 1.5 mm sideways and tilted 4 deg: the fit returns to
+    within 0.1 mm across the trachea and 0.3 deg of it, and within 0.5 mm along it (only the carina ahead fixes
+    that), the residual near 0; the true pose is a fixed point."""
+    _, bundle = y_prior
+    wall = _wall(y_prior)
+    k = _anchor_near(bundle, 55.0)   # in the trachea, the carina ahead
+    T_true, pts = bundle.anchor_poses[k], wall.points(bundle.anchor_depths[k])
+    assert len(pts) > 300
+    T0 = _moved(T_true, [1.5, -0.8, 0.0], 4.0)
+    T, rms = wall.align(T0, pts)
+    err = T[:3, 3] - T_true[:3, 3]   # the trachea runs along z
+    assert np.linalg.norm(err[:2]) < 0.1 and abs(err[2]) < 0.5
+    assert np.degrees(np.arccos(min(1.0, T[:3, 2] @ T_true[:3, 2]))) < 0.3   # the optical axis (the roll is free)
+    assert rms < 0.2
+    T_fix, rms_fix = wall.align(T_true, pts)
+    assert np.linalg.norm(T_fix[:3, 3] - T_true[:3, 3]) < 0.1 and rms_fix < 0.2
+
+
+def _in_bronchus(bundle):
+    """An anchor's pose in the right main bronchus (5.5 mm radius against the trachea's 8)."""
+    return bundle.anchor_poses[int(np.argmin(np.linalg.norm(bundle.anchor_positions - [-15.0, 0.0, 26.0], axis=1)))]
+
+
+def test_the_fit_of_the_right_pose_beats_a_wrong_one(y_prior):
+    """The trachea's depth fitted from its pose and from a pose in a main bronchus (a narrower tube): the true
+    one's residual is lower, which is what the tracker's rule compares. (From 6 mm along the trachea the fit
+    slides back to the true pose: the carina ahead fixes it.)"""
+    _, bundle = y_prior
+    wall = _wall(y_prior)
+    k = _anchor_near(bundle, 55.0)
+    pts = wall.points(bundle.anchor_depths[k])
+    _, rms_true = wall.align(bundle.anchor_poses[k], pts)
+    T_slid, rms_slid = wall.align(_moved(bundle.anchor_poses[k], [0.0, 0.0, 6.0], 0.0), pts)
+    assert np.linalg.norm(T_slid[:3, 3] - bundle.anchor_poses[k][:3, 3]) < 0.5 and rms_slid < rms_true + 0.15
+    _, rms_wrong = wall.align(_in_bronchus(bundle), pts)
+    assert rms_true < 0.2 and rms_wrong > rms_true + 0.5
+
+
+def test_too_few_points_leave_the_pose_and_say_so(y_prior):
+    _, bundle = y_prior
+    wall = _wall(y_prior, max_depth_mm=0.5)   # nothing that near
+    T0 = bundle.anchor_poses[0]
+    pts = wall.points(bundle.anchor_depths[0])
+    T, rms = wall.align(T0, pts)
+    assert len(pts) < 20 and np.isinf(rms) and np.array_equal(T, T0)
+    tracker = WallTracker(wall)
+    T_out, rms_out, which = tracker.update(T0, bundle.anchor_depths[0])
+    assert which == "off" and np.isnan(rms_out) and np.array_equal(T_out, T0) and tracker.previous is None
+
+
+def test_no_hit_and_bad_depth_are_left_out(y_prior):
+    _, bundle = y_prior
+    wall = _wall(y_prior)
+    d = bundle.anchor_depths[0].astype(np.float64)
+    n = len(wall.points(d))
+    d[:8] = np.nan
+    d[8:16] = 0.0
+    d[16:24] = np.inf
+    assert 0 < len(wall.points(d)) < n and np.all(np.isfinite(wall.points(d)))
+
+
+def test_the_tracker_keeps_its_lock_unless_the_redetection_fits_better_by_the_margin(y_prior):
+    """First frame: the re-detection, aligned. Then a re-detection in a main bronchus (a worse fit) is refused
+    and the previous pose is tracked; one that fits as well is refused with a margin; a lock in the bronchus
+    is left for a re-detection that fits better, even without a margin."""
+    _, bundle = y_prior
+    k = _anchor_near(bundle, 55.0)
+    T_true, depth = bundle.anchor_poses[k], bundle.anchor_depths[k]
+    tracker = WallTracker(_wall(y_prior, switch_margin_mm=0.3))
+    T, rms, which = tracker.update(_moved(T_true, [1.0, 0.0, 0.0], 2.0), depth)
+    assert which == "detect" and np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.1
+    T, rms, which = tracker.update(_in_bronchus(bundle), depth)
+    assert which == "previous" and np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.1
+    T, _, which = tracker.update(_moved(T_true, [0.3, 0.0, 0.0], 0.0), depth)
+    assert which == "previous"
+    free = WallTracker(_wall(y_prior, switch_margin_mm=0.0))
+    free.update(_in_bronchus(bundle), depth)   # locked in the wrong tube
+    T, _, which = free.update(T_true, depth)
+    assert which == "detect" and np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.1
+    tracker.reset()
+    assert tracker.previous is None
+
+
+def test_the_config_refuses_bad_numbers():
+    for bad in ({"switch_margin_mm": -1.0}, {"max_depth_mm": 0.0}, {"stride": 0}, {"huber_mm": float("nan")},
+                {"iterations": 0}):
+        with pytest.raises(ValueError, match="WallAlignConfig"):
+            WallAlignConfig(**bad)
+
+
+def test_the_surface_round_trips_and_old_priors_have_none(y_prior, tmp_path):
+    mesh, bundle = y_prior
+    assert not bundle.has_surface
+    old = bundle.save(tmp_path / "old.npz")
+    assert not PriorBundle.load(old).has_surface
+    bundle_s = replace(bundle, surface_points=np.asarray(mesh.vertices, np.float32),
+                       surface_normals=np.asarray(mesh.vertex_normals, np.float32))
+    loaded = PriorBundle.load(bundle_s.save(tmp_path / "new.npz"))
+    assert loaded.has_surface and np.array_equal(loaded.surface_points, np.asarray(mesh.vertices, np.float32))
+    with pytest.raises(BundleError, match="surface points and normals"):
+        replace(bundle, surface_points=np.zeros((5, 3), np.float32))
+    with pytest.raises(BundleError, match="surface points and normals"):
+        replace(bundle, surface_points=np.zeros((5, 3), np.float32), surface_normals=np.zeros((4, 3), np.float32))
+
+
+def test_add_surface_writes_the_airways_surface_and_refuses_another_airway(y_prior, tmp_path):
+    """`gabl prior add-surface PRIOR AIRWAY`: the mesh the prior was built from (by its hash) is added in place;
+    another airway is refused with the fix, and the prior is left as it was."""
+    import trimesh
+
+    from gabl_core.prior.bundle import mesh_sha256
+    from gabl_core.prior.cli import main
+    mesh, bundle = y_prior
+    ply = tmp_path / "airway.ply"
+    mesh.export(ply)
+    loaded = trimesh.load(ply, process=False)
+    prior = replace(bundle, source={**bundle.source, "sha256": mesh_sha256(loaded.vertices, loaded.faces)})
+    path = prior.save(tmp_path / "prior.npz")
+    other = tmp_path / "other.ply"
+    mesh.copy().apply_translation([0.0, 0.0, 1.0]).export(other)
+    before = path.read_bytes()
+    with pytest.raises(GablError, match="is not the airway") as e:
+        main(["add-surface", str(path), str(other)])
+    assert "gabl prior build" in e.value.fix and path.read_bytes() == before
+    assert main(["add-surface", str(path), str(ply)]) == 0
+    got = PriorBundle.load(path)
+    assert got.has_surface and len(got.surface_points) == int(np.ceil(2.0 * loaded.area))   # 2 per mm^2
+    assert np.array_equal(got.anchor_depths, bundle.anchor_depths)
