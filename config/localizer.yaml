@@ -65,7 +65,7 @@
     # wall alignment: the re-detected pose replaces the tracked one where its RMS residual is lower by this (mm) [0.0, 100.0]
     wall_align_switch_margin_mm: 0.3
     # wall alignment: depth beyond this is left out (mm) [1.0, 1000.0]
-    wall_align_max_depth_mm: 60.0
+    wall_align_max_depth_mm: 100.0
     # onnxruntime intra-op threads [1, 64]
     threads: 2
     # image subscription reliability: best_effort (sensor data) or reliable

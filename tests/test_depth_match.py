@@ -475,7 +475,8 @@ def test_the_wall_alignment_runs_where_the_prior_has_a_surface_and_leaves_the_pa
 
 def test_evaluate_reports_the_pose_before_the_alignment_where_it_ran(depth_model, tmp_path, capsys):
     """`gabl evaluate`: an "unaligned" row (the paper's fused pose) beside the output where the alignment ran,
-    none with --no-wall-align; the JSON says whether it was active."""
+    none with --no-wall-align; the JSON says whether it was active. The paper's rows (unaligned = fused without
+    the alignment, detect, track) are the same either way."""
     from training.evaluate import main
     fx.write_case(tmp_path / "set", _tube_bundle(), n=6, size=fx.INPUT)
     rows = {}
@@ -483,6 +484,10 @@ def test_evaluate_reports_the_pose_before_the_alignment_where_it_ran(depth_model
         assert main(["--data", str(tmp_path / "set"), "--model", str(depth_model), "--json", flag,
                      "--wall-max-depth-mm", "1000"]) == 0
         out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-        rows[flag] = ({r["estimate"] for r in out["rows"]}, out["wall_align"]["active"])
+        rows[flag] = ({r["estimate"] for r in out["rows"]}, out["wall_align"]["active"],
+                      {r["estimate"]: r["ATE_trans"] for r in out["rows"] if r["case"] == "mean"})
     assert "unaligned" in rows["--wall-align"][0] and rows["--wall-align"][1] is True
     assert "unaligned" not in rows["--no-wall-align"][0] and rows["--no-wall-align"][1] is False
+    on, off = rows["--wall-align"][2], rows["--no-wall-align"][2]
+    assert on["unaligned"] == pytest.approx(off["fused"]) and on["track"] == pytest.approx(off["track"])
+    assert on["detect"] == pytest.approx(off["detect"])

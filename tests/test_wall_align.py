@@ -163,3 +163,14 @@ def test_add_surface_writes_the_airways_surface_and_refuses_another_airway(y_pri
     got = PriorBundle.load(path)
     assert got.has_surface and len(got.surface_points) == int(np.ceil(2.0 * loaded.area))   # 2 per mm^2
     assert np.array_equal(got.anchor_depths, bundle.anchor_depths)
+    with pytest.raises(GablError, match="does not record the file"):   # no AIRWAY, none recorded
+        main(["add-surface", str(path)])
+    recorded = replace(prior, source={**prior.source, "path": str(ply)}).save(tmp_path / "recorded.npz")
+    assert main(["add-surface", str(recorded)]) == 0 and PriorBundle.load(recorded).has_surface
+
+
+def test_bench_model_times_the_alignment_on_the_demo_airway():
+    from training.bench_model import bench_wall
+    rows = bench_wall(n=3)
+    assert [r["step"].rsplit(": ", 1)[1] for r in rows] == ["one fit", "two fits"]
+    assert all(r["p50_ms"] > 0 and r["p99_ms"] >= r["p50_ms"] for r in rows)

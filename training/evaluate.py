@@ -80,7 +80,9 @@ def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_
         out = loc.step(prepare_image(np.asarray(rgb[i]), loc.input_size))
         seconds += time.perf_counter() - t0
         # The tracker alone: its offset (T_prev_output^-1 @ T_track) chained onto its own previous pose.
-        trk.append(out.T_detect if i == 0 else trk[-1] @ np.linalg.solve(fused[-1], out.T_track))
+        # (T_track is the paper's fused pose before it moved on, T_fused; the output differs where the wall
+        # alignment ran.)
+        trk.append(out.T_detect if i == 0 else trk[-1] @ np.linalg.solve(unaligned[-1], out.T_track))
         fused.append(out.T_ct_cam), det.append(out.T_detect), det_model.append(out.T_detect_model)
         unaligned.append(out.T_fused)
         tracked.append(out.mode == "track")

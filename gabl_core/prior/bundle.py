@@ -2,7 +2,9 @@
 
 Loadable without torch. Holds the centerline tree, the K anchors (positions, 4x4 poses T_ct_cam,
 roll, tree adjacency), the K anchor depth maps (mm, 0 where no surface is hit), the intrinsics they
-were rendered with, the canonical airway frame, and optional anchor embeddings cached per model hash.
+were rendered with, the canonical airway frame, optional anchor embeddings cached per model hash, and the
+airway's surface (points and normals, for the wall alignment; a bundle made before it has none and still loads,
+in the same version: `gabl prior add-surface` gives it one).
 """
 from __future__ import annotations
 

@@ -91,6 +91,11 @@ def _add_surface(args: argparse.Namespace) -> int:
 
     path = Path(args.file)
     bundle = PriorBundle.load(path)
+    if args.airway is None:
+        if not bundle.source.get("path"):
+            raise GablError(f"{path} does not record the file it was built from",
+                            "pass the airway: `gabl prior add-surface PRIOR AIRWAY`")
+        args.airway = bundle.source["path"]
     airway, _, _ = load_source(args.airway, read_args(args))
     mesh = getattr(airway, "mesh", airway)
     sha = getattr(airway, "sha256", None) or mesh_sha256(mesh.vertices, mesh.faces)
@@ -186,7 +191,9 @@ def main(argv: list[str], prog: str = "gabl prior") -> int:
     s = sub.add_parser("add-surface", help="add the airway's surface (for the wall alignment) to a prior built "
                                            "before it, in place, without rendering again")
     s.add_argument("file", help="the prior bundle (.npz), rewritten whole")
-    s.add_argument("airway", help="the airway it was built from (as `gabl prior build` took it)")
+    s.add_argument("airway", nargs="?", default=None,
+                   help="the airway it was built from, as `gabl prior build` took it (default: the file the prior "
+                        "records, if it was built from a file)")
     add_read_args(s)
     i = sub.add_parser("info", help="describe a prior bundle")
     i.add_argument("file")

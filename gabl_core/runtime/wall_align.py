@@ -35,8 +35,10 @@ from ..camera import Intrinsics, fov_radius_map
 class WallAlignConfig:
     """Numbers of the wall alignment (docs/model.md, "Wall alignment"; chosen on validation airways)."""
     enabled: bool = True
-    switch_margin_mm: float = 0.3   # the fused pose replaces the tracked one only if its RMS residual is lower by this
-    max_depth_mm: float = 60.0      # depth beyond this is left out: the network's depth is worst far away
+    switch_margin_mm: float = 0.3   # the fused pose replaces the tracked one only if its RMS residual is lower by
+                                    # this (val3 + val4: 0.3 7.41 mm, 0.2 7.68, 0.1 8.25, 0.5 8.92, 0 11.37)
+    max_depth_mm: float = 100.0     # depth beyond this is left out (no hit reads 200 mm; chosen on val3 + val4:
+                                    # 100 7.27 mm, 60 7.41, 40 7.78; docs/results/selection_val2.md, rule 28)
     redetect_beyond_mm: float = 3.0  # a re-detection nearer the previous output than this is not fitted on its own
                                      # (the two would fit to the same pose; it halves the time on most frames)
     stride: int = 3                 # every stride-th depth pixel in u and v (64 x 64 -> ~330 points)
@@ -95,25 +97,33 @@ class WallAlign:
         if len(points) < c.min_points:
             return T, np.inf
         rms = np.inf
+        R, t = T[:3, :3].copy(), T[:3, 3].copy()
         for _ in range(c.iterations):
-            pw = points @ T[:3, :3].T + T[:3, 3]
+            pw = points @ R.T + t
             dist, idx = self.tree.query(pw)
             n = self.N[idx]
-            r = np.einsum("ij,ij->i", pw - self.V[idx], n)
-            w = np.where(np.abs(r) < c.huber_mm, 1.0, c.huber_mm / np.maximum(np.abs(r), 1e-12)) * (dist < c.max_distance_mm)
-            if w.sum() < c.min_points:
+            r = ((pw - self.V[idx]) * n).sum(1)
+            a = np.abs(r)
+            w = np.where(a < c.huber_mm, 1.0, c.huber_mm / np.maximum(a, 1e-12)) * (dist < c.max_distance_mm)
+            sw = w.sum()
+            if sw < c.min_points:
                 return T, np.inf
-            rms = float(np.sqrt((w * r * r).sum() / w.sum()))
+            rms = float(np.sqrt((w * r * r).sum() / sw))
             # Turned about the points' centroid, not the CT origin: rotation and translation stay apart.
             o = pw.mean(0)
-            J = np.concatenate([np.cross(pw - o, n), n], 1)      # d r / d (omega, v): p -> o + exp(omega)(p - o) + v
+            q = pw - o
+            J = np.empty((len(q), 6))                          # d r / d (omega, v): p -> o + exp(omega)(p - o) + v
+            J[:, 0] = q[:, 1] * n[:, 2] - q[:, 2] * n[:, 1]   # (p - o) x n, written out (np.cross is slow on small arrays)
+            J[:, 1] = q[:, 2] * n[:, 0] - q[:, 0] * n[:, 2]
+            J[:, 2] = q[:, 0] * n[:, 1] - q[:, 1] * n[:, 0]
+            J[:, 3:] = n
             Jw = J * w[:, None]
             dx = -np.linalg.solve(Jw.T @ J + self._damp, Jw.T @ r)
             dR = Rotation.from_rotvec(dx[:3]).as_matrix()
-            T[:3, :3] = dR @ T[:3, :3]
-            T[:3, 3] = dR @ (T[:3, 3] - o) + o + dx[3:]
-            if np.linalg.norm(dx[3:]) + np.linalg.norm(dx[:3]) * np.linalg.norm(pw - o, axis=1).max() < c.tolerance_mm:
+            R, t = dR @ R, dR @ (t - o) + o + dx[3:]
+            if np.linalg.norm(dx[3:]) + np.linalg.norm(dx[:3]) * np.sqrt((q * q).sum(1).max()) < c.tolerance_mm:
                 break
+        T[:3, :3], T[:3, 3] = R, t
         return T, rms
 
 
