@@ -174,3 +174,20 @@ def test_bench_model_times_the_alignment_on_the_demo_airway():
     rows = bench_wall(n=3)
     assert [r["step"].rsplit(": ", 1)[1] for r in rows] == ["one fit", "two fits"]
     assert all(r["p50_ms"] > 0 and r["p99_ms"] >= r["p50_ms"] for r in rows)
+
+
+def test_the_detection_pull_moves_the_fit_only_where_the_wall_leaves_it_free(y_prior):
+    """Only the wall within 30 mm seen (a straight stretch of trachea, the carina out of view): started 3 mm along
+    the axis, the fit stays there without the pull, and with it moves most of the way to the centre it is pulled
+    to; across the trachea the wall holds it against a pull to a centre 2 mm off."""
+    _, bundle = y_prior
+    k = _anchor_near(bundle, 85.0)
+    T_true = bundle.anchor_poses[k]
+    free, pulled = _wall(y_prior, max_depth_mm=30.0), _wall(y_prior, max_depth_mm=30.0, detection_pull=5.0)
+    pts = free.points(bundle.anchor_depths[k])
+    T0 = _moved(T_true, [0.0, 0.0, 3.0], 0.0)    # the camera looks down the trachea, along -z
+    T_free, _ = free.align(T0, pts, T_true[:3, 3])
+    T_pulled, _ = pulled.align(T0, pts, T_true[:3, 3])
+    assert abs(T_free[2, 3] - T0[2, 3]) < 0.2 and abs(T_pulled[2, 3] - T_true[2, 3]) < 1.0
+    T_side, _ = pulled.align(T_true, pts, T_true[:3, 3] + [2.0, 0.0, 0.0])
+    assert np.linalg.norm(T_side[:2, 3] - T_true[:2, 3]) < 0.3

@@ -50,10 +50,13 @@ class WallAlignConfig:
     damping_rotation: float = 100.0     # D's rotation entries (mm^2 / rad^2; J^T J's are ~1e4-1e5)
     damping_translation: float = 0.01   # D's translation entries (J^T J's ~1e2): holds only what the wall leaves free
     min_points: int = 20            # fewer valid depth points: no alignment this frame
+    detection_pull: float = 0.0     # weight (as of that many points) of the squared distance from the fit's camera
+                                    # centre to the re-detection's: where the wall leaves the position free (along
+                                    # a smooth tube) it follows the detections instead of staying put (0: off)
 
     def __post_init__(self):
         for name in ("switch_margin_mm", "redetect_beyond_mm", "max_depth_mm", "fov", "tolerance_mm", "huber_mm", "max_distance_mm",
-                     "damping_rotation", "damping_translation"):
+                     "damping_rotation", "damping_translation", "detection_pull"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"WallAlignConfig.{name} must be a finite number >= 0, got {v}")
@@ -89,9 +92,10 @@ class WallAlign:
         ok = np.isfinite(d) & (d > 0) & (d < self.conf.max_depth_mm)
         return self._rays[ok] * d[ok, None]
 
-    def align(self, T: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, float]:
-        """T: [4, 4] T_ct_cam; points: [P, 3] camera points -> (the aligned T [4, 4], RMS point-to-plane residual
-        in mm of the points within max_distance_mm, Huber-weighted; inf where too few points take part)."""
+    def align(self, T: np.ndarray, points: np.ndarray, toward: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+        """T: [4, 4] T_ct_cam; points: [P, 3] camera points; toward: [3] mm, the centre the fit is pulled to with
+        `detection_pull` (None: none) -> (the aligned T [4, 4], RMS point-to-plane residual in mm of the points
+        within max_distance_mm, Huber-weighted, without the pull; inf where too few points take part)."""
         c = self.conf
         T = np.array(T, np.float64)
         if len(points) < c.min_points:
@@ -118,7 +122,11 @@ class WallAlign:
             J[:, 2] = q[:, 0] * n[:, 1] - q[:, 1] * n[:, 0]
             J[:, 3:] = n
             Jw = J * w[:, None]
-            dx = -np.linalg.solve(Jw.T @ J + self._damp, Jw.T @ r)
+            H, g = Jw.T @ J + self._damp, Jw.T @ r
+            if toward is not None and c.detection_pull > 0:   # + pull |t + v - toward|^2 (v: the step's translation)
+                H[3:, 3:] += c.detection_pull * np.eye(3)
+                g[3:] += c.detection_pull * (t - toward)
+            dx = -np.linalg.solve(H, g)
             dR = Rotation.from_rotvec(dx[:3]).as_matrix()
             R, t = dR @ R, dR @ (t - o) + o + dx[3:]
             if np.linalg.norm(dx[3:]) + np.linalg.norm(dx[:3]) * np.sqrt((q * q).sum(1).max()) < c.tolerance_mm:
@@ -147,9 +155,10 @@ class WallTracker:
         pts, c = self.wall.points(depth_mm), self.wall.conf
         near = self.previous is not None and (
             np.linalg.norm(T_redetect[:3, 3] - self.previous[:3, 3]) < c.redetect_beyond_mm)
-        T, rms, which = (None, np.inf, "detect") if near else (*self.wall.align(T_redetect, pts), "detect")
+        toward = np.asarray(T_redetect, np.float64)[:3, 3]
+        T, rms, which = (None, np.inf, "detect") if near else (*self.wall.align(T_redetect, pts, toward), "detect")
         if self.previous is not None:
-            T_kept, rms_kept = self.wall.align(self.previous, pts)
+            T_kept, rms_kept = self.wall.align(self.previous, pts, toward)
             if not rms < rms_kept - c.switch_margin_mm:   # kept unless the re-detection fits better
                 T, rms, which = T_kept, rms_kept, "previous"
         if not np.isfinite(rms):

@@ -63,7 +63,8 @@ def variants(text: str) -> dict[str, WallAlignConfig]:
     for part in filter(None, text.split(";")):
         name, _, values = part.partition("=")
         for v in values.split(","):
-            field = {"margin": "switch_margin_mm", "beyond": "redetect_beyond_mm", "depth": "max_depth_mm"}.get(name, name)
+            field = {"margin": "switch_margin_mm", "beyond": "redetect_beyond_mm", "depth": "max_depth_mm",
+                     "pull": "detection_pull"}.get(name, name)
             cast = type(getattr(WallAlignConfig(), field))
             out[f"{name}={v}"] = replace(WallAlignConfig(), **{field: cast(float(v))})
     return out
