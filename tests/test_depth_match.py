@@ -491,3 +491,15 @@ def test_evaluate_reports_the_pose_before_the_alignment_where_it_ran(depth_model
     on, off = rows["--wall-align"][2], rows["--no-wall-align"][2]
     assert on["unaligned"] == pytest.approx(off["fused"]) and on["track"] == pytest.approx(off["track"])
     assert on["detect"] == pytest.approx(off["detect"])
+
+
+def test_evaluate_pools_only_the_estimates_every_case_has(depth_model, tmp_path, capsys):
+    """One case's prior with a surface, one without: the mean rows leave "unaligned" out instead of failing."""
+    from training.evaluate import main
+    fx.write_case(tmp_path / "set", _tube_bundle(), n=4, size=fx.INPUT, name="case_0000")
+    fx.write_case(tmp_path / "set", fx.make_bundle(), n=4, size=fx.INPUT, name="case_0001")
+    assert main(["--data", str(tmp_path / "set"), "--model", str(depth_model), "--json", "--wall-max-depth-mm", "1000"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    per_case = {(r["case"], r["estimate"]) for r in out["rows"]}
+    assert ("case_0000", "unaligned") in per_case and ("case_0001", "unaligned") not in per_case
+    assert ("mean", "unaligned") not in per_case and ("mean", "fused") in per_case

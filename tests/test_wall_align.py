@@ -108,7 +108,9 @@ def test_the_tracker_keeps_its_lock_unless_the_redetection_fits_better_by_the_ma
     assert which == "detect" and np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.1
     T, rms, which = tracker.update(_in_bronchus(bundle), depth)
     assert which == "previous" and np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.1
-    T, _, which = tracker.update(_moved(T_true, [0.3, 0.0, 0.0], 0.0), depth)
+    fitted = WallTracker(_wall(y_prior, switch_margin_mm=0.3, redetect_beyond_mm=0.0))   # fit every re-detection
+    fitted.update(T_true, depth)
+    T, _, which = fitted.update(_moved(T_true, [0.3, 0.0, 0.0], 0.0), depth)
     assert which == "previous"
     free = WallTracker(_wall(y_prior, switch_margin_mm=0.0))
     free.update(_in_bronchus(bundle), depth)   # locked in the wrong tube
@@ -138,6 +140,12 @@ def test_the_surface_round_trips_and_old_priors_have_none(y_prior, tmp_path):
         replace(bundle, surface_points=np.zeros((5, 3), np.float32))
     with pytest.raises(BundleError, match="surface points and normals"):
         replace(bundle, surface_points=np.zeros((5, 3), np.float32), surface_normals=np.zeros((4, 3), np.float32))
+    with pytest.raises(BundleError, match="0 points, or non-finite"):
+        replace(bundle, surface_points=np.zeros((0, 3), np.float32), surface_normals=np.zeros((0, 3), np.float32))
+    bad = np.ones((5, 3), np.float32)
+    bad[2, 1] = np.nan
+    with pytest.raises(BundleError, match="non-finite"):
+        replace(bundle, surface_points=bad, surface_normals=np.ones((5, 3), np.float32))
 
 
 def test_add_surface_writes_the_airways_surface_and_refuses_another_airway(y_prior, tmp_path):
@@ -191,3 +199,30 @@ def test_the_detection_pull_moves_the_fit_only_where_the_wall_leaves_it_free(y_p
     assert abs(T_free[2, 3] - T0[2, 3]) < 0.2 and abs(T_pulled[2, 3] - T_true[2, 3]) < 1.0
     T_side, _ = pulled.align(T_true, pts, T_true[:3, 3] + [2.0, 0.0, 0.0])
     assert np.linalg.norm(T_side[:2, 3] - T_true[:2, 3]) < 0.3
+
+
+def test_a_persistent_redetection_is_taken_however_it_fits_and_an_off_frame_moves_nothing(y_prior):
+    """switch_after_frames 3: a lock in the trachea refuses a re-detection in a main bronchus (a worse fit) twice,
+    and takes it the third time in a row; a re-detection that jumps about (> consistent_mm) never persists. A
+    frame with too few points leaves the state as it was (state / restore)."""
+    _, bundle = y_prior
+    k = _anchor_near(bundle, 55.0)
+    T_true, depth = bundle.anchor_poses[k], bundle.anchor_depths[k]
+    tracker = WallTracker(_wall(y_prior, switch_after_frames=3))
+    tracker.update(T_true, depth)
+    far = _in_bronchus(bundle)
+    assert [tracker.update(far, depth)[2] for _ in range(3)] == ["previous", "previous", "detect"]
+    jumpy = WallTracker(_wall(y_prior, switch_after_frames=3, consistent_mm=1.0))
+    jumpy.update(T_true, depth)
+    moves = [_moved(far, [dx, 0.0, 0.0], 0.0) for dx in (0.0, 2.0, 4.0, 6.0)]
+    assert [jumpy.update(T, depth)[2] for T in moves] == ["previous"] * 4
+    before = jumpy.state()
+    assert jumpy.update(far, np.zeros_like(depth))[2] == "off"
+    assert all(a is b for a, b in zip(jumpy.state(), before))
+
+
+def test_decoded_depth_reads_the_networks_no_hit_cap_as_no_wall():
+    from gabl_core.model.depth_conf import decode_depth, encode_depth
+    d = np.array([[5.0, 50.0, 0.0, 250.0]])
+    out = decode_depth(encode_depth(d, 10.0, 200.0), 10.0, 200.0)
+    assert np.allclose(out[0, :2], [5.0, 50.0], rtol=1e-5) and np.all(np.isnan(out[0, 2:]))

@@ -53,7 +53,7 @@ class CaseRun:
 
 def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_frames: int | None = None,
              oracle: bool = False, anchor_filter=None, photometric=None, roll_filter=None, depth_match=None,
-             wall_align=None) -> CaseRun:
+             wall_align: "WallAlignConfig | None" = None) -> CaseRun:
     """Run the Localizer over one case's rgb.npy, frame by frame (and, with oracle, the depth-oracle
     reference over its depth.npy)."""
     from gabl_core.prior.bundle import PriorBundle
@@ -137,7 +137,8 @@ def mean_rows(runs: list[CaseRun]) -> list[dict]:
     from gabl_core.runtime.metrics import branch_hits, summarize
     rows = []
     per_run = [estimates(r) for r in runs]
-    for name in per_run[0]:
+    # Only the estimates every case has ("unaligned" needs a prior with a surface, "depth-oracle" --oracle).
+    for name in [n for n in per_run[0] if all(n in e for e in per_run)]:
         est = np.concatenate([e[name] for e in per_run])
         row = {"case": "mean", "estimate": name, **summarize(est, np.concatenate([r.T_gt for r in runs]))}
         hits = np.concatenate([branch_hits(e[name], r.bundle.tree, r.branch_gt) for e, r in zip(per_run, runs)])

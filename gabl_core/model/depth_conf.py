@@ -28,6 +28,13 @@ def encode_depth(depth_mm: np.ndarray, scale_mm: float, no_hit_mm: float) -> np.
     return np.log1p(d / scale_mm).astype(np.float32)
 
 
+def decode_depth(log_depth: np.ndarray, scale_mm: float, no_hit_mm: float) -> np.ndarray:
+    """log_depth: [..., h, w] log(1 + d / scale), as encode_depth writes it -> [..., h, w] float64 mm, NaN where it
+    reads as no hit (at or beyond 0.99 no_hit_mm: the cap, not a wall)."""
+    d = scale_mm * np.expm1(np.asarray(log_depth, np.float64))
+    return np.where(d < 0.99 * no_hit_mm, d, np.nan)
+
+
 def depth_target(depth_mm: np.ndarray, conf: DepthNetConf = DepthNetConf()) -> np.ndarray:
     """depth_mm: [..., h, w] mm, 0 = no hit -> the network's target, encode_depth with its numbers."""
     return encode_depth(depth_mm, conf.depth_scale_mm, conf.no_hit_mm)

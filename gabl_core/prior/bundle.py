@@ -48,7 +48,7 @@ class PriorBundle:
     embeddings: dict[str, np.ndarray] = field(default_factory=dict)  # model hash -> [K, d]
     version: int = BUNDLE_VERSION
     view_sets: int = 1
-    surface_points: np.ndarray | None = None    # [P, 3] float32 mm: the airway mesh's vertices (wall alignment)
+    surface_points: np.ndarray | None = None    # [P, 3] float32 mm: points on the airway's surface, by area (wall alignment)
     surface_normals: np.ndarray | None = None   # [P, 3] float32: their unit normals (None: a prior built before them)
 
     def __post_init__(self):
@@ -64,6 +64,10 @@ class PriorBundle:
                               f"({None if self.surface_points is None else list(self.surface_points.shape)} and "
                               f"{None if self.surface_normals is None else list(self.surface_normals.shape)})",
                               "rebuild it with `gabl prior build`")
+        if self.surface_points is not None and (len(self.surface_points) == 0 or not (
+                np.all(np.isfinite(self.surface_points)) and np.all(np.isfinite(self.surface_normals)))):
+            raise BundleError(f"prior bundle's surface has {len(self.surface_points)} points, or non-finite ones",
+                              "add it again with `gabl prior add-surface`, or rebuild the prior with `gabl prior build`")
 
     @property
     def has_surface(self) -> bool:

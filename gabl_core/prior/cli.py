@@ -126,7 +126,7 @@ def describe(bundle) -> dict:
         "intrinsics": bundle.intrinsics.to_dict(),
         "canonical_from_ct": np.round(bundle.canonical_from_ct, 4).tolist(),
         "embeddings": {k: list(v.shape) for k, v in bundle.embeddings.items()},
-        "surface_vertices": None if bundle.surface_points is None else len(bundle.surface_points),
+        "surface_points": None if bundle.surface_points is None else len(bundle.surface_points),
     }
 
 
@@ -149,7 +149,7 @@ def _info(args: argparse.Namespace) -> int:
     print(f"  depth maps  {d['size'][1]}x{d['size'][0]}, {100 * d['hit_share']:.1f}% pixels hit, "
           f"median {d['median_mm']} mm")
     print(f"  intrinsics  {info['intrinsics']}")
-    print(f"  surface     " + (f"{info['surface_vertices']} vertices" if info["surface_vertices"] is not None else
+    print(f"  surface     " + (f"{info['surface_points']} points" if info["surface_points"] is not None else
                                 "(none: built before the wall alignment; `gabl prior add-surface` adds it)"))
     print(f"  embeddings  {', '.join(f'{k} {v}' for k, v in info['embeddings'].items()) or '(none cached)'}")
     return 0

@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from ..camera import Intrinsics
 from ..errors import ModelError
+from ..model.depth_conf import decode_depth
 from ..model.posevec import pose_from_offset_vector, pose_vector   # numpy only: the 9-d vectors of the contract
 from ..prior.anchors import fine_frames
 from ..prior.bundle import PriorBundle
@@ -95,7 +96,7 @@ class Localizer:
         self.wall_tracker = None
         if depth_net is not None:   # the network's encoding of depth (scale, no-hit depth) is the one matched
             self.depth_sess, net = depth_net
-            self.depth_scale_mm = net.depth_scale_mm
+            self.depth_scale_mm, self.no_hit_mm = net.depth_scale_mm, net.no_hit_mm
             if depth_match.tau > 0 and (bundle.view_sets > 1 or not depth_match.views_only):
                 self.depth_match = DepthMatch(bundle.anchor_depths, bundle.intrinsics,
                                               replace(depth_match, depth_scale_mm=net.depth_scale_mm,
@@ -206,7 +207,7 @@ class Localizer:
         # The filters, the fusion and the wall tracker move on inside; put them back if the frame fails before its end.
         saved = (None if self.anchor_filter is None else self.anchor_filter.belief,
                  None if self.roll_filter is None else self.roll_filter.state(),
-                 None if self.wall_tracker is None else self.wall_tracker.previous,
+                 None if self.wall_tracker is None else self.wall_tracker.state(),
                  self.fusion.threshold_mm, self.fusion.started)
         try:
             return self._decode(out, rgb, position, t0)
@@ -216,7 +217,7 @@ class Localizer:
             if self.roll_filter is not None:
                 self.roll_filter.restore(saved[1])
             if self.wall_tracker is not None:
-                self.wall_tracker.previous = saved[2]
+                self.wall_tracker.restore(saved[2])
             self.fusion.threshold_mm, self.fusion.started = saved[3:]
             raise
 
@@ -260,7 +261,7 @@ class Localizer:
         T_fused, mode, tau = self.fusion.update(T_detect, None if self.T_prev is None else T_track)
         T_out, aligned, wall_rms = T_fused, "off", float("nan")
         if self.wall_tracker is not None:   # the depth fitted to the wall (wall_align.py)
-            depth_mm = self.depth_scale_mm * np.expm1(out["log_depth"][0, 0].astype(np.float64))
+            depth_mm = decode_depth(out["log_depth"][0, 0], self.depth_scale_mm, self.no_hit_mm)
             T_out, wall_rms, aligned = self.wall_tracker.update(T_fused, depth_mm)
         cov = cov_detect if mode == "detect" else self.cov_prev + cov_offset
         branch = int(self.bundle.tree.node_branch[self._nodes.query(T_out[:3, 3])[1]])

@@ -50,19 +50,23 @@ class WallAlignConfig:
     damping_rotation: float = 100.0     # D's rotation entries (mm^2 / rad^2; J^T J's are ~1e4-1e5)
     damping_translation: float = 0.01   # D's translation entries (J^T J's ~1e2): holds only what the wall leaves free
     min_points: int = 20            # fewer valid depth points: no alignment this frame
+    switch_after_frames: int = 0    # also take the re-detection after this many frames in a row of it lying beyond
+                                    # redetect_beyond_mm from the output, each within consistent_mm of the one
+                                    # before, however it fits (where the wall cannot tell: smooth tubes; 0: off)
+    consistent_mm: float = 5.0      # how near consecutive re-detections must be to count as one persistent answer
     detection_pull: float = 0.0     # weight (as of that many points) of the squared distance from the fit's camera
                                     # centre to the re-detection's: where the wall leaves the position free (along
                                     # a smooth tube) it follows the detections instead of staying put (0: off)
 
     def __post_init__(self):
         for name in ("switch_margin_mm", "redetect_beyond_mm", "max_depth_mm", "fov", "tolerance_mm", "huber_mm", "max_distance_mm",
-                     "damping_rotation", "damping_translation", "detection_pull"):
+                     "damping_rotation", "damping_translation", "detection_pull", "consistent_mm"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"WallAlignConfig.{name} must be a finite number >= 0, got {v}")
-        if self.stride < 1 or self.iterations < 1 or self.min_points < 1:
-            raise ValueError(f"WallAlignConfig needs stride, iterations and min_points >= 1; got {self.stride}, "
-                             f"{self.iterations}, {self.min_points}")
+        if self.stride < 1 or self.iterations < 1 or self.min_points < 1 or self.switch_after_frames < 0:
+            raise ValueError(f"WallAlignConfig needs stride, iterations and min_points >= 1 and switch_after_frames "
+                             f">= 0; got {self.stride}, {self.iterations}, {self.min_points}, {self.switch_after_frames}")
         if self.max_depth_mm <= 0 or self.huber_mm <= 0:
             raise ValueError(f"WallAlignConfig.max_depth_mm and huber_mm must be > 0, got {self.max_depth_mm}, "
                              f"{self.huber_mm}")
@@ -95,7 +99,8 @@ class WallAlign:
     def align(self, T: np.ndarray, points: np.ndarray, toward: np.ndarray | None = None) -> tuple[np.ndarray, float]:
         """T: [4, 4] T_ct_cam; points: [P, 3] camera points; toward: [3] mm, the centre the fit is pulled to with
         `detection_pull` (None: none) -> (the aligned T [4, 4], RMS point-to-plane residual in mm of the points
-        within max_distance_mm, Huber-weighted, without the pull; inf where too few points take part)."""
+        within max_distance_mm, Huber-weighted, without the pull, at the start of the last step taken (within about
+        tolerance_mm of the returned pose once converged); inf where too few points take part)."""
         c = self.conf
         T = np.array(T, np.float64)
         if len(points) < c.min_points:
@@ -138,8 +143,9 @@ class WallAlign:
 class WallTracker:
     """The Localizer's rule over frames: the previous output, aligned, unless the aligned re-detection (the
     paper's fused pose; fitted only where it is `redetect_beyond_mm` or more from the previous output) fits the
-    wall better by `switch_margin_mm`. `update` once per frame, `reset` at a new
-    video. State: the previous output, nothing else (the paper's fusion keeps its own)."""
+    wall better by `switch_margin_mm`, or (with `switch_after_frames`) has disagreed with it, consistently, for
+    that many frames in a row. `update` once per frame, `reset` at a new video. State: the previous output and
+    the persistence count (`state` / `restore`; the paper's fusion keeps its own)."""
 
     def __init__(self, align: WallAlign):
         self.wall = align
@@ -147,21 +153,40 @@ class WallTracker:
 
     def reset(self) -> None:
         self.previous: np.ndarray | None = None   # [4, 4] the last output
+        self.persisted = 0                        # frames in a row the re-detection has disagreed, consistently
+        self._last_redetect: np.ndarray | None = None   # [3] that re-detection's centre
+
+    def state(self) -> tuple:
+        """What `update` changes, for the Localizer to put back when a frame fails."""
+        return self.previous, self.persisted, self._last_redetect
+
+    def restore(self, state: tuple) -> None:
+        self.previous, self.persisted, self._last_redetect = state
 
     def update(self, T_redetect: np.ndarray, depth_mm: np.ndarray) -> tuple[np.ndarray, float, str]:
         """T_redetect: [4, 4] this frame's re-detection; depth_mm: [h, w] -> (T_out [4, 4], its RMS residual mm,
         "detect" | "previous" | "off"). "off": too few depth points; T_out is T_redetect as given and the
         state does not move (the next frame tracks from the last aligned output)."""
-        pts, c = self.wall.points(depth_mm), self.wall.conf
+        pts, c, before = self.wall.points(depth_mm), self.wall.conf, self.state()
         near = self.previous is not None and (
             np.linalg.norm(T_redetect[:3, 3] - self.previous[:3, 3]) < c.redetect_beyond_mm)
         toward = np.asarray(T_redetect, np.float64)[:3, 3]
+        if near:
+            self.persisted = 0
+        else:
+            same = self._last_redetect is not None and np.linalg.norm(toward - self._last_redetect) < c.consistent_mm
+            self.persisted = self.persisted + 1 if same else 1
+        self._last_redetect = toward
         T, rms, which = (None, np.inf, "detect") if near else (*self.wall.align(T_redetect, pts, toward), "detect")
-        if self.previous is not None:
+        persistent = c.switch_after_frames > 0 and self.persisted >= c.switch_after_frames and np.isfinite(rms)
+        if self.previous is not None and not persistent:
             T_kept, rms_kept = self.wall.align(self.previous, pts, toward)
             if not rms < rms_kept - c.switch_margin_mm:   # kept unless the re-detection fits better
                 T, rms, which = T_kept, rms_kept, "previous"
+        if persistent:
+            self.persisted = 0
         if not np.isfinite(rms):
+            self.restore(before)
             return np.array(T_redetect, np.float64), float("nan"), "off"
         self.previous = T
         return T, rms, which

@@ -5,7 +5,8 @@
 For each case (a `gabl simulate` folder with airway.ply and a prior with view sets): the shipped runtime without
 the wall alignment (fused and detected pose per frame) and the depth network's depth, cached in DIR. Then rules
 that choose, per frame, between the previous output and a re-detection, each aligned to the wall (airway.ply's
-vertices and normals), replayed on the cached poses. "trackgt" starts at the true first pose and only tracks
+surface as `gabl prior build` samples it), replayed on the cached poses (the replay's decisions differ from the
+runtime's by floating-point detail where two fits are close: val3 + val4 7.27 mm here, 6.68 in `gabl evaluate`). "trackgt" starts at the true first pose and only tracks
 (what the alignment does from a known start); "exact-" rules use the simulator's depth. Prints the translation
 error (mean, SR-10, SR-5) per rule and case, and pooled.
 """
@@ -22,6 +23,7 @@ import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
+from gabl_core.model.depth_conf import decode_depth  # noqa: E402
 from gabl_core.prior.bundle import PriorBundle  # noqa: E402
 from gabl_core.prior.build import surface_samples  # noqa: E402
 from gabl_core.runtime.wall_align import WallAlign, WallAlignConfig, WallTracker  # noqa: E402
@@ -37,7 +39,7 @@ def cached_run(case: Path, frames: int | None, cache: Path) -> dict:
     n = len(run.T_gt)
     net = Network(Path("gabl_core/models/realtime"), case)
     d = dict(T_gt=run.T_gt, T_fused=run.T_fused, T_detect=run.T_detect,
-             net=net.conf.depth_scale_mm * np.expm1(net(np.load(case / "rgb.npy", mmap_mode="r")[:n])),
+             net=decode_depth(net(np.load(case / "rgb.npy", mmap_mode="r")[:n]), net.conf.depth_scale_mm, net.conf.no_hit_mm),
              exact=np.load(case / "depth.npy")[:n].astype(np.float32))
     cache.mkdir(parents=True, exist_ok=True)
     np.savez(f, **d)
@@ -64,7 +66,7 @@ def variants(text: str) -> dict[str, WallAlignConfig]:
         name, _, values = part.partition("=")
         for v in values.split(","):
             field = {"margin": "switch_margin_mm", "beyond": "redetect_beyond_mm", "depth": "max_depth_mm",
-                     "pull": "detection_pull"}.get(name, name)
+                     "pull": "detection_pull", "after": "switch_after_frames"}.get(name, name)
             cast = type(getattr(WallAlignConfig(), field))
             out[f"{name}={v}"] = replace(WallAlignConfig(), **{field: cast(float(v))})
     return out
