@@ -226,3 +226,17 @@ def test_decoded_depth_reads_the_networks_no_hit_cap_as_no_wall():
     d = np.array([[5.0, 50.0, 0.0, 250.0]])
     out = decode_depth(encode_depth(d, 10.0, 200.0), 10.0, 200.0)
     assert np.allclose(out[0, :2], [5.0, 50.0], rtol=1e-5) and np.all(np.isnan(out[0, 2:]))
+
+
+def test_fit_scale_takes_up_a_depth_read_too_near(y_prior):
+    """The trachea's exact depth shrunk by 15% (a network reading a wide airway as nearer), started 2 mm off:
+    with fit_scale the fit comes back within 0.3 mm across the trachea at a residual under 0.3 mm; without, the
+    shrunk points cannot fit the wall and the residual stays high."""
+    _, bundle = y_prior
+    k = _anchor_near(bundle, 55.0)
+    T_true, d = bundle.anchor_poses[k], 0.85 * bundle.anchor_depths[k]
+    scaled, plain = _wall(y_prior, fit_scale=True), _wall(y_prior)
+    T0 = _moved(T_true, [2.0, 0.0, 0.0], 0.0)
+    T_s, rms_s = scaled.align(T0, scaled.points(d))
+    _, rms_p = plain.align(T0, plain.points(d))
+    assert np.linalg.norm(T_s[:2, 3] - T_true[:2, 3]) < 0.3 and rms_s < 0.3 and rms_p > rms_s + 0.3

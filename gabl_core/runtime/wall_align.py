@@ -54,13 +54,16 @@ class WallAlignConfig:
                                     # redetect_beyond_mm from the output, each within consistent_mm of the one
                                     # before, however it fits (where the wall cannot tell: smooth tubes; 0: off)
     consistent_mm: float = 5.0      # how near consecutive re-detections must be to count as one persistent answer
+    fit_scale: bool = False         # also fit one scale of the frame's depth (the network may read a wide airway as
+                                    # a narrow one nearer); off: the depth as the network gives it
+    scale_damping: float = 100.0    # D's entry for the log scale (J^T J's ~1e4): keeps it near 1 where the wall cannot tell
     detection_pull: float = 0.0     # weight (as of that many points) of the squared distance from the fit's camera
                                     # centre to the re-detection's: where the wall leaves the position free (along
                                     # a smooth tube) it follows the detections instead of staying put (0: off)
 
     def __post_init__(self):
         for name in ("switch_margin_mm", "redetect_beyond_mm", "max_depth_mm", "fov", "tolerance_mm", "huber_mm", "max_distance_mm",
-                     "damping_rotation", "damping_translation", "detection_pull", "consistent_mm"):
+                     "damping_rotation", "damping_translation", "detection_pull", "consistent_mm", "scale_damping"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"WallAlignConfig.{name} must be a finite number >= 0, got {v}")
@@ -88,7 +91,8 @@ class WallAlign:
         self._pix = (v[keep], u[keep])
         self._rays = np.stack([(u[keep] - intrinsics.cx) / intrinsics.fx, (v[keep] - intrinsics.cy) / intrinsics.fy,
                                np.ones(keep.sum())], 1)                                    # [P, 3], z = 1
-        self._damp = np.diag([conf.damping_rotation] * 3 + [conf.damping_translation] * 3)
+        self._damp = np.diag([conf.damping_rotation] * 3 + [conf.damping_translation] * 3
+                             + [conf.scale_damping] * conf.fit_scale)
 
     def points(self, depth_mm: np.ndarray) -> np.ndarray:
         """depth_mm: [h, w] z-buffer depth (mm; <= 0, inf or NaN: none) -> [P, 3] camera points (REP-103 optical)."""
@@ -106,9 +110,9 @@ class WallAlign:
         if len(points) < c.min_points:
             return T, np.inf
         rms = np.inf
-        R, t = T[:3, :3].copy(), T[:3, 3].copy()
+        R, t, s = T[:3, :3].copy(), T[:3, 3].copy(), 1.0
         for _ in range(c.iterations):
-            pw = points @ R.T + t
+            pw = s * points @ R.T + t
             dist, idx = self.tree.query(pw)
             n = self.N[idx]
             r = ((pw - self.V[idx]) * n).sum(1)
@@ -121,11 +125,13 @@ class WallAlign:
             # Turned about the points' centroid, not the CT origin: rotation and translation stay apart.
             o = pw.mean(0)
             q = pw - o
-            J = np.empty((len(q), 6))                          # d r / d (omega, v): p -> o + exp(omega)(p - o) + v
+            J = np.empty((len(q), 6 + c.fit_scale))            # d r / d (omega, v): p -> o + exp(omega)(p - o) + v
             J[:, 0] = q[:, 1] * n[:, 2] - q[:, 2] * n[:, 1]   # (p - o) x n, written out (np.cross is slow on small arrays)
             J[:, 1] = q[:, 2] * n[:, 0] - q[:, 0] * n[:, 2]
             J[:, 2] = q[:, 0] * n[:, 1] - q[:, 1] * n[:, 0]
-            J[:, 3:] = n
+            J[:, 3:6] = n
+            if c.fit_scale:   # d r / d log s: the point moves along its ray from the camera centre t
+                J[:, 6] = ((pw - t) * n).sum(1)
             Jw = J * w[:, None]
             H, g = Jw.T @ J + self._damp, Jw.T @ r
             if toward is not None and c.detection_pull > 0:   # + pull |t + v - toward|^2 (v: the step's translation)
@@ -133,8 +139,10 @@ class WallAlign:
                 g[3:] += c.detection_pull * (t - toward)
             dx = -np.linalg.solve(H, g)
             dR = Rotation.from_rotvec(dx[:3]).as_matrix()
-            R, t = dR @ R, dR @ (t - o) + o + dx[3:]
-            if np.linalg.norm(dx[3:]) + np.linalg.norm(dx[:3]) * np.sqrt((q * q).sum(1).max()) < c.tolerance_mm:
+            R, t = dR @ R, dR @ (t - o) + o + dx[3:6]
+            if c.fit_scale:
+                s *= float(np.exp(dx[6]))
+            if np.linalg.norm(dx[3:6]) + np.linalg.norm(np.r_[dx[:3], dx[6:]]) * np.sqrt((q * q).sum(1).max()) < c.tolerance_mm:
                 break
         T[:3, :3], T[:3, 3] = R, t
         return T, rms

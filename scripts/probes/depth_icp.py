@@ -66,7 +66,8 @@ def variants(text: str) -> dict[str, WallAlignConfig]:
         name, _, values = part.partition("=")
         for v in values.split(","):
             field = {"margin": "switch_margin_mm", "beyond": "redetect_beyond_mm", "depth": "max_depth_mm",
-                     "pull": "detection_pull", "after": "switch_after_frames"}.get(name, name)
+                     "pull": "detection_pull", "after": "switch_after_frames", "scale": "fit_scale",
+                     "sdamp": "scale_damping"}.get(name, name)
             cast = type(getattr(WallAlignConfig(), field))
             out[f"{name}={v}"] = replace(WallAlignConfig(), **{field: cast(float(v))})
     return out
