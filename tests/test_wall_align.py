@@ -240,3 +240,13 @@ def test_fit_scale_takes_up_a_depth_read_too_near(y_prior):
     T_s, rms_s = scaled.align(T0, scaled.points(d))
     _, rms_p = plain.align(T0, plain.points(d))
     assert np.linalg.norm(T_s[:2, 3] - T_true[:2, 3]) < 0.3 and rms_s < 0.3 and rms_p > rms_s + 0.3
+
+
+def test_gabl_prior_build_writes_the_surface(y_airway):
+    from gabl_core.prior.anchors import AnchorConf
+    from gabl_core.prior.build import PriorConf, build_prior
+    mesh, tree = y_airway
+    bundle = build_prior(mesh, PriorConf(anchors=AnchorConf(num_anchors=4), depth_size=(16, 16), progress=False),
+                         tree=tree)
+    assert bundle.has_surface and len(bundle.surface_points) == int(np.ceil(2.0 * mesh.area))
+    assert np.allclose(np.linalg.norm(bundle.surface_normals, axis=1), 1.0, atol=1e-5)
