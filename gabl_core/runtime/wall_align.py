@@ -3,7 +3,7 @@
 The anchors place the scope to within an anchor (or a branch off, when two bronchi look alike); the depth
 network's depth map says much more: where the wall is, in mm, around the camera. Lifted to points in the
 camera frame (z-buffer depth along the optical axis) and put in the CT frame by a pose T, they should lie on
-the airway's surface. Point-to-plane ICP (nearest surface vertex, its normal; damped Gauss-Newton with a Huber
+the airway's surface. Point-to-plane ICP (nearest surface sample, its normal; damped Gauss-Newton with a Huber
 weight) moves T until they do:
 
     r_i = n_i . (T p_i - q_i),   min_T  sum_i huber(r_i),   T <- exp(dx) T (about the points' centroid),   dx = -(J^T W J + D)^-1 J^T W r
@@ -43,7 +43,7 @@ class WallAlignConfig:
                                      # (the two would fit to the same pose; it halves the time on most frames)
     stride: int = 3                 # every stride-th depth pixel in u and v (64 x 64 -> ~330 points)
     fov: float = 0.95               # pixels within this fraction of the image's half size (the scope's circle)
-    iterations: int = 6             # Gauss-Newton steps at most (one nearest-vertex query each, ~0.4 ms)
+    iterations: int = 6             # Gauss-Newton steps at most (one nearest-sample query each, ~0.4 ms)
     tolerance_mm: float = 0.05      # stop when a step moves no point by more than about this
     huber_mm: float = 1.0           # residuals beyond this weigh as |r| (a wrong depth pixel does not pull)
     max_distance_mm: float = 8.0    # points farther than this from the surface take no part (another branch)
@@ -52,14 +52,17 @@ class WallAlignConfig:
     min_points: int = 20            # fewer valid depth points: no alignment this frame
     switch_after_frames: int = 0    # also take the re-detection after this many frames in a row of it lying beyond
                                     # redetect_beyond_mm from the output, each within consistent_mm of the one
-                                    # before, however it fits (where the wall cannot tell: smooth tubes; 0: off)
+                                    # before, however it fits (where the wall cannot tell: smooth tubes; 0: off;
+                                    # 15-60 lost on val2 and val3 + val4: selection_val2.md, rule 28d)
     consistent_mm: float = 5.0      # how near consecutive re-detections must be to count as one persistent answer
     fit_scale: bool = False         # also fit one scale of the frame's depth (the network may read a wide airway as
-                                    # a narrow one nearer); off: the depth as the network gives it
+                                    # a narrow one nearer); off: the depth as the network gives it (on lost on
+                                    # val2 and val3 + val4: selection_val2.md, twenty-eighth session, last)
     scale_damping: float = 100.0    # D's entry for the log scale (J^T J's ~1e4): keeps it near 1 where the wall cannot tell
     detection_pull: float = 0.0     # weight (as of that many points) of the squared distance from the fit's camera
                                     # centre to the re-detection's: where the wall leaves the position free (along
-                                    # a smooth tube) it follows the detections instead of staying put (0: off)
+                                    # a smooth tube) it follows the detections instead of staying put (0: off;
+                                    # 1-10 lost on val2 and val3 + val4: selection_val2.md, rule 28c)
 
     def __post_init__(self):
         for name in ("switch_margin_mm", "redetect_beyond_mm", "max_depth_mm", "fov", "tolerance_mm", "huber_mm", "max_distance_mm",
