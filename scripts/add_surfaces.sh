@@ -9,10 +9,10 @@ for set in "$@"; do
   dir=$([ -d "$set" ] && echo "$set" || echo "data/$set")
   for case in "$dir"/case_* "$dir"/v[0-9]_case_*; do
     [ -f "$case/prior.npz" ] || continue
-    if gabl prior info "$case/prior.npz" --json | python -c "import json,sys; sys.exit(0 if json.load(sys.stdin)['surface_points'] else 1)"; then
+    if gabl prior info "$case/prior.npz" --json | python -c "import json, sys; sys.exit(0 if json.load(sys.stdin)['surface_points'] else 1)"; then
       echo "$case: has its surface"; continue
     fi
-    if python -c "import json,sys; sys.exit(0 if json.load(open('$case/meta.json'))['airway'].get('kind') == 'file' else 1)"; then
+    if python -c "import json, sys; sys.exit(0 if json.load(open(sys.argv[1]))['airway'].get('kind') == 'file' else 1)" "$case/meta.json"; then
       gabl prior add-surface "$case/prior.npz"
     else
       gabl prior add-surface "$case/prior.npz" "$case/airway.ply"

@@ -503,3 +503,41 @@ def test_evaluate_pools_only_the_estimates_every_case_has(depth_model, tmp_path,
     per_case = {(r["case"], r["estimate"]) for r in out["rows"]}
     assert ("case_0000", "unaligned") in per_case and ("case_0001", "unaligned") not in per_case
     assert ("mean", "unaligned") not in per_case and ("mean", "fused") in per_case
+
+
+def _wide():
+    """The tiny network's depth is untrained: every pixel of its 16 x 16 map, however far, takes part."""
+    from gabl_core.runtime.wall_align import WallAlignConfig
+    return WallAlignConfig(stride=1, max_depth_mm=1e3, max_distance_mm=1e3)
+
+
+def test_run_case_keeps_the_papers_rows_where_the_alignment_moves_the_output(depth_model, tmp_path):
+    """Where the alignment moves the output, the evaluator's unaligned poses and its tracker-alone chain are those
+    of the run without it (the tracker's offsets are relative to the paper's fused pose, not the output)."""
+    from gabl_core.runtime.wall_align import WallAlignConfig
+    from training.evaluate import run_case
+    case = fx.write_case(tmp_path / "set", _tube_bundle(), n=6, size=fx.INPUT)
+    on = run_case(case, depth_model, wall_align=_wide())
+    off = run_case(case, depth_model, wall_align=WallAlignConfig(enabled=False))
+    assert off.T_unaligned is None and not np.allclose(on.T_fused, off.T_fused, atol=1e-3)
+    np.testing.assert_allclose(on.T_unaligned, off.T_fused, atol=1e-6)
+    np.testing.assert_allclose(on.T_track_only, off.T_track_only, atol=1e-6)
+
+
+def test_a_frame_that_fails_after_the_alignment_leaves_the_tracker_as_it_was(depth_model):
+    """A failure past the wall tracker's update (here the branch lookup) puts its state back: the next frame
+    gives what it gives when the failed frame never came."""
+    rgbs = frames(3, seed=5)
+    ref = Localizer(depth_model, _tube_bundle(), depth_match=ANY, wall_align=_wide())
+    ref.step(rgbs[0])
+    want = ref.step(rgbs[2]).T_ct_cam
+    loc = Localizer(depth_model, _tube_bundle(), depth_match=ANY, wall_align=_wide())
+    loc.step(rgbs[0])
+    before = loc.wall_tracker.state()
+    nodes = loc._nodes
+    loc._nodes = None   # the branch lookup after the alignment raises
+    with pytest.raises(AttributeError):
+        loc.step(rgbs[1])
+    assert all(a is b for a, b in zip(loc.wall_tracker.state(), before))
+    loc._nodes = nodes
+    np.testing.assert_allclose(loc.step(rgbs[2]).T_ct_cam, want, atol=1e-6)

@@ -99,8 +99,8 @@ def open_session(path: Path, threads: int = 2) -> "ort.InferenceSession":
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.log_severity_level = 3
     # No spinning: by default the intra-op threads busy-wait after each run, and take the cores from the numpy
-    # work that follows in the step (the matches, the wall alignment). Measured on the demo prior, 2 cores: a
-    # Localizer step 26.7 -> 19.2 ms p50, the process's CPU 199% -> 133% (2026-12-22).
+    # work that follows in the step (the matches, the wall alignment). A scratch timing on the demo prior, 2 cores:
+    # a Localizer step 26.7 -> 19.2 ms p50, the process's CPU 199% -> 133% (2026-12-22); `gabl bench ros` in the README.
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     try:
         return ort.InferenceSession(str(path), sess_options=so, providers=["CPUExecutionProvider"])

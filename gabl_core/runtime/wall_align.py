@@ -122,7 +122,7 @@ class WallAlign:
             a = np.abs(r)
             w = np.where(a < c.huber_mm, 1.0, c.huber_mm / np.maximum(a, 1e-12)) * (dist < c.max_distance_mm)
             sw = w.sum()
-            if sw < c.min_points:
+            if np.count_nonzero(dist < c.max_distance_mm) < c.min_points:   # points, not their Huber weights
                 return T, np.inf
             rms = float(np.sqrt((w * r * r).sum() / sw))
             # Turned about the points' centroid, not the CT origin: rotation and translation stay apart.

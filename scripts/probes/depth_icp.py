@@ -30,6 +30,8 @@ from gabl_core.runtime.wall_align import WallAlign, WallAlignConfig, WallTracker
 
 
 def cached_run(case: Path, frames: int | None, cache: Path) -> dict:
+    """The shipped runtime without the alignment over a case, cached in `cache` by set, case and frame count (the
+    shipped model only) -> {"T_gt", "T_fused", "T_detect": [N, 4, 4], "net", "exact": [N, h, w] depth mm}."""
     f = cache / f"{case.parent.name}_{case.name}_{frames}.npz"
     if f.is_file():
         return dict(np.load(f))
@@ -52,11 +54,17 @@ def replay(wall: WallAlign, depth: np.ndarray, redetect: np.ndarray) -> np.ndarr
     return np.stack([tracker.update(T, D)[0] for T, D in zip(redetect, depth)])
 
 
-def track_only(wa, depth, start):
+def track_only(wa: WallAlign, depth: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """depth: [N, h, w] mm; start: [4, 4] -> [N, 4, 4]: fitted from the previous pose only, from `start` on."""
     out = [start]
     for i in range(1, len(depth)):
         out.append(wa.align(out[-1], wa.points(depth[i]))[0])
     return np.stack(out)
+
+
+def summary(name: str, e: np.ndarray) -> str:
+    """e: [N] translation errors (mm) -> one line: mean, SR-10, SR-5."""
+    return f"  {name:22s} {e.mean():6.2f} mm  SR-10 {100 * (e < 10).mean():5.1f}%  SR-5 {100 * (e < 5).mean():5.1f}%"
 
 
 def variants(text: str) -> dict[str, WallAlignConfig]:
@@ -100,13 +108,11 @@ def main(argv: list[str]) -> int:
         for name, (T, sec) in res.items():
             e = np.linalg.norm(T[:, :3, 3] - d["T_gt"][:, :3, 3], axis=1)
             pooled.setdefault(name, []).append(e)
-            row.append(f"  {name:22s} {e.mean():6.2f} mm  SR-10 {100 * (e < 10).mean():5.1f}%  SR-5 "
-                       f"{100 * (e < 5).mean():5.1f}%  {1e3 * sec:4.1f} ms/frame")
+            row.append(f"{summary(name, e)}  {1e3 * sec:4.1f} ms/frame")
         print(case, *row, sep="\n", flush=True)
     print(f"pooled over {len(a.cases)} cases")
     for k, v in pooled.items():
-        e = np.concatenate(v)
-        print(f"  {k:22s} {e.mean():6.2f} mm  SR-10 {100 * (e < 10).mean():5.1f}%  SR-5 {100 * (e < 5).mean():5.1f}%")
+        print(summary(k, np.concatenate(v)))
     return 0
 
 
