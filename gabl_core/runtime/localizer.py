@@ -254,15 +254,14 @@ class Localizer:
         if self.anchor_filter is not None and self.covariance.spread:   # where else the scope could be
             cov_detect[:3, :3] += self.anchor_filter.spread(self.bundle.anchor_positions, T_detect[:3, 3])
         cov_offset = covariance_from_logvar(out["track_logvar"], info.track_scale_mm)
-        if self.T_prev is None:
-            T_track = T_detect
-        else:
-            T_track = self.T_prev @ pose_from_offset_vector(out["track_pose"].reshape(9), info.track_scale_mm)
+        offset = None if self.T_prev is None else pose_from_offset_vector(out["track_pose"].reshape(9),
+                                                                          info.track_scale_mm)
+        T_track = T_detect if offset is None else self.T_prev @ offset
         T_fused, mode, tau = self.fusion.update(T_detect, None if self.T_prev is None else T_track)
         T_out, aligned, wall_rms = T_fused, "off", float("nan")
         if self.wall_tracker is not None:   # the depth fitted to the wall (wall_align.py)
             depth_mm = decode_depth(out["log_depth"][0, 0], self.depth_scale_mm, self.no_hit_mm)
-            T_out, wall_rms, aligned = self.wall_tracker.update(T_fused, depth_mm)
+            T_out, wall_rms, aligned = self.wall_tracker.update(T_fused, depth_mm, offset)
         cov = cov_detect if mode == "detect" else self.cov_prev + cov_offset
         branch = int(self.bundle.tree.node_branch[self._nodes.query(T_out[:3, 3])[1]])
         b = self._branches.get(branch)

@@ -63,6 +63,10 @@ class WallAlignConfig:
                                     # centre to the re-detection's: where the wall leaves the position free (along
                                     # a smooth tube) it follows the detections instead of staying put (0: off;
                                     # 1-10 lost on val2 and val3 + val4: selection_val2.md, rule 28c)
+    predict_motion: bool = False    # the previous output is first moved by the pose tracker's offset (this frame's
+                                    # motion as the network reads it), then fitted: along a smooth tube, where the
+                                    # wall leaves the position free, the output moves with the scope instead of
+                                    # staying where it was (selection_val2.md, rule 29)
 
     def __post_init__(self):
         for name in ("switch_margin_mm", "redetect_beyond_mm", "max_depth_mm", "fov", "tolerance_mm", "huber_mm", "max_distance_mm",
@@ -174,13 +178,18 @@ class WallTracker:
     def restore(self, state: tuple) -> None:
         self.previous, self.persisted, self._last_redetect = state
 
-    def update(self, T_redetect: np.ndarray, depth_mm: np.ndarray) -> tuple[np.ndarray, float, str]:
-        """T_redetect: [4, 4] this frame's re-detection; depth_mm: [h, w] -> (T_out [4, 4], its RMS residual mm,
-        "detect" | "previous" | "off"). "off": too few depth points; T_out is T_redetect as given and the
-        state does not move (the next frame tracks from the last aligned output)."""
+    def update(self, T_redetect: np.ndarray, depth_mm: np.ndarray,
+               motion: np.ndarray | None = None) -> tuple[np.ndarray, float, str]:
+        """T_redetect: [4, 4] this frame's re-detection; depth_mm: [h, w]; motion: [4, 4] the pose tracker's
+        offset from the previous frame (T_prev^-1 T), used with `predict_motion` (None: none) -> (T_out [4, 4],
+        its RMS residual mm, "detect" | "previous" | "off"). "off": too few depth points; T_out is T_redetect as
+        given and the state does not move (the next frame tracks from the last aligned output)."""
         pts, c, before = self.wall.points(depth_mm), self.wall.conf, self.state()
-        near = self.previous is not None and (
-            np.linalg.norm(T_redetect[:3, 3] - self.previous[:3, 3]) < c.redetect_beyond_mm)
+        previous = self.previous
+        if previous is not None and motion is not None and c.predict_motion:
+            previous = previous @ np.asarray(motion, np.float64)
+        near = previous is not None and (
+            np.linalg.norm(T_redetect[:3, 3] - previous[:3, 3]) < c.redetect_beyond_mm)
         toward = np.asarray(T_redetect, np.float64)[:3, 3]
         if near:
             self.persisted = 0
@@ -190,8 +199,8 @@ class WallTracker:
         self._last_redetect = toward
         T, rms, which = (None, np.inf, "detect") if near else (*self.wall.align(T_redetect, pts, toward), "detect")
         persistent = c.switch_after_frames > 0 and self.persisted >= c.switch_after_frames and np.isfinite(rms)
-        if self.previous is not None and not persistent:
-            T_kept, rms_kept = self.wall.align(self.previous, pts, toward)
+        if previous is not None and not persistent:
+            T_kept, rms_kept = self.wall.align(previous, pts, toward)
             if not rms < rms_kept - c.switch_margin_mm:   # kept unless the re-detection fits better
                 T, rms, which = T_kept, rms_kept, "previous"
         if persistent:

@@ -31,27 +31,36 @@ from gabl_core.runtime.wall_align import WallAlign, WallAlignConfig, WallTracker
 
 def cached_run(case: Path, frames: int | None, cache: Path) -> dict:
     """The shipped runtime without the alignment over a case, cached in `cache` by set, case and frame count (the
-    shipped model only) -> {"T_gt", "T_fused", "T_detect": [N, 4, 4], "net", "exact": [N, h, w] depth mm}."""
+    shipped model only) -> {"T_gt", "T_fused", "T_detect", "motion": [N, 4, 4] (the pose tracker's offset from the
+    frame before; identity at 0), "net", "exact": [N, h, w] depth mm}. A cache file from before "motion" gets it
+    added (the runtime again, not the depth network)."""
     f = cache / f"{case.parent.name}_{case.name}_{frames}.npz"
-    if f.is_file():
-        return dict(np.load(f))
+    d = dict(np.load(f)) if f.is_file() else {}
+    if "motion" in d:
+        return d
     from training.evaluate import run_case
-    from scripts.probes.depth_gate import Network
     run = run_case(case, None, max_frames=frames, wall_align=WallAlignConfig(enabled=False))
-    n = len(run.T_gt)
-    net = Network(Path("gabl_core/models/realtime"), case)
-    d = dict(T_gt=run.T_gt, T_fused=run.T_fused, T_detect=run.T_detect,
-             net=decode_depth(net(np.load(case / "rgb.npy", mmap_mode="r")[:n]), net.conf.depth_scale_mm, net.conf.no_hit_mm),
-             exact=np.load(case / "depth.npy")[:n].astype(np.float32))
+    n, trk = len(run.T_gt), run.T_track_only
+    d.update(T_gt=run.T_gt, T_fused=run.T_fused, T_detect=run.T_detect,
+             motion=np.concatenate([np.eye(4)[None], np.linalg.solve(trk[:-1], trk[1:])]))
+    if "net" not in d:
+        from scripts.probes.depth_gate import Network
+        net = Network(Path("gabl_core/models/realtime"), case)
+        d.update(net=decode_depth(net(np.load(case / "rgb.npy", mmap_mode="r")[:n]), net.conf.depth_scale_mm,
+                                  net.conf.no_hit_mm),
+                 exact=np.load(case / "depth.npy")[:n].astype(np.float32))
     cache.mkdir(parents=True, exist_ok=True)
-    np.savez(f, **d)
+    tmp = f.with_suffix(".tmp.npz")
+    np.savez(tmp, **d)
+    tmp.replace(f)
     return d
 
 
-def replay(wall: WallAlign, depth: np.ndarray, redetect: np.ndarray) -> np.ndarray:
+def replay(wall: WallAlign, depth: np.ndarray, redetect: np.ndarray, motion: np.ndarray) -> np.ndarray:
     """The Localizer's rule (WallTracker) over a case: [N, 4, 4] outputs."""
     tracker = WallTracker(wall)
-    return np.stack([tracker.update(T, D)[0] for T, D in zip(redetect, depth)])
+    return np.stack([tracker.update(T, D, None if i == 0 else M)[0]
+                     for i, (T, D, M) in enumerate(zip(redetect, depth, motion))])
 
 
 def track_only(wa: WallAlign, depth: np.ndarray, start: np.ndarray) -> np.ndarray:
@@ -75,7 +84,7 @@ def variants(text: str) -> dict[str, WallAlignConfig]:
         for v in values.split(","):
             field = {"margin": "switch_margin_mm", "beyond": "redetect_beyond_mm", "depth": "max_depth_mm",
                      "pull": "detection_pull", "after": "switch_after_frames", "scale": "fit_scale",
-                     "sdamp": "scale_damping"}.get(name, name)
+                     "sdamp": "scale_damping", "predict": "predict_motion"}.get(name, name)
             cast = type(getattr(WallAlignConfig(), field))
             out[f"{name}={v}"] = replace(WallAlignConfig(), **{field: cast(float(v))})
     return out
@@ -101,7 +110,7 @@ def main(argv: list[str]) -> int:
             for name, conf in confs.items():
                 wall = WallAlign(*surface, b.intrinsics, conf)
                 t0 = time.perf_counter()
-                T = replay(wall, d[depth], d["T_" + a.source])
+                T = replay(wall, d[depth], d["T_" + a.source], d["motion"])
                 res[f"{depth}-{name}"] = (T, (time.perf_counter() - t0) / len(T))
             res[f"{depth}-trackgt"] = (track_only(WallAlign(*surface, b.intrinsics), d[depth], d["T_gt"][0]), 0.0)
         row = []
