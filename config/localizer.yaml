@@ -66,6 +66,8 @@
     wall_align_switch_margin_mm: 0.3
     # wall alignment: depth beyond this is left out (mm) [1.0, 1000.0]
     wall_align_max_depth_mm: 100.0
+    # wall alignment: move the previous output by the pose tracker's offset before its fit
+    wall_align_predict_motion: false
     # onnxruntime intra-op threads [1, 64]
     threads: 2
     # image subscription reliability: best_effort (sensor data) or reliable

@@ -99,6 +99,8 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
                                     "residual is lower by this (mm)", (0.0, 100.0)),
     "wall_align_max_depth_mm": (WallAlignConfig.max_depth_mm, "wall alignment: depth beyond this is left out (mm)",
                                 (1.0, 1000.0)),
+    "wall_align_predict_motion": (WallAlignConfig.predict_motion, "wall alignment: move the previous output by the "
+                                                                  "pose tracker's offset before its fit", None),
     "threads": (2, "onnxruntime intra-op threads", (1, 64)),
     "qos_reliability": ("best_effort", "image subscription reliability: best_effort (sensor data) or reliable", None),
     "qos_depth": (5, "image subscription queue depth", (1, 1000)),
@@ -247,7 +249,8 @@ def _load_node_class():
                                                           offset_invariance=float(p["depth_match_offset_invariance"])),
                              wall_align=WallAlignConfig(enabled=bool(p["wall_align"]),
                                                         switch_margin_mm=float(p["wall_align_switch_margin_mm"]),
-                                                        max_depth_mm=float(p["wall_align_max_depth_mm"])))
+                                                        max_depth_mm=float(p["wall_align_max_depth_mm"]),
+                                                        predict_motion=bool(p["wall_align_predict_motion"])))
 
         def _create_io(self, p):
             from diagnostic_msgs.msg import DiagnosticArray

@@ -541,3 +541,23 @@ def test_a_frame_that_fails_after_the_alignment_leaves_the_tracker_as_it_was(dep
     assert all(a is b for a, b in zip(loc.wall_tracker.state(), before))
     loc._nodes = nodes
     np.testing.assert_allclose(loc.step(rgbs[2]).T_ct_cam, want, atol=1e-6)
+
+
+
+def test_the_localizer_gives_the_wall_tracker_the_pose_trackers_offset(depth_model):
+    """Each frame the wall tracker gets the pose tracker's offset, T_prev^-1 T_track (T_prev: the paper's fused
+    pose of the frame before; none on the first frame), and with predict_motion the output moves by it: a
+    WallTracker replayed on the same inputs without the offsets gives other outputs."""
+    from dataclasses import replace
+
+    from gabl_core.runtime.wall_align import WallTracker
+    loc = Localizer(depth_model, _tube_bundle(), depth_match=ANY, wall_align=replace(_wide(), predict_motion=True))
+    calls, update = [], loc.wall_tracker.update
+    loc.wall_tracker.update = lambda *args: calls.append(args) or update(*args)   # the real update, its inputs kept
+    outs = [loc.step(rgb) for rgb in frames(6, seed=6)]
+    assert calls[0][2] is None
+    for i in range(1, len(outs)):
+        np.testing.assert_allclose(calls[i][2], np.linalg.solve(outs[i - 1].T_fused, outs[i].T_track), atol=1e-9)
+    still = WallTracker(loc.wall_tracker.wall)
+    T_still = [still.update(T, D)[0] for T, D, _ in calls]
+    assert not np.allclose(np.stack(T_still), np.stack([o.T_ct_cam for o in outs]), atol=1e-3)

@@ -120,6 +120,27 @@ def test_the_tracker_keeps_its_lock_unless_the_redetection_fits_better_by_the_ma
     assert tracker.previous is None
 
 
+def test_predict_motion_moves_the_lock_along_a_tube_the_wall_leaves_free(y_prior):
+    """Mid-trachea, the depth cut at 25 mm (only the tube's wall is seen, not the carina): the scope moves 2 mm
+    ahead while the re-detection stays where it was. Fitted from the previous output the lock stays ~2 mm
+    behind (the wall cannot tell); moved first by the tracker's offset it follows to within 0.1 mm."""
+    from gabl_core.prior.build import render_depths
+    mesh, bundle = y_prior
+    T_a = bundle.anchor_poses[_anchor_near(bundle, 88.0)]
+    T_b = _moved(T_a, [0.0, 0.0, 2.0], 0.0)
+    d_a, d_b = render_depths(mesh, np.stack([T_a, T_b]), bundle.intrinsics, progress=False)
+    err = {}
+    for predict in (False, True):
+        tracker = WallTracker(_wall(y_prior, max_depth_mm=25.0, predict_motion=predict))
+        tracker.update(T_a, d_a)
+        T, _, which = tracker.update(T_a, d_b, np.linalg.solve(T_a, T_b))
+        assert which == "previous"
+        err[predict] = np.linalg.norm(T[:3, 3] - T_b[:3, 3])
+    assert err[False] > 1.5 and err[True] < 0.1, err
+    first = WallTracker(_wall(y_prior, predict_motion=True))   # no previous output: the offset is not used
+    assert first.update(T_a, d_a, np.linalg.solve(T_a, T_b))[2] == "detect"
+
+
 def test_the_config_refuses_bad_numbers():
     for bad in ({"switch_margin_mm": -1.0}, {"max_depth_mm": 0.0}, {"stride": 0}, {"huber_mm": float("nan")},
                 {"iterations": 0}):

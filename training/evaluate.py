@@ -285,6 +285,9 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
                         f"this (mm; default {dw.switch_margin_mm})")
     p.add_argument("--wall-max-depth-mm", type=float, default=dw.max_depth_mm,
                    help=f"wall alignment: depth beyond this is left out (mm; default {dw.max_depth_mm})")
+    p.add_argument("--wall-predict", action=argparse.BooleanOptionalAction, default=dw.predict_motion,
+                   help=f"wall alignment: move the previous output by the pose tracker's offset before its fit "
+                        f"(default {dw.predict_motion})")
     p.add_argument("--pose-topic", default="/bronchoscope/pose")
     p.add_argument("--gt-topic", default="/bronchoscope/pose_gt")
     p.add_argument("--prior", type=Path, default=None, help="with --bag: the prior bundle, for branch accuracy")
@@ -325,7 +328,7 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
                         "--depth-offset-invariance in [0, 1]") from None
     try:
         wall_align = WallAlignConfig(enabled=a.wall_align, switch_margin_mm=a.wall_margin_mm,
-                                     max_depth_mm=a.wall_max_depth_mm)
+                                     max_depth_mm=a.wall_max_depth_mm, predict_motion=a.wall_predict)
     except ValueError as e:
         raise GablError(str(e), "pass --wall-margin-mm >= 0 and --wall-max-depth-mm > 0") from None
     if roll_filter.enabled and (depth_match.roll or not (photometric.weight > 0 and photometric.roll)):

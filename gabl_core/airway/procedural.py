@@ -505,6 +505,15 @@ def merge_conf(conf: dict | None) -> dict:
 
 # --- files and the CLI ---------------------------------------------------------------------------
 
+def generated_meta(seed: int, conf: dict, mesh, tree: CenterlineTree) -> dict:
+    """meta.json of a generated airway: its seed and conf (what makes it again), hash and summary."""
+    from ..prior.bundle import mesh_sha256
+    from .stats import tree_summary
+    return {"version": FORMAT_VERSION, "kind": "procedural", "seed": int(seed), "units": "mm", "frame": "RAS",
+            "sha256": mesh_sha256(mesh.vertices, mesh.faces), "conf": conf, "summary": tree_summary(tree),
+            "faces": int(len(mesh.faces))}
+
+
 def save_generated(out: str | Path, mesh, tree: CenterlineTree, meta: dict, overwrite: bool = False) -> Path:
     """Write DIR/{airway.ply, centerline.npz, meta.json} atomically (the folder appears whole)."""
     out = Path(out)
@@ -565,9 +574,6 @@ def add_generate_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def main_generate(args: argparse.Namespace) -> int:
-    from .stats import tree_summary
-    from ..prior.bundle import mesh_sha256
-
     if Path(args.out).exists() and not args.overwrite:
         raise GablError(f"{args.out} exists", "pass --overwrite to replace it, or choose another --out")
     gens = getattr(args, "generations", None)
@@ -580,9 +586,7 @@ def main_generate(args: argparse.Namespace) -> int:
         over["size_scale"] = list(args.size_scale)
     conf = merge_conf(over)
     mesh, tree = generate_airway(args.seed, conf)
-    meta = {"version": FORMAT_VERSION, "kind": "procedural", "seed": int(args.seed), "units": "mm",
-            "frame": "RAS", "sha256": mesh_sha256(mesh.vertices, mesh.faces), "conf": conf,
-            "summary": tree_summary(tree), "faces": int(len(mesh.faces))}
+    meta = generated_meta(args.seed, conf, mesh, tree)
     save_generated(args.out, mesh, tree, meta, overwrite=args.overwrite)
     s = meta["summary"]
     print(f"wrote {args.out}: {len(mesh.faces)} faces, {len(tree.branches)} branches, {s['tips']} tips, "

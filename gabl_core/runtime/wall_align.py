@@ -66,7 +66,8 @@ class WallAlignConfig:
     predict_motion: bool = False    # the previous output is first moved by the pose tracker's offset (this frame's
                                     # motion as the network reads it), then fitted: along a smooth tube, where the
                                     # wall leaves the position free, the output moves with the scope instead of
-                                    # staying where it was (selection_val2.md, rule 29)
+                                    # staying where it was (off: lost on val2, won on val3 + val4;
+                                    # selection_val2.md, rule 29)
 
     def __post_init__(self):
         for name in ("switch_margin_mm", "redetect_beyond_mm", "max_depth_mm", "fov", "tolerance_mm", "huber_mm", "max_distance_mm",

@@ -9,7 +9,9 @@ from ..airway.procedural import SURFACES
 from ..errors import GablError
 
 # The demo airway is held out: training uses procedural seeds 0-31, evaluation 5000-5003.
-DEMO = {"airway_seed": 9001, "seed": 9001, "frames": 750, "size": 256}  # 25 s at 30 fps
+# 25 s at 30 fps in a procedural airway with a CT segmentation's surface (the wall alignment's use: a smooth
+# tube's wall fixes little; bags/demo/README.md)
+DEMO = {"airway_seed": 9001, "seed": 9001, "frames": 750, "size": 256, "surface": "ct"}
 
 
 def parser(prog: str) -> argparse.ArgumentParser:
@@ -130,17 +132,20 @@ def contact_sheet(rgb, path: str | Path, n: int = 16, overwrite: bool = True) ->
 
 def make_demo(out: Path, overwrite: bool, progress: bool) -> None:
     """bags/demo: airway/ (generated), prior.npz, bag/ (25 s of jpeg frames, camera_info, pose_gt)."""
-    from ..airway.procedural import generate_airway, save_generated
+    from ..airway.procedural import generate_airway, generated_meta, merge_conf, save_generated
     from .dataset import CaseSpec, SimConf, render_case, write_bag
 
     for name in ("airway", "prior.npz", "bag"):
         if (out / name).exists() and not overwrite:
             raise GablError(f"{out / name} exists", "pass --overwrite to regenerate the demo")
-    spec = CaseSpec(index=0, seed=DEMO["seed"], frames=DEMO["frames"], airway_seed=DEMO["airway_seed"])
+    spec = CaseSpec(index=0, seed=DEMO["seed"], frames=DEMO["frames"], airway_seed=DEMO["airway_seed"],
+                    surface=DEMO["surface"])
     conf = SimConf(size=DEMO["size"])
     case = render_case(spec, conf, progress)
-    mesh, tree = generate_airway(DEMO["airway_seed"])
-    save_generated(out / "airway", mesh, tree, {"seed": DEMO["airway_seed"]}, overwrite=True)
+    airway_conf = merge_conf({"surface": {"kind": DEMO["surface"]}})
+    mesh, tree = generate_airway(DEMO["airway_seed"], airway_conf)
+    save_generated(out / "airway", mesh, tree, generated_meta(DEMO["airway_seed"], airway_conf, mesh, tree),
+                   overwrite=True)
     case["prior"].save(out / "prior.npz")
     write_bag(out / "bag", case["rgb"], case["poses"], conf.camera(), conf.fps, compressed=True,
               jpeg_quality=80, overwrite=True)
