@@ -141,9 +141,34 @@ def test_predict_motion_moves_the_lock_along_a_tube_the_wall_leaves_free(y_prior
     assert first.update(T_a, d_a, np.linalg.solve(T_a, T_b))[2] == "detect"
 
 
+def _fair_fit_run(y_prior, **conf):
+    """One step per fit: locked first in the right main bronchus on the trachea's depth (a poor fit that creeps
+    toward the trachea), then one re-detection 4 mm and 10 deg off the true pose, then bronchus re-detections
+    again -> [(which, error mm)] per frame."""
+    mesh, bundle = y_prior
+    k = _anchor_near(bundle, 55.0)
+    T_true, depth = bundle.anchor_poses[k], bundle.anchor_depths[k]
+    tracker = WallTracker(_wall(y_prior, iterations=1, **conf))
+    seq = [_in_bronchus(bundle), _moved(T_true, [4.0, 0.0, 0.0], 10.0)] + [_in_bronchus(bundle)] * 8
+    return [(w, float(np.linalg.norm(T[:3, 3] - T_true[:3, 3]))) for T, _, w in
+            (tracker.update(T, depth) for T in seq)]
+
+
+def test_a_challenger_fitted_over_frames_takes_over_a_poor_lock(y_prior):
+    """Fitted once, the good re-detection does not beat the lock by the margin and is lost (the output keeps
+    the poor lock); kept as a challenger and fitted again the next frame it does, and the output is then within
+    0.2 mm of the truth; with more steps for the re-detection's own fit it takes over at once."""
+    plain = _fair_fit_run(y_prior)
+    assert [w for w, _ in plain] == ["detect"] + ["previous"] * 9 and plain[-1][1] > 10
+    kept = _fair_fit_run(y_prior, challenger=True)
+    assert [w for w, _ in kept[:3]] == ["detect", "previous", "detect"] and kept[-1][1] < 0.2
+    more = _fair_fit_run(y_prior, redetect_iterations=20)
+    assert more[1][0] == "detect" and more[-1][1] < 0.2
+
+
 def test_the_config_refuses_bad_numbers():
     for bad in ({"switch_margin_mm": -1.0}, {"max_depth_mm": 0.0}, {"stride": 0}, {"huber_mm": float("nan")},
-                {"iterations": 0}):
+                {"iterations": 0}, {"redetect_iterations": -1}):
         with pytest.raises(ValueError, match="WallAlignConfig"):
             WallAlignConfig(**bad)
 

@@ -288,6 +288,12 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     p.add_argument("--wall-predict", action=argparse.BooleanOptionalAction, default=dw.predict_motion,
                    help=f"wall alignment: move the previous output by the pose tracker's offset before its fit "
                         f"(default {dw.predict_motion})")
+    p.add_argument("--wall-redetect-iterations", type=int, default=dw.redetect_iterations, metavar="N",
+                   help=f"wall alignment: steps at most for the re-detection's fit (0: as the tracked pose's; "
+                        f"default {dw.redetect_iterations})")
+    p.add_argument("--wall-challenger", action=argparse.BooleanOptionalAction, default=dw.challenger,
+                   help=f"wall alignment: keep the re-detection over frames as a second hypothesis (default "
+                        f"{dw.challenger})")
     p.add_argument("--pose-topic", default="/bronchoscope/pose")
     p.add_argument("--gt-topic", default="/bronchoscope/pose_gt")
     p.add_argument("--prior", type=Path, default=None, help="with --bag: the prior bundle, for branch accuracy")
@@ -328,9 +334,11 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
                         "--depth-offset-invariance in [0, 1]") from None
     try:
         wall_align = WallAlignConfig(enabled=a.wall_align, switch_margin_mm=a.wall_margin_mm,
-                                     max_depth_mm=a.wall_max_depth_mm, predict_motion=a.wall_predict)
+                                     max_depth_mm=a.wall_max_depth_mm, predict_motion=a.wall_predict,
+                                     redetect_iterations=a.wall_redetect_iterations, challenger=a.wall_challenger)
     except ValueError as e:
-        raise GablError(str(e), "pass --wall-margin-mm >= 0 and --wall-max-depth-mm > 0") from None
+        raise GablError(str(e), "pass --wall-margin-mm >= 0, --wall-max-depth-mm > 0 and "
+                        "--wall-redetect-iterations >= 0") from None
     if roll_filter.enabled and (depth_match.roll or not (photometric.weight > 0 and photometric.roll)):
         raise GablError("--roll-filter filters the photometric match's roll, which is off here (or replaced by "
                         "--depth-roll)", "drop --no-photometric-roll, --photometric-weight 0 and --depth-roll, or "

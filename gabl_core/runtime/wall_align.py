@@ -68,6 +68,13 @@ class WallAlignConfig:
                                     # wall leaves the position free, the output moves with the scope instead of
                                     # staying where it was (off: lost on val2, won on val3 + val4;
                                     # selection_val2.md, rule 29)
+    redetect_iterations: int = 0    # Gauss-Newton steps at most for the re-detection's fit (0: `iterations`): a
+                                    # lock fitted over many frames is compared with a pose fitted once (20:
+                                    # won on val3 + val4, lost on val2's smooth walls; selection_val2.md,
+                                    # twenty-ninth session's second rule)
+    challenger: bool = False        # keep the aligned re-detection over frames as a second hypothesis, fitted
+                                    # again each frame like the lock, so the two compare after equal fitting
+                                    # (lost on both sets: the same rule)
 
     def __post_init__(self):
         for name in ("switch_margin_mm", "redetect_beyond_mm", "max_depth_mm", "fov", "tolerance_mm", "huber_mm", "max_distance_mm",
@@ -75,9 +82,11 @@ class WallAlignConfig:
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"WallAlignConfig.{name} must be a finite number >= 0, got {v}")
-        if self.stride < 1 or self.iterations < 1 or self.min_points < 1 or self.switch_after_frames < 0:
-            raise ValueError(f"WallAlignConfig needs stride, iterations and min_points >= 1 and switch_after_frames "
-                             f">= 0; got {self.stride}, {self.iterations}, {self.min_points}, {self.switch_after_frames}")
+        if (self.stride < 1 or self.iterations < 1 or self.min_points < 1 or self.switch_after_frames < 0
+                or self.redetect_iterations < 0):
+            raise ValueError(f"WallAlignConfig needs stride, iterations and min_points >= 1 and switch_after_frames, "
+                             f"redetect_iterations >= 0; got {self.stride}, {self.iterations}, {self.min_points}, "
+                             f"{self.switch_after_frames}, {self.redetect_iterations}")
         if self.max_depth_mm <= 0 or self.huber_mm <= 0:
             raise ValueError(f"WallAlignConfig.max_depth_mm and huber_mm must be > 0, got {self.max_depth_mm}, "
                              f"{self.huber_mm}")
@@ -108,9 +117,10 @@ class WallAlign:
         ok = np.isfinite(d) & (d > 0) & (d < self.conf.max_depth_mm)
         return self._rays[ok] * d[ok, None]
 
-    def align(self, T: np.ndarray, points: np.ndarray, toward: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    def align(self, T: np.ndarray, points: np.ndarray, toward: np.ndarray | None = None,
+              iterations: int = 0) -> tuple[np.ndarray, float]:
         """T: [4, 4] T_ct_cam; points: [P, 3] camera points; toward: [3] mm, the centre the fit is pulled to with
-        `detection_pull` (None: none) -> (the aligned T [4, 4], RMS point-to-plane residual in mm of the points
+        `detection_pull` (None: none); iterations: steps at most (0: the config's) -> (the aligned T [4, 4], RMS point-to-plane residual in mm of the points
         within max_distance_mm, Huber-weighted, without the pull, at the start of the last step taken (within about
         tolerance_mm of the returned pose once converged); inf where too few points take part)."""
         c = self.conf
@@ -119,7 +129,7 @@ class WallAlign:
             return T, np.inf
         rms = np.inf
         R, t, s = T[:3, :3].copy(), T[:3, 3].copy(), 1.0
-        for _ in range(c.iterations):
+        for _ in range(iterations or c.iterations):
             pw = s * points @ R.T + t
             dist, idx = self.tree.query(pw)
             n = self.N[idx]
@@ -169,15 +179,16 @@ class WallTracker:
 
     def reset(self) -> None:
         self.previous: np.ndarray | None = None   # [4, 4] the last output
+        self.challenger: np.ndarray | None = None   # [4, 4] the re-detection kept as a second hypothesis
         self.persisted = 0                        # frames in a row the re-detection has disagreed, consistently
         self._last_redetect: np.ndarray | None = None   # [3] that re-detection's centre
 
     def state(self) -> tuple:
         """What `update` changes, for the Localizer to put back when a frame fails."""
-        return self.previous, self.persisted, self._last_redetect
+        return self.previous, self.persisted, self._last_redetect, self.challenger
 
     def restore(self, state: tuple) -> None:
-        self.previous, self.persisted, self._last_redetect = state
+        self.previous, self.persisted, self._last_redetect, self.challenger = state
 
     def update(self, T_redetect: np.ndarray, depth_mm: np.ndarray,
                motion: np.ndarray | None = None) -> tuple[np.ndarray, float, str]:
@@ -198,16 +209,25 @@ class WallTracker:
             same = self._last_redetect is not None and np.linalg.norm(toward - self._last_redetect) < c.consistent_mm
             self.persisted = self.persisted + 1 if same else 1
         self._last_redetect = toward
-        T, rms, which = (None, np.inf, "detect") if near else (*self.wall.align(T_redetect, pts, toward), "detect")
+        T, rms, which = (None, np.inf, "detect") if near else (
+            *self.wall.align(T_redetect, pts, toward, c.redetect_iterations), "detect")
+        if c.challenger and self.challenger is not None:   # fitted again, as the lock is
+            T_c, rms_c = self.wall.align(self.challenger, pts, toward)
+            if rms_c < rms:
+                T, rms = T_c, rms_c
+        challenger = None
         persistent = c.switch_after_frames > 0 and self.persisted >= c.switch_after_frames and np.isfinite(rms)
         if previous is not None and not persistent:
             T_kept, rms_kept = self.wall.align(previous, pts, toward)
             if not rms < rms_kept - c.switch_margin_mm:   # kept unless the re-detection fits better
+                if c.challenger and np.isfinite(rms) and (
+                        np.linalg.norm(T[:3, 3] - T_kept[:3, 3]) >= c.redetect_beyond_mm):
+                    challenger = T
                 T, rms, which = T_kept, rms_kept, "previous"
         if persistent:
             self.persisted = 0
         if not np.isfinite(rms):
             self.restore(before)
             return np.array(T_redetect, np.float64), float("nan"), "off"
-        self.previous = T
+        self.previous, self.challenger = T, challenger
         return T, rms, which

@@ -9,9 +9,10 @@ from ..airway.procedural import SURFACES
 from ..errors import GablError
 
 # The demo airway is held out: training uses procedural seeds 0-31, evaluation 5000-5003.
-# 25 s at 30 fps in a procedural airway with a CT segmentation's surface (the wall alignment's use: a smooth
-# tube's wall fixes little; bags/demo/README.md)
-DEMO = {"airway_seed": 9001, "seed": 9001, "frames": 750, "size": 256, "surface": "ct"}
+# 25 s at 30 fps. The airway's surface stays the smooth "union": in the same airway with "ct" (a CT
+# segmentation's surface) the shipped runtime holds a wrong lock from frame ~300 on (41.7 mm; 17.3 without the
+# wall alignment; docs/results/selection_val2.md, twenty-ninth session's second rule).
+DEMO = {"airway_seed": 9001, "seed": 9001, "frames": 750, "size": 256, "surface": "union"}
 
 
 def parser(prog: str) -> argparse.ArgumentParser:

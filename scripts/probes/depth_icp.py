@@ -76,17 +76,30 @@ def summary(name: str, e: np.ndarray) -> str:
     return f"  {name:22s} {e.mean():6.2f} mm  SR-10 {100 * (e < 10).mean():5.1f}%  SR-5 {100 * (e < 5).mean():5.1f}%"
 
 
+FIELDS = {"margin": "switch_margin_mm", "beyond": "redetect_beyond_mm", "depth": "max_depth_mm",
+          "pull": "detection_pull", "after": "switch_after_frames", "scale": "fit_scale", "sdamp": "scale_damping",
+          "predict": "predict_motion", "rediter": "redetect_iterations"}
+
+
 def variants(text: str) -> dict[str, WallAlignConfig]:
-    """'margin=0.1,0.3;stride=2' -> one WallAlignConfig per value, each one change from the defaults."""
+    """'margin=0.1,0.3;stride=2;rediter=20&challenger=1' -> one WallAlignConfig per value, each one change from
+    the defaults, or the changes joined by '&' together."""
     out = {"default": WallAlignConfig()}
+
+    def change(conf: WallAlignConfig, name: str, v: str) -> WallAlignConfig:
+        field = FIELDS.get(name, name)
+        return replace(conf, **{field: type(getattr(WallAlignConfig(), field))(float(v))})
+
     for part in filter(None, text.split(";")):
+        if "&" in part:
+            conf = WallAlignConfig()
+            for item in part.split("&"):
+                conf = change(conf, *item.split("=", 1))
+            out[part] = conf
+            continue
         name, _, values = part.partition("=")
         for v in values.split(","):
-            field = {"margin": "switch_margin_mm", "beyond": "redetect_beyond_mm", "depth": "max_depth_mm",
-                     "pull": "detection_pull", "after": "switch_after_frames", "scale": "fit_scale",
-                     "sdamp": "scale_damping", "predict": "predict_motion"}.get(name, name)
-            cast = type(getattr(WallAlignConfig(), field))
-            out[f"{name}={v}"] = replace(WallAlignConfig(), **{field: cast(float(v))})
+            out[f"{name}={v}"] = change(WallAlignConfig(), name, v)
     return out
 
 
