@@ -493,6 +493,22 @@ def test_evaluate_reports_the_pose_before_the_alignment_where_it_ran(depth_model
     assert on["detect"] == pytest.approx(off["detect"])
 
 
+
+def test_evaluate_passes_the_wall_alignments_options(depth_model, tmp_path, capsys):
+    """--wall-predict, --wall-redetect-iterations and --wall-challenger reach the runtime's config (the JSON's
+    "wall_align"); a negative step count is refused with the fix."""
+    from gabl_core.errors import GablError
+    from training.evaluate import main
+    fx.write_case(tmp_path / "set", _tube_bundle(), n=3, size=fx.INPUT)
+    args = ["--data", str(tmp_path / "set"), "--model", str(depth_model), "--json", "--wall-max-depth-mm", "1000"]
+    assert main(args + ["--wall-predict", "--wall-redetect-iterations", "20", "--wall-challenger"]) == 0
+    conf = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["wall_align"]
+    assert (conf["predict_motion"], conf["redetect_iterations"], conf["challenger"]) == (True, 20, True)
+    with pytest.raises(GablError, match="redetect_iterations") as e:
+        main(args + ["--wall-redetect-iterations", "-1"])
+    assert "--wall-redetect-iterations >= 0" in e.value.fix
+
+
 def test_evaluate_pools_only_the_estimates_every_case_has(depth_model, tmp_path, capsys):
     """One case's prior with a surface, one without: the mean rows leave "unaligned" out instead of failing."""
     from training.evaluate import main
@@ -543,7 +559,6 @@ def test_a_frame_that_fails_after_the_alignment_leaves_the_tracker_as_it_was(dep
     np.testing.assert_allclose(loc.step(rgbs[2]).T_ct_cam, want, atol=1e-6)
 
 
-
 def test_the_localizer_gives_the_wall_tracker_the_pose_trackers_offset(depth_model):
     """Each frame the wall tracker gets the pose tracker's offset, T_prev^-1 T_track (T_prev: the paper's fused
     pose of the frame before; none on the first frame), and with predict_motion the output moves by it: a
@@ -558,6 +573,7 @@ def test_the_localizer_gives_the_wall_tracker_the_pose_trackers_offset(depth_mod
     assert calls[0][2] is None
     for i in range(1, len(outs)):
         np.testing.assert_allclose(calls[i][2], np.linalg.solve(outs[i - 1].T_fused, outs[i].T_track), atol=1e-9)
-    still = WallTracker(loc.wall_tracker.wall)
-    T_still = [still.update(T, D)[0] for T, D, _ in calls]
-    assert not np.allclose(np.stack(T_still), np.stack([o.T_ct_cam for o in outs]), atol=1e-3)
+    T_out = np.stack([o.T_ct_cam for o in outs])
+    replay, still = WallTracker(loc.wall_tracker.wall), WallTracker(loc.wall_tracker.wall)
+    np.testing.assert_allclose(np.stack([replay.update(*args)[0] for args in calls]), T_out, atol=1e-9)
+    assert not np.allclose(np.stack([still.update(T, D)[0] for T, D, _ in calls]), T_out, atol=1e-3)

@@ -137,8 +137,12 @@ def test_predict_motion_moves_the_lock_along_a_tube_the_wall_leaves_free(y_prior
         assert which == "previous"
         err[predict] = np.linalg.norm(T[:3, 3] - T_b[:3, 3])
     assert err[False] > 1.5 and err[True] < 0.1, err
-    first = WallTracker(_wall(y_prior, predict_motion=True))   # no previous output: the offset is not used
-    assert first.update(T_a, d_a, np.linalg.solve(T_a, T_b))[2] == "detect"
+    # No previous output (the first frame) or predict_motion off: the offset changes nothing.
+    M = np.linalg.solve(T_a, T_b)
+    for conf, seq in (({"predict_motion": True}, [(T_a, d_a)]), ({}, [(T_a, d_a), (T_a, d_b), (T_b, d_b)])):
+        given, plain = WallTracker(_wall(y_prior, **conf)), WallTracker(_wall(y_prior, **conf))
+        for T, d in seq:
+            assert np.array_equal(given.update(T, d, M)[0], plain.update(T, d)[0])
 
 
 def _fair_fit_run(y_prior, **conf):
@@ -164,6 +168,25 @@ def test_a_challenger_fitted_over_frames_takes_over_a_poor_lock(y_prior):
     assert [w for w, _ in kept[:3]] == ["detect", "previous", "detect"] and kept[-1][1] < 0.2
     more = _fair_fit_run(y_prior, redetect_iterations=20)
     assert more[1][0] == "detect" and more[-1][1] < 0.2
+
+
+def test_the_challenger_is_state_an_off_frame_keeps_and_a_switch_drops(y_prior):
+    """After a refused re-detection the challenger is held (in `state`); a frame with no depth leaves it as it
+    was; the frame it wins, it becomes the output and is dropped; a lock the re-detection agrees with holds none."""
+    mesh, bundle = y_prior
+    k = _anchor_near(bundle, 55.0)
+    T_true, depth = bundle.anchor_poses[k], bundle.anchor_depths[k]
+    tracker = WallTracker(_wall(y_prior, iterations=1, challenger=True))
+    tracker.update(_in_bronchus(bundle), depth)
+    assert tracker.update(_moved(T_true, [4.0, 0.0, 0.0], 10.0), depth)[2] == "previous"
+    held = tracker.challenger
+    assert held is not None and tracker.state()[3] is held
+    assert tracker.update(_in_bronchus(bundle), np.full_like(depth, np.nan))[2] == "off"
+    assert tracker.challenger is held
+    T, _, which = tracker.update(_in_bronchus(bundle), depth)
+    assert which == "detect" and tracker.challenger is None and np.array_equal(tracker.previous, T)
+    tracker.update(T_true, depth)   # near the lock: not fitted on its own, no challenger
+    assert tracker.challenger is None
 
 
 def test_the_config_refuses_bad_numbers():

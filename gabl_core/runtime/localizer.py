@@ -49,7 +49,8 @@ class StepResult:
                               # with PhotometricConfig.roll its rotation is anchor k's turned by the match's roll
     T_detect_model: np.ndarray   # T_frame[anchor_model] @ fine: the paper's detection (= T_detect with the filter
                                  # and the photometric match off)
-    T_track: np.ndarray       # T_prev_output @ track (the detected pose on the first frame after a reset)
+    T_track: np.ndarray       # T_fused_prev @ track, the paper's previous fused pose moved by the tracker's offset
+                              # (the detected pose on the first frame after a reset)
     T_fused: np.ndarray       # the paper's fusion output (T_detect or T_track, by `mode`), before the wall alignment
     aligned: str              # what T_ct_cam is: "detect" or "previous" (that pose aligned to the wall), "off" (T_fused)
     wall_rms_mm: float        # the output's RMS point-to-plane residual against the wall (nan: not aligned)

@@ -120,9 +120,10 @@ class WallAlign:
     def align(self, T: np.ndarray, points: np.ndarray, toward: np.ndarray | None = None,
               iterations: int = 0) -> tuple[np.ndarray, float]:
         """T: [4, 4] T_ct_cam; points: [P, 3] camera points; toward: [3] mm, the centre the fit is pulled to with
-        `detection_pull` (None: none); iterations: steps at most (0: the config's) -> (the aligned T [4, 4], RMS point-to-plane residual in mm of the points
-        within max_distance_mm, Huber-weighted, without the pull, at the start of the last step taken (within about
-        tolerance_mm of the returned pose once converged); inf where too few points take part)."""
+        `detection_pull` (None: none); iterations: steps at most (0: the config's) -> (the aligned T [4, 4], RMS
+        point-to-plane residual in mm of the points within max_distance_mm, Huber-weighted, without the pull, at
+        the start of the last step taken (within about tolerance_mm of the returned pose once converged); inf where
+        too few points take part)."""
         c = self.conf
         T = np.array(T, np.float64)
         if len(points) < c.min_points:
@@ -167,11 +168,13 @@ class WallAlign:
 
 
 class WallTracker:
-    """The Localizer's rule over frames: the previous output, aligned, unless the aligned re-detection (the
-    paper's fused pose; fitted only where it is `redetect_beyond_mm` or more from the previous output) fits the
-    wall better by `switch_margin_mm`, or (with `switch_after_frames`) has disagreed with it, consistently, for
-    that many frames in a row. `update` once per frame, `reset` at a new video. State: the previous output and
-    the persistence count (`state` / `restore`; the paper's fusion keeps its own)."""
+    """The Localizer's rule over frames: the previous output (moved by the tracker's offset with
+    `predict_motion`), aligned, unless the aligned re-detection (the paper's fused pose; fitted only where it is
+    `redetect_beyond_mm` or more from the previous output; with `challenger`, or the last frame's re-detection
+    aligned again, whichever fits better) fits the wall better by `switch_margin_mm`, or (with
+    `switch_after_frames`) has disagreed with it, consistently, for that many frames in a row. `update` once per
+    frame, `reset` at a new video. State (`state` / `restore`; the paper's fusion keeps its own): the previous
+    output, the persistence count and the last re-detection's centre, and the challenger."""
 
     def __init__(self, align: WallAlign):
         self.wall = align
@@ -193,9 +196,11 @@ class WallTracker:
     def update(self, T_redetect: np.ndarray, depth_mm: np.ndarray,
                motion: np.ndarray | None = None) -> tuple[np.ndarray, float, str]:
         """T_redetect: [4, 4] this frame's re-detection; depth_mm: [h, w]; motion: [4, 4] the pose tracker's
-        offset from the previous frame (T_prev^-1 T), used with `predict_motion` (None: none) -> (T_out [4, 4],
-        its RMS residual mm, "detect" | "previous" | "off"). "off": too few depth points; T_out is T_redetect as
-        given and the state does not move (the next frame tracks from the last aligned output)."""
+        offset from the frame before (T_fused_prev^-1 T_track, in the camera frame), used with `predict_motion`
+        (None: none) -> (T_out [4, 4], its RMS residual mm, "detect" | "previous" | "off"). "detect": the
+        re-detection aligned (or the challenger, with `challenger`); "off": too few depth points; T_out is
+        T_redetect as given and the state does not move (the next frame tracks from the last aligned output, and
+        with `predict_motion` moves it by that frame's offset only)."""
         pts, c, before = self.wall.points(depth_mm), self.wall.conf, self.state()
         previous = self.previous
         if previous is not None and motion is not None and c.predict_motion:

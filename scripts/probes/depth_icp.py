@@ -3,17 +3,20 @@
     python scripts/probes/depth_icp.py CASE [CASE...] [--frames N] [--cache DIR]
 
 For each case (a `gabl simulate` folder with airway.ply and a prior with view sets): the shipped runtime without
-the wall alignment (fused and detected pose per frame) and the depth network's depth, cached in DIR. Then rules
-that choose, per frame, between the previous output and a re-detection, each aligned to the wall (airway.ply's
-surface as `gabl prior build` samples it), replayed on the cached poses (the replay's decisions differ from the
-runtime's by floating-point detail where two fits are close: val3 + val4 7.27 mm here, 6.68 in `gabl evaluate`). "trackgt" starts at the true first pose and only tracks
-(what the alignment does from a known start); "exact-" rules use the simulator's depth. Prints the translation
-error (mean, SR-10, SR-5) per rule and case, and pooled.
+the wall alignment (fused and detected pose and the pose tracker's offset per frame) and the depth network's
+depth, cached in DIR. Then rules that choose, per frame, between the previous output and a re-detection, each
+aligned to the wall (airway.ply's surface as `gabl prior build` samples it), replayed on the cached poses (the
+replay's decisions differ from the runtime's by floating-point detail where two fits are close: val3 + val4
+7.28 mm here, 6.98 in `gabl evaluate` of 2026-12-22 10:00 UTC). "trackgt" starts at the true first pose and only
+tracks (what the alignment does from a known start); "exact-" rules use the simulator's depth. Prints the
+translation error (mean, SR-10, SR-5) per rule and case, and pooled.
 """
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -33,7 +36,8 @@ def cached_run(case: Path, frames: int | None, cache: Path) -> dict:
     """The shipped runtime without the alignment over a case, cached in `cache` by set, case and frame count (the
     shipped model only) -> {"T_gt", "T_fused", "T_detect", "motion": [N, 4, 4] (the pose tracker's offset from the
     frame before; identity at 0), "net", "exact": [N, h, w] depth mm}. A cache file from before "motion" gets it
-    added (the runtime again, not the depth network)."""
+    added by running the runtime again (not the depth network): its poses are then the runtime's of now, which is
+    right only while the runtime without the alignment has not changed since the file was written."""
     f = cache / f"{case.parent.name}_{case.name}_{frames}.npz"
     d = dict(np.load(f)) if f.is_file() else {}
     if "motion" in d:
@@ -50,9 +54,10 @@ def cached_run(case: Path, frames: int | None, cache: Path) -> dict:
                                   net.conf.no_hit_mm),
                  exact=np.load(case / "depth.npy")[:n].astype(np.float32))
     cache.mkdir(parents=True, exist_ok=True)
-    tmp = f.with_suffix(".tmp.npz")
-    np.savez(tmp, **d)
-    tmp.replace(f)
+    fd, tmp = tempfile.mkstemp(dir=cache, suffix=".npz")   # its own name: two probes may fill the same cache
+    with os.fdopen(fd, "wb") as out:
+        np.savez(out, **d)
+    Path(tmp).replace(f)
     return d
 
 
@@ -108,7 +113,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("cases", nargs="+", type=Path)
     p.add_argument("--frames", type=int, default=None)
     p.add_argument("--cache", type=Path, default=Path("/tmp/depth_icp_cache"))
-    p.add_argument("--vary", default="", help="e.g. 'margin=0,0.1;stride=2': WallAlignConfig fields, one at a time")
+    p.add_argument("--vary", default="", help="e.g. 'margin=0,0.1;stride=2;rediter=20&challenger=1': WallAlignConfig fields, one change each, or "
+                        "changes joined by '&' as one variant")
     p.add_argument("--source", default="fused", choices=("fused", "detect"), help="the re-detection (default fused)")
     p.add_argument("--exact", action="store_true", help="also the rules on the simulator's exact depth")
     a = p.parse_args(argv)
