@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # Every dataset the shipped depth network was trained, chosen and tested on (docs/model_card.md), made again
 # from seeds with this version's simulator: one command instead of the model card's scattered ones.
-#   bash scripts/make_depth_data.sh [GROUP...]   GROUP: val3 train val2 test val4 train_size
-#   (default: val3 train val2 test, the shipped network's, in that order; val4 and train_size on request)
+#   bash scripts/make_depth_data.sh [GROUP...]   GROUP: val3 train val2 test val4 train_size val5
+#   (default: val3 train val2 test, the shipped network's, in that order; val4, train_size, val5 on request)
 # Run it again after an interruption: airways and cases already complete are kept (`gabl simulate --resume`,
 # `rebuild_case_priors.sh`), so it goes on where it stopped. OUT=DIR puts everything under DIR (default data).
 #   val3:  data/val3_ct_20s (+ _views, 9-view priors): 8 CT-surface airways, 20 s each
 #   val4:  data/val4_size_20s (+ _views): 8 CT-surface airways of adult sizes (--size-scale 0.8,1.3), 20 s each
+#   val5:  data/val5_ct_20s (+ _views): 8 more CT-surface airways as val3's, other seeds (the twenty-ninth session)
 #   train_size: data/depthnet/train_size_{start,deep}: 100 CT-surface airways of adult sizes, 8 s each
 #   train: data/depthnet/train_{g6,g6b,deep,deepb,ct_g6,ct_deep,start,ct_start}: 540 airways, 8 s each
 #   val2:  data/val2_{procedural,deep}_60s (+ _views): 24 airways, 30 s each
@@ -52,6 +53,11 @@ make_val4() {   # the twenty-sixth session's: adult sizes, starting in the trach
   "${sim[@]}" --airways "$out/airways/val4_all.txt" --frames 600 --seed 62000 --out "$out/val4_size_20s"
   views val4_size_20s val4_size_20s_views
 }
+make_val5() {   # the twenty-ninth session's: val3's recipe, fresh seeds (docs/results/selection_val2.md)
+  airways val5 ct 6 64000 64003; airways val5b ct deep 64100 64103; joined val5_all.txt val5 val5b
+  "${sim[@]}" --airways "$out/airways/val5_all.txt" --frames 600 --seed 64000 --start-s 0,60 --out "$out/val5_ct_20s"
+  views val5_ct_20s val5_ct_20s_views
+}
 make_train_size() {   # the twenty-sixth session's run 9
   local d=$out/depthnet
   airways size_start ct 6 63000 63059 0.8,1.3; airways size_deep ct deep 63100 63139 0.8,1.3
@@ -86,8 +92,8 @@ make_test() {
 
 groups=("$@"); (( ${#groups[@]} )) || groups=(val3 train val2 test)
 for g in "${groups[@]}"; do   # all checked before any is made
-  case $g in val3|train|val2|test|val4|train_size) ;;
-    *) echo "make_depth_data: unknown group '$g' (val3, train, val2, test, val4 or train_size)" >&2; exit 2 ;; esac
+  case $g in val3|train|val2|test|val4|train_size|val5) ;;
+    *) echo "make_depth_data: unknown group '$g' (val3, train, val2, test, val4, train_size or val5)" >&2; exit 2 ;; esac
 done
 for g in "${groups[@]}"; do
   echo "make_depth_data: $g ($(date -u '+%H:%M UTC'))"; "make_$g"
