@@ -189,9 +189,30 @@ def test_the_challenger_is_state_an_off_frame_keeps_and_a_switch_drops(y_prior):
     assert tracker.challenger is None
 
 
+def test_outlier_mm_judges_depth_that_lands_in_no_airway_without_moving_the_fit(y_prior):
+    """A third of the trachea's depth pushed 3 times as far (beyond the wall by more than the gate): left out, the
+    residual stays below 1 mm; with outlier_mm 4 each such point counts as 4 mm off (Huber weight 1/4), as the
+    formula says, and the fitted pose is the same (the judge changes, not the fit)."""
+    _, bundle = y_prior
+    k = _anchor_near(bundle, 55.0)
+    d = bundle.anchor_depths[k].astype(np.float64)
+    d[: d.shape[0] // 3] *= 3.0
+    T0 = bundle.anchor_poses[k]
+    T_off, rms_off = _wall(y_prior).align(T0, _wall(y_prior).points(d))
+    wall = _wall(y_prior, outlier_mm=4.0)
+    pts = wall.points(d)
+    T_on, rms_on = wall.align(T0, pts)
+    dist, _ = wall.tree.query(pts @ T_on[:3, :3].T + T_on[:3, 3])
+    n_out, n_in = np.count_nonzero(dist >= 8.0), np.count_nonzero(dist < 8.0)
+    assert n_out > 20 and rms_off < 1.0 and np.allclose(T_on, T_off)
+    # the points in the gate weigh about 1 each (most residuals are within huber_mm)
+    assert rms_on == pytest.approx(np.sqrt((rms_off ** 2 * n_in + 4.0 * n_out) / (n_in + n_out / 4.0)), rel=0.1)
+    assert rms_on > 2 * rms_off
+
+
 def test_the_config_refuses_bad_numbers():
     for bad in ({"switch_margin_mm": -1.0}, {"max_depth_mm": 0.0}, {"stride": 0}, {"huber_mm": float("nan")},
-                {"iterations": 0}, {"redetect_iterations": -1}):
+                {"iterations": 0}, {"redetect_iterations": -1}, {"outlier_mm": -1.0}):
         with pytest.raises(ValueError, match="WallAlignConfig"):
             WallAlignConfig(**bad)
 

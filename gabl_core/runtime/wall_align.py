@@ -75,10 +75,16 @@ class WallAlignConfig:
     challenger: bool = False        # keep the aligned re-detection over frames as a second hypothesis, fitted
                                     # again each frame like the lock, so the two compare after equal fitting
                                     # (lost on both sets: the same rule)
+    outlier_mm: float = 0.0         # in the residual that judges (returned by `align`), a point with no wall within
+                                    # max_distance_mm counts as one this far from it (Huber-weighted like the
+                                    # rest): a pose where only the near wall fits, and the far depth (down the
+                                    # lumen, a bifurcation) lands in no airway, judges worse than one where all
+                                    # of it fits (0: such points left out of the judge, as of the fit)
 
     def __post_init__(self):
         for name in ("switch_margin_mm", "redetect_beyond_mm", "max_depth_mm", "fov", "tolerance_mm", "huber_mm", "max_distance_mm",
-                     "damping_rotation", "damping_translation", "detection_pull", "consistent_mm", "scale_damping"):
+                     "damping_rotation", "damping_translation", "detection_pull", "consistent_mm", "scale_damping",
+                     "outlier_mm"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"WallAlignConfig.{name} must be a finite number >= 0, got {v}")
@@ -123,7 +129,8 @@ class WallAlign:
         `detection_pull` (None: none); iterations: steps at most (0: the config's) -> (the aligned T [4, 4], RMS
         point-to-plane residual in mm of the points within max_distance_mm, Huber-weighted, without the pull, at
         the start of the last step taken (within about tolerance_mm of the returned pose once converged); inf where
-        too few points take part)."""
+        too few points take part). With `outlier_mm`, the points beyond max_distance_mm count in that residual as
+        points outlier_mm from the wall."""
         c = self.conf
         T = np.array(T, np.float64)
         if len(points) < c.min_points:
@@ -141,6 +148,10 @@ class WallAlign:
             if np.count_nonzero(dist < c.max_distance_mm) < c.min_points:   # points, not their Huber weights
                 return T, np.inf
             rms = float(np.sqrt((w * r * r).sum() / sw))
+            if c.outlier_mm > 0:   # judged on all the points: those no wall is near count at outlier_mm
+                n_out = len(r) - np.count_nonzero(dist < c.max_distance_mm)
+                w_out = min(1.0, c.huber_mm / c.outlier_mm)
+                rms = float(np.sqrt(((w * r * r).sum() + n_out * w_out * c.outlier_mm ** 2) / (sw + n_out * w_out)))
             # Turned about the points' centroid, not the CT origin: rotation and translation stay apart.
             o = pw.mean(0)
             q = pw - o
