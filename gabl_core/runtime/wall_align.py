@@ -75,6 +75,11 @@ class WallAlignConfig:
     challenger: bool = False        # keep the aligned re-detection over frames as a second hypothesis, fitted
                                     # again each frame like the lock, so the two compare after equal fitting
                                     # (lost on both sets: the same rule)
+    evidence_frames: int = 0        # judge the lock and one challenger (the re-detection, kept and fitted each frame
+                                    # like the lock) by their squared residuals averaged over about this many frames
+                                    # (an exponential mean), not by one frame's: a look-alike bronchus that fits
+                                    # better for a frame does not take a right lock, a right re-detection that
+                                    # keeps fitting better does take a wrong one (0: one frame's, as before)
     outlier_mm: float = 0.0         # in the residual that judges (returned by `align`), a point with no wall within
                                     # max_distance_mm counts as one this far from it (Huber-weighted like the
                                     # rest): a pose where only the near wall fits, and the far depth (down the
@@ -89,10 +94,11 @@ class WallAlignConfig:
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"WallAlignConfig.{name} must be a finite number >= 0, got {v}")
         if (self.stride < 1 or self.iterations < 1 or self.min_points < 1 or self.switch_after_frames < 0
-                or self.redetect_iterations < 0):
+                or self.redetect_iterations < 0 or self.evidence_frames < 0):
             raise ValueError(f"WallAlignConfig needs stride, iterations and min_points >= 1 and switch_after_frames, "
-                             f"redetect_iterations >= 0; got {self.stride}, {self.iterations}, {self.min_points}, "
-                             f"{self.switch_after_frames}, {self.redetect_iterations}")
+                             f"redetect_iterations, evidence_frames >= 0; got {self.stride}, {self.iterations}, "
+                             f"{self.min_points}, {self.switch_after_frames}, {self.redetect_iterations}, "
+                             f"{self.evidence_frames}")
         if self.max_depth_mm <= 0 or self.huber_mm <= 0:
             raise ValueError(f"WallAlignConfig.max_depth_mm and huber_mm must be > 0, got {self.max_depth_mm}, "
                              f"{self.huber_mm}")
@@ -196,13 +202,14 @@ class WallTracker:
         self.challenger: np.ndarray | None = None   # [4, 4] the re-detection kept as a second hypothesis
         self.persisted = 0                        # frames in a row the re-detection has disagreed, consistently
         self._last_redetect: np.ndarray | None = None   # [3] that re-detection's centre
+        self.evidence = (np.inf, np.inf)          # with evidence_frames: (lock, challenger) mean squared residual, mm^2
 
     def state(self) -> tuple:
         """What `update` changes, for the Localizer to put back when a frame fails."""
-        return self.previous, self.persisted, self._last_redetect, self.challenger
+        return self.previous, self.persisted, self._last_redetect, self.challenger, self.evidence
 
     def restore(self, state: tuple) -> None:
-        self.previous, self.persisted, self._last_redetect, self.challenger = state
+        self.previous, self.persisted, self._last_redetect, self.challenger, self.evidence = state
 
     def update(self, T_redetect: np.ndarray, depth_mm: np.ndarray,
                motion: np.ndarray | None = None) -> tuple[np.ndarray, float, str]:
@@ -216,6 +223,8 @@ class WallTracker:
         previous = self.previous
         if previous is not None and motion is not None and c.predict_motion:
             previous = previous @ np.asarray(motion, np.float64)
+        if c.evidence_frames:
+            return self._update_by_evidence(np.asarray(T_redetect, np.float64), pts, previous, before)
         near = previous is not None and (
             np.linalg.norm(T_redetect[:3, 3] - previous[:3, 3]) < c.redetect_beyond_mm)
         toward = np.asarray(T_redetect, np.float64)[:3, 3]
@@ -247,3 +256,48 @@ class WallTracker:
             return np.array(T_redetect, np.float64), float("nan"), "off"
         self.previous, self.challenger = T, challenger
         return T, rms, which
+
+    def _update_by_evidence(self, T_redetect: np.ndarray, pts: np.ndarray, previous: np.ndarray | None,
+                            before: tuple) -> tuple[np.ndarray, float, str]:
+        """`update` with `evidence_frames`: the lock, the challenger and the re-detection fitted; the re-detection
+        becomes the challenger where it is a new place (beyond redetect_beyond_mm of both) that fits better than
+        the challenger by the margin, or continues it where it is the same place; the challenger replaces the lock
+        once its mean squared residual is below the lock's by the margin (in RMS). A new challenger starts no
+        better than the lock's mean, so it has to keep fitting better for frames to win."""
+        c = self.wall.conf
+        a = 1.0 / c.evidence_frames
+        far = lambda A, B: np.linalg.norm(A[:3, 3] - B[:3, 3]) >= c.redetect_beyond_mm
+        mean = lambda e, rms: rms * rms if not np.isfinite(e) else (1 - a) * e + a * rms * rms
+        e_lock, e_chal = self.evidence
+        if previous is None:   # the first frame: the re-detection, aligned
+            T, rms = self.wall.align(T_redetect, pts, None, c.redetect_iterations)
+            if not np.isfinite(rms):
+                self.restore(before)
+                return T_redetect.copy(), float("nan"), "off"
+            self.previous, self.challenger, self.evidence = T, None, (rms * rms, np.inf)
+            return T, rms, "detect"
+        T_lock, rms_lock = self.wall.align(previous, pts)
+        if not np.isfinite(rms_lock):
+            self.restore(before)
+            return T_redetect.copy(), float("nan"), "off"
+        e_lock = mean(e_lock, rms_lock)
+        chal, rms_chal = None, np.inf
+        if self.challenger is not None:
+            chal, rms_chal = self.wall.align(self.challenger, pts)
+            if not (np.isfinite(rms_chal) and far(chal, T_lock)):   # lost, or merged into the lock
+                chal, rms_chal, e_chal = None, np.inf, np.inf
+        if far(T_redetect, T_lock):
+            T_r, rms_r = self.wall.align(T_redetect, pts, None, c.redetect_iterations)
+            if np.isfinite(rms_r) and far(T_r, T_lock):
+                if chal is not None and not far(T_r, chal):      # the same place: the better fit goes on
+                    if rms_r < rms_chal:
+                        chal, rms_chal = T_r, rms_r
+                elif chal is None or rms_r < rms_chal - c.switch_margin_mm:   # a new place
+                    chal, rms_chal, e_chal = T_r, rms_r, max(rms_r * rms_r, e_lock)
+        if chal is not None:
+            e_chal = mean(e_chal, rms_chal)
+            if np.sqrt(e_chal) < np.sqrt(e_lock) - c.switch_margin_mm:
+                self.previous, self.challenger, self.evidence = chal, None, (e_chal, np.inf)
+                return chal, rms_chal, "detect"
+        self.previous, self.challenger, self.evidence = T_lock, chal, (e_lock, e_chal if chal is not None else np.inf)
+        return T_lock, rms_lock, "previous"

@@ -83,7 +83,8 @@ def summary(name: str, e: np.ndarray) -> str:
 
 FIELDS = {"margin": "switch_margin_mm", "beyond": "redetect_beyond_mm", "depth": "max_depth_mm",
           "pull": "detection_pull", "after": "switch_after_frames", "scale": "fit_scale", "sdamp": "scale_damping",
-          "predict": "predict_motion", "rediter": "redetect_iterations", "outlier": "outlier_mm"}
+          "predict": "predict_motion", "rediter": "redetect_iterations", "outlier": "outlier_mm",
+          "evidence": "evidence_frames"}
 
 
 def variants(text: str) -> dict[str, WallAlignConfig]:
