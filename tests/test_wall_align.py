@@ -189,6 +189,33 @@ def test_the_challenger_is_state_an_off_frame_keeps_and_a_switch_drops(y_prior):
     assert tracker.challenger is None
 
 
+def test_evidence_frames_needs_a_challenger_to_keep_fitting_better_to_take_the_lock(y_prior):
+    """Locked at the trachea's true pose; then the video shows the right main bronchus, and the re-detection is
+    there. By one frame's residual the re-detection takes over at once; judged over about 10 frames it is kept as
+    the challenger (in `state`, across an off frame) and takes over only after frames of fitting better, at the
+    bronchus's pose; a frame it loses resets nothing it has not earned (a new place must beat it by the margin)."""
+    _, bundle = y_prior
+    k = _anchor_near(bundle, 55.0)
+    j = int(np.argmin(np.linalg.norm(bundle.anchor_positions - [-15.0, 0.0, 26.0], axis=1)))
+    T_true, d_true, T_br, d_br = bundle.anchor_poses[k], bundle.anchor_depths[k], bundle.anchor_poses[j], bundle.anchor_depths[j]
+    plain = WallTracker(_wall(y_prior, switch_margin_mm=0.1))
+    plain.update(T_true, d_true)
+    assert plain.update(T_br, d_br)[2] == "detect"
+    # (the lock slides to fit the bronchus's depth at 0.41 mm RMS against the challenger's ~0.1: a margin of 0.1)
+    tracker = WallTracker(_wall(y_prior, evidence_frames=10, switch_margin_mm=0.1))
+    assert tracker.update(T_true, d_true)[2] == "detect" and np.isfinite(tracker.evidence[0])
+    seq = [tracker.update(T_br, d_br)]
+    assert seq[0][2] == "previous" and tracker.challenger is not None and tracker.state()[4] == tracker.evidence
+    held = tracker.state()
+    assert tracker.update(T_br, np.full_like(d_br, np.nan))[2] == "off" and tracker.state() == held
+    while seq[-1][2] == "previous" and len(seq) < 60:
+        seq.append(tracker.update(T_br, d_br))
+    assert 5 <= len(seq) < 60 and seq[-1][2] == "detect"
+    assert np.linalg.norm(seq[-1][0][:3, 3] - T_br[:3, 3]) < 0.5 and tracker.challenger is None
+    tracker.reset()
+    assert tracker.previous is None and tracker.evidence == (np.inf, np.inf)
+
+
 def test_outlier_mm_judges_depth_that_lands_in_no_airway_without_moving_the_fit(y_prior):
     """A third of the trachea's depth pushed 3 times as far (beyond the wall by more than the gate): left out, the
     residual stays below 1 mm; with outlier_mm 4 each such point counts as 4 mm off (Huber weight 1/4), as the
@@ -212,7 +239,8 @@ def test_outlier_mm_judges_depth_that_lands_in_no_airway_without_moving_the_fit(
 
 def test_the_config_refuses_bad_numbers():
     for bad in ({"switch_margin_mm": -1.0}, {"max_depth_mm": 0.0}, {"stride": 0}, {"huber_mm": float("nan")},
-                {"iterations": 0}, {"redetect_iterations": -1}, {"outlier_mm": -1.0}):
+                {"iterations": 0}, {"redetect_iterations": -1}, {"outlier_mm": -1.0},
+                {"evidence_frames": -1}):
         with pytest.raises(ValueError, match="WallAlignConfig"):
             WallAlignConfig(**bad)
 

@@ -297,6 +297,9 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     p.add_argument("--wall-outlier-mm", type=float, default=dw.outlier_mm, metavar="MM",
                    help=f"wall alignment: in the residual that judges, a depth point with no wall within the gate "
                         f"counts as this far from it (0: left out; default {dw.outlier_mm})")
+    p.add_argument("--wall-evidence-frames", type=int, default=dw.evidence_frames, metavar="N",
+                   help=f"wall alignment: judge the lock and a challenger by their residual over about N frames "
+                        f"(0: one frame's; default {dw.evidence_frames})")
     p.add_argument("--pose-topic", default="/bronchoscope/pose")
     p.add_argument("--gt-topic", default="/bronchoscope/pose_gt")
     p.add_argument("--prior", type=Path, default=None, help="with --bag: the prior bundle, for branch accuracy")
@@ -339,10 +342,10 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
         wall_align = WallAlignConfig(enabled=a.wall_align, switch_margin_mm=a.wall_margin_mm,
                                      max_depth_mm=a.wall_max_depth_mm, predict_motion=a.wall_predict,
                                      redetect_iterations=a.wall_redetect_iterations, challenger=a.wall_challenger,
-                                     outlier_mm=a.wall_outlier_mm)
+                                     outlier_mm=a.wall_outlier_mm, evidence_frames=a.wall_evidence_frames)
     except ValueError as e:
         raise GablError(str(e), "pass --wall-margin-mm >= 0, --wall-max-depth-mm > 0, "
-                        "--wall-redetect-iterations >= 0 and --wall-outlier-mm >= 0") from None
+                        "--wall-redetect-iterations >= 0, --wall-outlier-mm >= 0 and --wall-evidence-frames >= 0") from None
     if roll_filter.enabled and (depth_match.roll or not (photometric.weight > 0 and photometric.roll)):
         raise GablError("--roll-filter filters the photometric match's roll, which is off here (or replaced by "
                         "--depth-roll)", "drop --no-photometric-roll, --photometric-weight 0 and --depth-roll, or "
