@@ -216,6 +216,24 @@ def test_evidence_frames_needs_a_challenger_to_keep_fitting_better_to_take_the_l
     assert tracker.previous is None and tracker.evidence == (np.inf, np.inf)
 
 
+def test_free_space_mm_judges_a_place_whose_camera_would_see_through_tissue(y_prior):
+    """Every anchor's own depth at its own pose: no ray's midpoint lies behind a wall. The trachea's depth at a
+    pose deep in a main bronchus: most do (the trachea's far reach runs through the lung there), and with
+    free_space_mm that share, times it, is added to the judge's residual; the fitted pose is the same."""
+    _, bundle = y_prior
+    wall = _wall(y_prior)
+    assert all(wall.blocked_share(T, wall.points(d)) == 0 for T, d in zip(bundle.anchor_poses, bundle.anchor_depths))
+    k = _anchor_near(bundle, 55.0)
+    j = int(np.argmin(np.linalg.norm(bundle.anchor_positions - [-29.3, 0.0, 12.7], axis=1)))
+    pts = wall.points(bundle.anchor_depths[k])
+    share = wall.blocked_share(bundle.anchor_poses[j], pts)
+    assert share > 0.5
+    T_off, rms_off = wall.align(bundle.anchor_poses[j], pts, iterations=1)
+    T_on, rms_on = _wall(y_prior, free_space_mm=3.0).align(bundle.anchor_poses[j], pts, iterations=1)
+    assert np.allclose(T_on, T_off)
+    assert rms_on == pytest.approx(rms_off + 3.0 * wall.blocked_share(T_on, pts))
+
+
 def test_outlier_mm_judges_depth_that_lands_in_no_airway_without_moving_the_fit(y_prior):
     """A third of the trachea's depth pushed 3 times as far (beyond the wall by more than the gate): left out, the
     residual stays below 1 mm; with outlier_mm 4 each such point counts as 4 mm off (Huber weight 1/4), as the
@@ -240,7 +258,7 @@ def test_outlier_mm_judges_depth_that_lands_in_no_airway_without_moving_the_fit(
 def test_the_config_refuses_bad_numbers():
     for bad in ({"switch_margin_mm": -1.0}, {"max_depth_mm": 0.0}, {"stride": 0}, {"huber_mm": float("nan")},
                 {"iterations": 0}, {"redetect_iterations": -1}, {"outlier_mm": -1.0},
-                {"evidence_frames": -1}):
+                {"evidence_frames": -1}, {"free_space_mm": -1.0}):
         with pytest.raises(ValueError, match="WallAlignConfig"):
             WallAlignConfig(**bad)
 

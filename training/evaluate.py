@@ -300,6 +300,9 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     p.add_argument("--wall-evidence-frames", type=int, default=dw.evidence_frames, metavar="N",
                    help=f"wall alignment: judge the lock and a challenger by their residual over about N frames "
                         f"(0: one frame's; default {dw.evidence_frames})")
+    p.add_argument("--wall-free-space-mm", type=float, default=dw.free_space_mm, metavar="MM",
+                   help=f"wall alignment: added to the judge's residual per unit share of depth rays that would see "
+                        f"through tissue (0: off; default {dw.free_space_mm})")
     p.add_argument("--pose-topic", default="/bronchoscope/pose")
     p.add_argument("--gt-topic", default="/bronchoscope/pose_gt")
     p.add_argument("--prior", type=Path, default=None, help="with --bag: the prior bundle, for branch accuracy")
@@ -342,10 +345,12 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
         wall_align = WallAlignConfig(enabled=a.wall_align, switch_margin_mm=a.wall_margin_mm,
                                      max_depth_mm=a.wall_max_depth_mm, predict_motion=a.wall_predict,
                                      redetect_iterations=a.wall_redetect_iterations, challenger=a.wall_challenger,
-                                     outlier_mm=a.wall_outlier_mm, evidence_frames=a.wall_evidence_frames)
+                                     outlier_mm=a.wall_outlier_mm, evidence_frames=a.wall_evidence_frames,
+                                     free_space_mm=a.wall_free_space_mm)
     except ValueError as e:
         raise GablError(str(e), "pass --wall-margin-mm >= 0, --wall-max-depth-mm > 0, "
-                        "--wall-redetect-iterations >= 0, --wall-outlier-mm >= 0 and --wall-evidence-frames >= 0") from None
+                        "--wall-redetect-iterations >= 0, --wall-outlier-mm >= 0, --wall-evidence-frames >= 0 and "
+                        "--wall-free-space-mm >= 0") from None
     if roll_filter.enabled and (depth_match.roll or not (photometric.weight > 0 and photometric.roll)):
         raise GablError("--roll-filter filters the photometric match's roll, which is off here (or replaced by "
                         "--depth-roll)", "drop --no-photometric-roll, --photometric-weight 0 and --depth-roll, or "

@@ -80,6 +80,10 @@ class WallAlignConfig:
                                     # (an exponential mean), not by one frame's: a look-alike bronchus that fits
                                     # better for a frame does not take a right lock, a right re-detection that
                                     # keeps fitting better does take a wrong one (0: one frame's, as before)
+    free_space_mm: float = 0.0      # added to the judge's residual per unit share of the depth rays whose midpoint
+                                    # (half the depth along the ray) lies outside the airway, behind a wall: at the
+                                    # right pose the camera sees through lumen only, at a look-alike place whose
+                                    # walls fit the points it often would see through tissue (0: off)
     outlier_mm: float = 0.0         # in the residual that judges (returned by `align`), a point with no wall within
                                     # max_distance_mm counts as one this far from it (Huber-weighted like the
                                     # rest): a pose where only the near wall fits, and the far depth (down the
@@ -89,7 +93,7 @@ class WallAlignConfig:
     def __post_init__(self):
         for name in ("switch_margin_mm", "redetect_beyond_mm", "max_depth_mm", "fov", "tolerance_mm", "huber_mm", "max_distance_mm",
                      "damping_rotation", "damping_translation", "detection_pull", "consistent_mm", "scale_damping",
-                     "outlier_mm"):
+                     "outlier_mm", "free_space_mm"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"WallAlignConfig.{name} must be a finite number >= 0, got {v}")
@@ -136,7 +140,8 @@ class WallAlign:
         point-to-plane residual in mm of the points within max_distance_mm, Huber-weighted, without the pull, at
         the start of the last step taken (within about tolerance_mm of the returned pose once converged); inf where
         too few points take part). With `outlier_mm`, the points beyond max_distance_mm count in that residual as
-        points outlier_mm from the wall."""
+        points outlier_mm from the wall; with `free_space_mm`, that times `blocked_share` at the returned pose is
+        added."""
         c = self.conf
         T = np.array(T, np.float64)
         if len(points) < c.min_points:
@@ -181,7 +186,17 @@ class WallAlign:
             if np.linalg.norm(dx[3:6]) + np.linalg.norm(np.r_[dx[:3], dx[6:]]) * np.sqrt((q * q).sum(1).max()) < c.tolerance_mm:
                 break
         T[:3, :3], T[:3, 3] = R, t
+        if c.free_space_mm > 0 and np.isfinite(rms):
+            rms += c.free_space_mm * self.blocked_share(T, points)
         return T, rms
+
+    def blocked_share(self, T: np.ndarray, points: np.ndarray) -> float:
+        """T: [4, 4] T_ct_cam; points: [P, 3] camera points -> the share of the rays to them whose midpoint lies
+        outside the airway (the side of the nearest surface sample its outward normal points to, by more than
+        huber_mm): what the camera could not see through at that pose."""
+        mid = 0.5 * points @ T[:3, :3].T + T[:3, 3]
+        _, idx = self.tree.query(mid)
+        return float(np.mean(((mid - self.V[idx]) * self.N[idx]).sum(1) > self.conf.huber_mm))
 
 
 class WallTracker:
