@@ -71,7 +71,8 @@ class WallAlignConfig:
     redetect_iterations: int = 0    # Gauss-Newton steps at most for the re-detection's fit (0: `iterations`): a
                                     # lock fitted over many frames is compared with a pose fitted once (20:
                                     # won on val3 + val4, lost on val2's smooth walls; selection_val2.md,
-                                    # twenty-ninth session's second rule)
+                                    # twenty-ninth session's second rule; on val5's CT walls −3.3 mm, 90%
+                                    # interval [−14.4, +4.5], from two cases that swap locks: rule 29d)
     challenger: bool = False        # keep the aligned re-detection over frames as a second hypothesis, fitted
                                     # again each frame like the lock, so the two compare after equal fitting
                                     # (lost on both sets: the same rule)
@@ -79,16 +80,19 @@ class WallAlignConfig:
                                     # like the lock) by their squared residuals averaged over about this many frames
                                     # (an exponential mean), not by one frame's: a look-alike bronchus that fits
                                     # better for a frame does not take a right lock, a right re-detection that
-                                    # keeps fitting better does take a wrong one (0: one frame's, as before)
+                                    # keeps fitting better does take a wrong one (0: one frame's, as before;
+                                    # 5-30 lost on val5: selection_val2.md, thirtieth session's second rule)
     free_space_mm: float = 0.0      # added to the judge's residual per unit share of the depth rays whose midpoint
                                     # (half the depth along the ray) lies outside the airway, behind a wall: at the
                                     # right pose the camera sees through lumen only, at a look-alike place whose
-                                    # walls fit the points it often would see through tissue (0: off)
+                                    # walls fit the points it often would see through tissue (0: off; 1-10
+                                    # lost on val5: selection_val2.md, thirtieth session's third rule)
     outlier_mm: float = 0.0         # in the residual that judges (returned by `align`), a point with no wall within
                                     # max_distance_mm counts as one this far from it (Huber-weighted like the
                                     # rest): a pose where only the near wall fits, and the far depth (down the
                                     # lumen, a bifurcation) lands in no airway, judges worse than one where all
-                                    # of it fits (0: such points left out of the judge, as of the fit)
+                                    # of it fits (0: such points left out of the judge, as of the fit; 2 equal
+                                    # on val3 + val4: selection_val2.md, thirtieth session's rule)
 
     def __post_init__(self):
         for name in ("switch_margin_mm", "redetect_beyond_mm", "max_depth_mm", "fov", "tolerance_mm", "huber_mm", "max_distance_mm",
