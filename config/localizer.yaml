@@ -44,10 +44,10 @@
     anchor_filter_jump_prob: 0.01
     # published covariance: add the anchor belief's spread about the detected position to the heads' variance (with anchor_filter; false: the heads' alone)
     covariance_spread: true
-    # published covariance: multiply its translation block by this (calibration; 8 was the best on the validation airways) [0.001, 1000000.0]
-    covariance_translation_scale: 8.0
-    # published covariance: multiply its rotation block by this (calibration; 4 was the best on the validation airways) [0.001, 1000000.0]
-    covariance_rotation_scale: 4.0
+    # published covariance: multiply its translation block by this (calibration; 2 was the best on the validation airways) [0.001, 1000000.0]
+    covariance_translation_scale: 2.0
+    # published covariance: multiply its rotation block by this (calibration; 1.414 was the best on the validation airways) [0.001, 1000000.0]
+    covariance_rotation_scale: 1.414
     # weight of the photometric match (the frame's shading against each anchor's depth map) added to the model's anchor logits (0 = off: the model alone) [0.0, 100.0]
     photometric_weight: 2.0
     # detected rotation: the selected anchor's, turned by the photometric match's roll (false: from the model's fine offset)

@@ -71,10 +71,10 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
                                                    "anchor_filter; false: the heads' alone)", None),
     "covariance_translation_scale": (CovarianceConfig.translation_scale,
                                      "published covariance: multiply its translation block by this (calibration; "
-                                     "8 was the best on the validation airways)", (1e-3, 1e6)),
+                                     "2 was the best on the validation airways)", (1e-3, 1e6)),
     "covariance_rotation_scale": (CovarianceConfig.rotation_scale,
                                   "published covariance: multiply its rotation block by this (calibration; "
-                                  "4 was the best on the validation airways)", (1e-3, 1e6)),
+                                  "1.414 was the best on the validation airways)", (1e-3, 1e6)),
     "photometric_weight": (PhotometricConfig.weight, "weight of the photometric match (the frame's shading against "
                                                      "each anchor's depth map) added to the model's anchor logits "
                                                      "(0 = off: the model alone)", (0.0, 100.0)),

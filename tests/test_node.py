@@ -517,7 +517,7 @@ def test_anchor_filter_parameters_reach_the_localizer(assets):
     env["ROS_DOMAIN_ID"] = str((int(env["ROS_DOMAIN_ID"]) + 1 - 20) % 181 + 20)
     r = subprocess.run([sys.executable, "-c", code], cwd=rf.REPO, env=env, capture_output=True,
                        text=True, timeout=60)
-    assert ("filter: None None True 8.0 4.0 3.0 False True 0.0 True 0.3 100.0 False\n"
+    assert ("filter: None None True 2.0 1.414 3.0 False True 0.0 True 0.3 100.0 False\n"
             "filter: (3.5, 0.2) (4.5, False) False 2.5 3.5 12.5 True False 0.5 False 0.7 45.0 True\n"
             in r.stdout) and "Traceback" not in r.stderr, r.stdout + r.stderr
 

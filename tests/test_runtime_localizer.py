@@ -284,12 +284,12 @@ def test_the_photometric_roll_turns_the_selected_anchor(model_dir):
 
 
 def test_the_published_covariance_adds_the_belief_spread_and_one_scale(model_dir):
-    """CovarianceConfig (defaults: spread on, translation x 8, rotation x 4): a detected frame's translation
-    covariance is (the fine head's + the anchor belief's spread about the detected position) x 8; a tracked
-    frame's is (the previous one's + the tracker's) x 8, the spread not added again; the rotation block is
-    the heads' x 4. Positive definite and symmetric throughout; the poses are the same."""
+    """CovarianceConfig (defaults: spread on, translation x 2, rotation x 1.414): a detected frame's translation
+    covariance is (the fine head's + the anchor belief's spread about the detected position) x 2; a tracked
+    frame's is (the previous one's + the tracker's) x 2, the spread not added again; the rotation block is
+    the heads' x 1.414. Positive definite and symmetric throughout; the poses are the same."""
     bundle = fx.make_bundle()
-    assert CovarianceConfig() == CovarianceConfig(spread=True, translation_scale=8.0, rotation_scale=4.0)
+    assert CovarianceConfig() == CovarianceConfig(spread=True, translation_scale=2.0, rotation_scale=1.414)
     fusion = FusionConfig(base_mm=0.0, slope_mm=0.0)          # detect the first frame, track the rest
     plain = Localizer(model_dir, bundle, fusion=fusion, covariance=HEADS_ONLY)
     shipped = Localizer(model_dir, bundle, fusion=fusion)
@@ -300,8 +300,8 @@ def test_the_published_covariance_adds_the_belief_spread_and_one_scale(model_dir
         if i == 0:
             S0 = shipped.anchor_filter.spread(bundle.anchor_positions, s.T_detect[:3, 3])
             assert np.trace(S0) > 0
-        assert np.allclose(s.covariance[:3, :3], 8.0 * (p.covariance[:3, :3] + S0))
-        assert np.allclose(s.covariance[3:, 3:], 4.0 * p.covariance[3:, 3:]) and not s.covariance[:3, 3:].any()
+        assert np.allclose(s.covariance[:3, :3], 2.0 * (p.covariance[:3, :3] + S0))
+        assert np.allclose(s.covariance[3:, 3:], 1.414 * p.covariance[3:, 3:]) and not s.covariance[:3, 3:].any()
         assert np.array_equal(s.covariance, s.covariance.T) and np.linalg.eigvalsh(s.covariance).min() > 0
     for bad in ("translation_scale", "rotation_scale"):
         with pytest.raises(ValueError, match=bad):

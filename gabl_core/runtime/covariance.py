@@ -4,9 +4,10 @@ two calibration scales (docs/model.md, "The published covariance").
 The Localizer builds a detected frame's covariance from the fine head's log variance plus, with `spread`,
 the anchor filter's spread about the detected position (anchor_filter.AnchorFilter.spread); a tracked
 frame's is the previous frame's (unscaled) plus the tracker's. `translation_scale` multiplies the
-translation block of what is published, and only that: the variances are overconfident, and c = 8 was
-the best single scale on the validation airways (docs/results/selection_val2.md, "Seventeenth session").
-`rotation_scale` does the same for the rotation block (c = 4 on val2).
+translation block of what is published, and only that: the variances are overconfident, and c = 2 is the
+best single scale for the wall-aligned output on the validation airways (val3 + val4 and val2; c = 8 for the
+paper's fused pose before the alignment: docs/results/selection_val2.md, "Seventeenth session" and the
+twenty-ninth session's third rule). `rotation_scale` does the same for the rotation block (sqrt 2; 4 before).
 """
 from __future__ import annotations
 
@@ -21,8 +22,11 @@ from ..errors import ModelError
 class CovarianceConfig:
     """Numbers of the published covariance, chosen on val2 (docs/results/selection_val2.md)."""
     spread: bool = True              # add the anchor belief's spread about the detected position (needs the filter)
-    translation_scale: float = 8.0   # x the translation block: the best single scale of the val2 pooled NLL
-    rotation_scale: float = 4.0      # x the rotation block: likewise, for the rotation error
+    translation_scale: float = 2.0   # x the translation block: the best single scale of the pooled NLL over val3 +
+                                     # val4 and val2 with the wall alignment (11.84 nats at 8, the scale before it,
+                                     # 10.76 at 2; docs/results/rule29c_covariance.txt)
+    rotation_scale: float = 1.414    # x the rotation block: likewise, for the rotation error (sqrt 2: 4.17 nats at
+                                     # 4, 3.53 at sqrt 2)
 
     def __post_init__(self):
         for name in ("translation_scale", "rotation_scale"):
