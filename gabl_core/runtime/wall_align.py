@@ -208,9 +208,9 @@ class WallTracker:
     `predict_motion`), aligned, unless the aligned re-detection (the paper's fused pose; fitted only where it is
     `redetect_beyond_mm` or more from the previous output; with `challenger`, or the last frame's re-detection
     aligned again, whichever fits better) fits the wall better by `switch_margin_mm`, or (with
-    `switch_after_frames`) has disagreed with it, consistently, for that many frames in a row. `update` once per
-    frame, `reset` at a new video. State (`state` / `restore`; the paper's fusion keeps its own): the previous
-    output, the persistence count and the last re-detection's centre, and the challenger."""
+    `switch_after_frames`) has disagreed with it, consistently, for that many frames in a row (with
+    `evidence_frames`, `_update_by_evidence`'s rule instead). `update` once per frame, `reset` at a new video. State (`state` / `restore`; the paper's fusion keeps its own): the previous
+    output, the persistence count and the last re-detection's centre, the challenger, and the evidence."""
 
     def __init__(self, align: WallAlign):
         self.wall = align
