@@ -506,18 +506,11 @@ def test_evaluate_passes_the_wall_alignments_options(depth_model, tmp_path, caps
     conf = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["wall_align"]
     assert (conf["predict_motion"], conf["redetect_iterations"], conf["challenger"], conf["outlier_mm"],
             conf["evidence_frames"], conf["free_space_mm"]) == (True, 20, True, 4.0, 15, 3.0)
-    with pytest.raises(GablError, match="redetect_iterations") as e:
-        main(args + ["--wall-redetect-iterations", "-1"])
-    assert "--wall-redetect-iterations >= 0" in e.value.fix
-    with pytest.raises(GablError, match="outlier_mm") as e:
-        main(args + ["--wall-outlier-mm", "-1"])
-    assert "--wall-outlier-mm >= 0" in e.value.fix
-    with pytest.raises(GablError, match="evidence_frames") as e:
-        main(args + ["--wall-evidence-frames", "-1"])
-    assert "--wall-evidence-frames >= 0" in e.value.fix
-    with pytest.raises(GablError, match="free_space_mm") as e:
-        main(args + ["--wall-free-space-mm", "-1"])
-    assert "--wall-free-space-mm >= 0" in e.value.fix
+    for flag, field in (("--wall-redetect-iterations", "redetect_iterations"), ("--wall-outlier-mm", "outlier_mm"),
+                        ("--wall-evidence-frames", "evidence_frames"), ("--wall-free-space-mm", "free_space_mm")):
+        with pytest.raises(GablError, match=field) as e:
+            main(args + [flag, "-1"])
+        assert f"{flag} >= 0" in e.value.fix
 
 
 def test_evaluate_pools_only_the_estimates_every_case_has(depth_model, tmp_path, capsys):
