@@ -1,13 +1,15 @@
 #!/usr/bin/env bash
 # Every dataset the shipped depth network was trained, chosen and tested on (docs/model_card.md), made again
 # from seeds with this version's simulator: one command instead of the model card's scattered ones.
-#   bash scripts/make_depth_data.sh [GROUP...]   GROUP: val3 train val2 test val4 train_size val5
-#   (default: val3 train val2 test, the shipped network's, in that order; val4, train_size, val5 on request)
+#   bash scripts/make_depth_data.sh [GROUP...]   GROUP: val3 train val2 test val4 train_size val5 val6
+#   (default: val3 train val2 test, the shipped network's, in that order; val4, train_size, val5, val6 on request)
 # Run it again after an interruption: airways and cases already complete are kept (`gabl simulate --resume`,
 # `rebuild_case_priors.sh`), so it goes on where it stopped. OUT=DIR puts everything under DIR (default data).
 #   val3:  data/val3_ct_20s (+ _views, 9-view priors): 8 CT-surface airways, 20 s each
 #   val4:  data/val4_size_20s (+ _views): 8 CT-surface airways of adult sizes (--size-scale 0.8,1.3), 20 s each
 #   val5:  data/val5_ct_20s (+ _views): 8 more CT-surface airways as val3's, other seeds (the twenty-ninth session)
+#   val6:  data/val6_ct_20s (+ _views): 8 more as val3's, and 8 more as val4's, other seeds (the thirty-first
+#          session); data/val6_views holds both, as links
 #   train_size: data/depthnet/train_size_{start,deep}: 100 CT-surface airways of adult sizes, 8 s each
 #   train: data/depthnet/train_{g6,g6b,deep,deepb,ct_g6,ct_deep,start,ct_start}: 540 airways, 8 s each
 #   val2:  data/val2_{procedural,deep}_60s (+ _views): 24 airways, 30 s each
@@ -58,6 +60,18 @@ make_val5() {   # the twenty-ninth session's: val3's recipe, fresh seeds (docs/r
   "${sim[@]}" --airways "$out/airways/val5_all.txt" --frames 600 --seed 64000 --start-s 0,60 --out "$out/val5_ct_20s"
   views val5_ct_20s val5_ct_20s_views
 }
+make_val6() {   # the thirty-first session's: val5's recipe and val4's, fresh seeds (docs/results/selection_val2.md)
+  airways val6 ct 6 65000 65003; airways val6b ct deep 65100 65103; joined val6_all.txt val6 val6b
+  "${sim[@]}" --airways "$out/airways/val6_all.txt" --frames 600 --seed 65000 --start-s 0,60 --out "$out/val6_ct_20s"
+  views val6_ct_20s val6_ct_20s_views
+  airways val6s ct 6 66000 66003 0.8,1.3; airways val6sb ct deep 66100 66103 0.8,1.3; joined val6s_all.txt val6s val6sb
+  "${sim[@]}" --airways "$out/airways/val6s_all.txt" --frames 600 --seed 66000 --out "$out/val6_size_20s"
+  views val6_size_20s val6_size_20s_views
+  mkdir -p "$out/val6_views"
+  for c in "$out"/val6_ct_20s_views/case_* "$out"/val6_size_20s_views/case_*; do
+    ln -sfn "$(realpath "$c")" "$out/val6_views/$(basename "$(dirname "$c")" | cut -d_ -f2)_$(basename "$c")"
+  done
+}
 make_train_size() {   # the twenty-sixth session's run 9
   local d=$out/depthnet
   airways size_start ct 6 63000 63059 0.8,1.3; airways size_deep ct deep 63100 63139 0.8,1.3
@@ -92,8 +106,8 @@ make_test() {
 
 groups=("$@"); (( ${#groups[@]} )) || groups=(val3 train val2 test)
 for g in "${groups[@]}"; do   # all checked before any is made
-  case $g in val3|train|val2|test|val4|train_size|val5) ;;
-    *) echo "make_depth_data: unknown group '$g' (val3, train, val2, test, val4, train_size or val5)" >&2; exit 2 ;; esac
+  case $g in val3|train|val2|test|val4|train_size|val5|val6) ;;
+    *) echo "make_depth_data: unknown group '$g' (val3, train, val2, test, val4, train_size, val5 or val6)" >&2; exit 2 ;; esac
 done
 for g in "${groups[@]}"; do
   echo "make_depth_data: $g ($(date -u '+%H:%M UTC'))"; "make_$g"

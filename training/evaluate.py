@@ -303,6 +303,10 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     p.add_argument("--wall-free-space-mm", type=float, default=dw.free_space_mm, metavar="MM",
                    help=f"wall alignment: added to the judge's residual per unit share of depth rays that would see "
                         f"through tissue (0: off; default {dw.free_space_mm})")
+    p.add_argument("--wall-axis-gain", type=float, default=dw.axis_gain, metavar="G",
+                   help=f"wall alignment: a kept lock moves along its optical axis by this share of the "
+                        f"re-detection's offset along it, where that lies in the same tube (0: off; default "
+                        f"{dw.axis_gain})")
     p.add_argument("--pose-topic", default="/bronchoscope/pose")
     p.add_argument("--gt-topic", default="/bronchoscope/pose_gt")
     p.add_argument("--prior", type=Path, default=None, help="with --bag: the prior bundle, for branch accuracy")
@@ -346,11 +350,11 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
                                      max_depth_mm=a.wall_max_depth_mm, predict_motion=a.wall_predict,
                                      redetect_iterations=a.wall_redetect_iterations, challenger=a.wall_challenger,
                                      outlier_mm=a.wall_outlier_mm, evidence_frames=a.wall_evidence_frames,
-                                     free_space_mm=a.wall_free_space_mm)
+                                     free_space_mm=a.wall_free_space_mm, axis_gain=a.wall_axis_gain)
     except ValueError as e:
         raise GablError(str(e), "pass --wall-margin-mm >= 0, --wall-max-depth-mm > 0, "
-                        "--wall-redetect-iterations >= 0, --wall-outlier-mm >= 0, --wall-evidence-frames >= 0 and "
-                        "--wall-free-space-mm >= 0") from None
+                        "--wall-redetect-iterations >= 0, --wall-outlier-mm >= 0, --wall-evidence-frames >= 0, "
+                        "--wall-free-space-mm >= 0 and --wall-axis-gain in [0, 1]") from None
     if roll_filter.enabled and (depth_match.roll or not (photometric.weight > 0 and photometric.roll)):
         raise GablError("--roll-filter filters the photometric match's roll, which is off here (or replaced by "
                         "--depth-roll)", "drop --no-photometric-roll, --photometric-weight 0 and --depth-roll, or "

@@ -93,11 +93,17 @@ class WallAlignConfig:
                                     # lumen, a bifurcation) lands in no airway, judges worse than one where all
                                     # of it fits (0: such points left out of the judge, as of the fit; 2 equal
                                     # on val3 + val4: selection_val2.md, thirtieth session's rule)
+    axis_gain: float = 0.0          # on a frame the lock is kept, it moves along its optical axis by this share of the
+                                    # aligned re-detection's offset along that axis, where the re-detection lies
+                                    # within axis_lateral_mm of the axis (the same tube): the wall does not fix the
+                                    # place along a tube, the detections do, noisily, so the lock follows their
+                                    # running mean there (0: off; selection_val2.md, thirty-first session's rule)
+    axis_lateral_mm: float = 5.0    # how near the lock's optical axis a re-detection must lie to count as the same tube
 
     def __post_init__(self):
         for name in ("switch_margin_mm", "redetect_beyond_mm", "max_depth_mm", "fov", "tolerance_mm", "huber_mm", "max_distance_mm",
                      "damping_rotation", "damping_translation", "detection_pull", "consistent_mm", "scale_damping",
-                     "outlier_mm", "free_space_mm"):
+                     "outlier_mm", "free_space_mm", "axis_gain", "axis_lateral_mm"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"WallAlignConfig.{name} must be a finite number >= 0, got {v}")
@@ -107,6 +113,8 @@ class WallAlignConfig:
                              f"redetect_iterations, evidence_frames >= 0; got {self.stride}, {self.iterations}, "
                              f"{self.min_points}, {self.switch_after_frames}, {self.redetect_iterations}, "
                              f"{self.evidence_frames}")
+        if self.axis_gain > 1:
+            raise ValueError(f"WallAlignConfig.axis_gain is a share of the offset, 0 to 1, got {self.axis_gain}")
         if self.max_depth_mm <= 0 or self.huber_mm <= 0:
             raise ValueError(f"WallAlignConfig.max_depth_mm and huber_mm must be > 0, got {self.max_depth_mm}, "
                              f"{self.huber_mm}")
@@ -209,7 +217,8 @@ class WallTracker:
     `redetect_beyond_mm` or more from the previous output; with `challenger`, or the last frame's re-detection
     aligned again, whichever fits better) fits the wall better by `switch_margin_mm`, or (with
     `switch_after_frames`) has disagreed with it, consistently, for that many frames in a row (with
-    `evidence_frames`, `_update_by_evidence`'s rule instead). `update` once per frame, `reset` at a new video. State (`state` / `restore`; the paper's fusion keeps its own): the previous
+    `evidence_frames`, `_update_by_evidence`'s rule instead). A kept lock moves along its optical axis toward the
+    re-detection with `axis_gain` (`_along_axis`). `update` once per frame, `reset` at a new video. State (`state` / `restore`; the paper's fusion keeps its own): the previous
     output, the persistence count and the last re-detection's centre, the challenger, and the evidence."""
 
     def __init__(self, align: WallAlign):
@@ -255,6 +264,7 @@ class WallTracker:
         self._last_redetect = toward
         T, rms, which = (None, np.inf, "detect") if near else (
             *self.wall.align(T_redetect, pts, toward, c.redetect_iterations), "detect")
+        T_seen = np.asarray(T_redetect, np.float64) if T is None else T   # the re-detection, aligned where fitted
         if c.challenger and self.challenger is not None:   # fitted again, as the lock is
             T_c, rms_c = self.wall.align(self.challenger, pts, toward)
             if rms_c < rms:
@@ -268,6 +278,8 @@ class WallTracker:
                         np.linalg.norm(T[:3, 3] - T_kept[:3, 3]) >= c.redetect_beyond_mm):
                     challenger = T
                 T, rms, which = T_kept, rms_kept, "previous"
+                if c.axis_gain > 0 and np.isfinite(rms):
+                    T = self._along_axis(T, T_seen)
         if persistent:
             self.persisted = 0
         if not np.isfinite(rms):
@@ -275,6 +287,18 @@ class WallTracker:
             return np.array(T_redetect, np.float64), float("nan"), "off"
         self.previous, self.challenger = T, challenger
         return T, rms, which
+
+    def _along_axis(self, T: np.ndarray, T_seen: np.ndarray) -> np.ndarray:
+        """T: [4, 4] the kept lock; T_seen: [4, 4] this frame's re-detection -> T moved along its optical axis by
+        axis_gain of T_seen's offset along it, where T_seen lies within axis_lateral_mm of that axis (else T)."""
+        c, z = self.wall.conf, T[:3, 2]
+        dv = T_seen[:3, 3] - T[:3, 3]
+        along = float(dv @ z)
+        if np.linalg.norm(dv - along * z) >= c.axis_lateral_mm:   # another tube: a look-alike, not this one
+            return T
+        T = T.copy()
+        T[:3, 3] += c.axis_gain * along * z
+        return T
 
     def _update_by_evidence(self, T_redetect: np.ndarray, pts: np.ndarray, previous: np.ndarray | None,
                             before: tuple) -> tuple[np.ndarray, float, str]:

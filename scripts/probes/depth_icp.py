@@ -84,7 +84,8 @@ def summary(name: str, e: np.ndarray) -> str:
 FIELDS = {"margin": "switch_margin_mm", "beyond": "redetect_beyond_mm", "depth": "max_depth_mm",
           "pull": "detection_pull", "after": "switch_after_frames", "scale": "fit_scale", "sdamp": "scale_damping",
           "predict": "predict_motion", "rediter": "redetect_iterations", "outlier": "outlier_mm",
-          "evidence": "evidence_frames", "free": "free_space_mm"}
+          "evidence": "evidence_frames", "free": "free_space_mm",
+          "axis": "axis_gain", "axislat": "axis_lateral_mm"}
 
 
 def variants(text: str) -> dict[str, WallAlignConfig]:
