@@ -496,21 +496,24 @@ def test_evaluate_reports_the_pose_before_the_alignment_where_it_ran(depth_model
 
 def test_evaluate_passes_the_wall_alignments_options(depth_model, tmp_path, capsys):
     """--wall-predict, --wall-redetect-iterations, --wall-challenger, --wall-outlier-mm, --wall-evidence-frames and
-    --wall-free-space-mm reach the runtime's config (the JSON's "wall_align"); negative numbers are refused with the fix."""
+    --wall-free-space-mm and --wall-axis-gain reach the runtime's config (the JSON's "wall_align"); negative numbers
+    are refused with the fix."""
     from gabl_core.errors import GablError
     from training.evaluate import main
     fx.write_case(tmp_path / "set", _tube_bundle(), n=3, size=fx.INPUT)
     args = ["--data", str(tmp_path / "set"), "--model", str(depth_model), "--json", "--wall-max-depth-mm", "1000"]
     assert main(args + ["--wall-predict", "--wall-redetect-iterations", "20", "--wall-challenger",
-                        "--wall-outlier-mm", "4", "--wall-evidence-frames", "15", "--wall-free-space-mm", "3"]) == 0
+                        "--wall-outlier-mm", "4", "--wall-evidence-frames", "15", "--wall-free-space-mm", "3",
+                        "--wall-axis-gain", "0.1"]) == 0
     conf = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["wall_align"]
     assert (conf["predict_motion"], conf["redetect_iterations"], conf["challenger"], conf["outlier_mm"],
-            conf["evidence_frames"], conf["free_space_mm"]) == (True, 20, True, 4.0, 15, 3.0)
+            conf["evidence_frames"], conf["free_space_mm"], conf["axis_gain"]) == (True, 20, True, 4.0, 15, 3.0, 0.1)
     for flag, field in (("--wall-redetect-iterations", "redetect_iterations"), ("--wall-outlier-mm", "outlier_mm"),
-                        ("--wall-evidence-frames", "evidence_frames"), ("--wall-free-space-mm", "free_space_mm")):
+                        ("--wall-evidence-frames", "evidence_frames"), ("--wall-free-space-mm", "free_space_mm"),
+                        ("--wall-axis-gain", "axis_gain")):
         with pytest.raises(GablError, match=field) as e:
             main(args + [flag, "-1"])
-        assert f"{flag} >= 0" in e.value.fix
+        assert flag in e.value.fix
 
 
 def test_evaluate_pools_only_the_estimates_every_case_has(depth_model, tmp_path, capsys):

@@ -145,6 +145,33 @@ def test_predict_motion_moves_the_lock_along_a_tube_the_wall_leaves_free(y_prior
             assert np.array_equal(given.update(T, d, M)[0], plain.update(T, d)[0])
 
 
+def test_axis_gain_moves_a_kept_lock_along_its_tube_toward_the_redetections_only(y_prior):
+    """Mid-trachea, the depth cut at 25 mm (the tube's wall only): the lock starts 4 mm behind the camera and the
+    re-detections are right. The wall keeps the lock where it is; with axis_gain 0.1 it closes about a tenth of the
+    gap a frame. A re-detection off the lock's optical axis by axis_lateral_mm or more (another tube) moves
+    nothing; within it, only the offset along the axis counts."""
+    from gabl_core.prior.build import render_depths
+    mesh, bundle = y_prior
+    T_a = bundle.anchor_poses[_anchor_near(bundle, 88.0)]
+    T_b = _moved(T_a, [0.0, 0.0, 4.0], 0.0)
+    d_b = render_depths(mesh, T_b[None], bundle.intrinsics, progress=False)[0]
+    err = {}
+    for gain in (0.0, 0.1):
+        tracker = WallTracker(_wall(y_prior, max_depth_mm=25.0, axis_gain=gain))
+        tracker.update(T_a, d_b)   # the first frame: locked 4 mm behind
+        err[gain] = []
+        for _ in range(10):
+            T, _, which = tracker.update(T_b, d_b)
+            assert which == "previous"
+            err[gain].append(np.linalg.norm(T[:3, 3] - T_b[:3, 3]))
+    assert min(err[0.0]) > 3.5, err
+    assert abs(err[0.1][0] - 3.6) < 0.1 and np.all(np.diff(err[0.1]) < 0) and err[0.1][-1] < 2.0, err
+    tracker = WallTracker(_wall(y_prior, axis_gain=0.1))
+    for lateral, moved in ((6.0, 0.0), (4.0, 1.0)):
+        T = tracker._along_axis(T_a, _moved(T_a, [lateral, 0.0, 10.0], 0.0))
+        assert np.allclose(T[:3, 3], _moved(T_a, [0.0, 0.0, moved], 0.0)[:3, 3]) and np.allclose(T[:3, :3], T_a[:3, :3])
+
+
 def _fair_fit_run(y_prior, **conf):
     """One step per fit: locked first in the right main bronchus on the trachea's depth (a poor fit that creeps
     toward the trachea), then one re-detection 4 mm and 10 deg off the true pose, then bronchus re-detections
@@ -258,7 +285,8 @@ def test_outlier_mm_judges_depth_that_lands_in_no_airway_without_moving_the_fit(
 def test_the_config_refuses_bad_numbers():
     for bad in ({"switch_margin_mm": -1.0}, {"max_depth_mm": 0.0}, {"stride": 0}, {"huber_mm": float("nan")},
                 {"iterations": 0}, {"redetect_iterations": -1}, {"outlier_mm": -1.0},
-                {"evidence_frames": -1}, {"free_space_mm": -1.0}):
+                {"evidence_frames": -1}, {"free_space_mm": -1.0}, {"axis_gain": -0.1}, {"axis_gain": 1.5},
+                {"axis_lateral_mm": -1.0}):
         with pytest.raises(ValueError, match="WallAlignConfig"):
             WallAlignConfig(**bad)
 
