@@ -68,6 +68,8 @@
     wall_align_max_depth_mm: 100.0
     # wall alignment: move the previous output by the pose tracker's offset before its fit
     wall_align_predict_motion: false
+    # wall alignment: a kept lock moves along its optical axis by this share of the re-detection's offset along it, where the re-detection lies in the same tube (0: off) [0.0, 1.0]
+    wall_align_axis_gain: 0.0
     # onnxruntime intra-op threads [1, 64]
     threads: 2
     # image subscription reliability: best_effort (sensor data) or reliable

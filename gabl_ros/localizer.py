@@ -101,6 +101,9 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
                                 (1.0, 1000.0)),
     "wall_align_predict_motion": (WallAlignConfig.predict_motion, "wall alignment: move the previous output by the "
                                                                   "pose tracker's offset before its fit", None),
+    "wall_align_axis_gain": (WallAlignConfig.axis_gain, "wall alignment: a kept lock moves along its optical axis by "
+                                                        "this share of the re-detection's offset along it, where the "
+                                                        "re-detection lies in the same tube (0: off)", (0.0, 1.0)),
     "threads": (2, "onnxruntime intra-op threads", (1, 64)),
     "qos_reliability": ("best_effort", "image subscription reliability: best_effort (sensor data) or reliable", None),
     "qos_depth": (5, "image subscription queue depth", (1, 1000)),
@@ -250,7 +253,8 @@ def _load_node_class():
                              wall_align=WallAlignConfig(enabled=bool(p["wall_align"]),
                                                         switch_margin_mm=float(p["wall_align_switch_margin_mm"]),
                                                         max_depth_mm=float(p["wall_align_max_depth_mm"]),
-                                                        predict_motion=bool(p["wall_align_predict_motion"])))
+                                                        predict_motion=bool(p["wall_align_predict_motion"]),
+                                                        axis_gain=float(p["wall_align_axis_gain"])))
 
         def _create_io(self, p):
             from diagnostic_msgs.msg import DiagnosticArray

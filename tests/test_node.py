@@ -504,12 +504,13 @@ def test_anchor_filter_parameters_reach_the_localizer(assets):
             "Parameter('depth_match_tau', value=12.5), Parameter('depth_match_roll', value=True), "
             "Parameter('depth_match_views_only', value=False), Parameter('depth_match_offset_invariance', value=0.5), "
             "Parameter('wall_align', value=False), Parameter('wall_align_switch_margin_mm', value=0.7), "
-            "Parameter('wall_align_max_depth_mm', value=45.0), Parameter('wall_align_predict_motion', value=True)]):\n"
+            "Parameter('wall_align_max_depth_mm', value=45.0), Parameter('wall_align_predict_motion', value=True), "
+            "Parameter('wall_align_axis_gain', value=0.25)]):\n"
             f"        n = _load_node_class()(parameter_overrides=[Parameter('prior', value={str(prior)!r}), "
             f"Parameter('model', value={str(model)!r})] + extra)\n"
             "        f = n.loc.anchor_filter\n"
             "        m = n.loc.photometric\n"
-            "        print('filter:', None if f is None else (f.conf.sigma_mm, f.conf.jump_prob), None if m is None else (m.conf.weight, m.conf.roll), n.loc.covariance.spread, n.loc.covariance.translation_scale, n.loc.covariance.rotation_scale, n.loc.depth_config.tau, n.loc.depth_config.roll, n.loc.depth_config.views_only, n.loc.depth_config.offset_invariance, n.loc.wall_config.enabled, n.loc.wall_config.switch_margin_mm, n.loc.wall_config.max_depth_mm, n.loc.wall_config.predict_motion)\n"
+            "        print('filter:', None if f is None else (f.conf.sigma_mm, f.conf.jump_prob), None if m is None else (m.conf.weight, m.conf.roll), n.loc.covariance.spread, n.loc.covariance.translation_scale, n.loc.covariance.rotation_scale, n.loc.depth_config.tau, n.loc.depth_config.roll, n.loc.depth_config.views_only, n.loc.depth_config.offset_invariance, n.loc.wall_config.enabled, n.loc.wall_config.switch_margin_mm, n.loc.wall_config.max_depth_mm, n.loc.wall_config.predict_motion, n.loc.wall_config.axis_gain)\n"
             "        n.destroy_node()\n"
             "finally:\n    rclpy.try_shutdown()\n")
     # Another domain: these nodes share the name of the module's running node, and must not join its graph.
@@ -517,8 +518,8 @@ def test_anchor_filter_parameters_reach_the_localizer(assets):
     env["ROS_DOMAIN_ID"] = str((int(env["ROS_DOMAIN_ID"]) + 1 - 20) % 181 + 20)
     r = subprocess.run([sys.executable, "-c", code], cwd=rf.REPO, env=env, capture_output=True,
                        text=True, timeout=60)
-    assert ("filter: None None True 2.0 1.414 3.0 False True 0.0 True 0.3 100.0 False\n"
-            "filter: (3.5, 0.2) (4.5, False) False 2.5 3.5 12.5 True False 0.5 False 0.7 45.0 True\n"
+    assert ("filter: None None True 2.0 1.414 3.0 False True 0.0 True 0.3 100.0 False 0.0\n"
+            "filter: (3.5, 0.2) (4.5, False) False 2.5 3.5 12.5 True False 0.5 False 0.7 45.0 True 0.25\n"
             in r.stdout) and "Traceback" not in r.stderr, r.stdout + r.stderr
 
 

@@ -97,7 +97,8 @@ class WallAlignConfig:
                                     # aligned re-detection's offset along that axis, where the re-detection lies
                                     # within axis_lateral_mm of the axis (the same tube): the wall does not fix the
                                     # place along a tube, the detections do, noisily, so the lock follows their
-                                    # running mean there (0: off; selection_val2.md, thirty-first session's rule)
+                                    # running mean there (0: off; 0.1 on val6: -0.55 mm, 90% interval [-1.73,
+                                    # +0.66], not adopted; selection_val2.md, thirty-first session's rule)
     axis_lateral_mm: float = 5.0    # how near the lock's optical axis a re-detection must lie to count as the same tube
 
     def __post_init__(self):
