@@ -8,7 +8,8 @@ depth, cached in DIR. Then rules that choose, per frame, between the previous ou
 aligned to the wall (airway.ply's surface as `gabl prior build` samples it), replayed on the cached poses (the
 replay's decisions differ from the runtime's by floating-point detail where two fits are close: val3 + val4
 7.28 mm here, 6.98 in `gabl evaluate` of 2026-12-22 10:00 UTC). "trackgt" starts at the true first pose and only
-tracks (what the alignment does from a known start); "exact-" rules use the simulator's depth. Prints the
+tracks (what the alignment does from a known start, without re-detection); with --gtstart, "gtstart" is the
+shipped rule with the true first pose as its first re-detection; "exact-" rules use the simulator's depth. Prints the
 translation error (mean, SR-10, SR-5) per rule and case, and pooled.
 """
 from __future__ import annotations
@@ -119,6 +120,8 @@ def main(argv: list[str]) -> int:
                         "changes joined by '&' as one variant")
     p.add_argument("--source", default="fused", choices=("fused", "detect"), help="the re-detection (default fused)")
     p.add_argument("--exact", action="store_true", help="also the rules on the simulator's exact depth")
+    p.add_argument("--gtstart", action="store_true", help="also the shipped rule started from the true first pose "
+                        "(what a known start, such as the trachea's, would give)")
     a = p.parse_args(argv)
     confs = variants(a.vary)
     pooled: dict[str, list] = {}
@@ -134,6 +137,9 @@ def main(argv: list[str]) -> int:
                 T = replay(wall, d[depth], d["T_" + a.source], d["motion"])
                 res[f"{depth}-{name}"] = (T, (time.perf_counter() - t0) / len(T))
             res[f"{depth}-trackgt"] = (track_only(WallAlign(*surface, b.intrinsics), d[depth], d["T_gt"][0]), 0.0)
+            if a.gtstart:   # the shipped rule, its first re-detection the true pose
+                start = np.concatenate([d["T_gt"][:1], d["T_" + a.source][1:]])
+                res[f"{depth}-gtstart"] = (replay(WallAlign(*surface, b.intrinsics), d[depth], start, d["motion"]), 0.0)
         row = []
         for name, (T, sec) in res.items():
             e = np.linalg.norm(T[:, :3, 3] - d["T_gt"][:, :3, 3], axis=1)

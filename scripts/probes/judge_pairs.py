@@ -14,6 +14,10 @@ and where the look-alike wins by the rule's switch margin (a right lock given up
              pixels (every third, within the scope's circle, all depths): the depth the CT airway would show
              from there, by sphere tracing the distance to the surface samples
     far      `render` over the pixels the network reads farther than --far-mm only (down the lumen)
+Then where the shipped rule's output (WallTracker, replayed on the cache as depth_icp.py does) is wrong, pooled:
+its error along the true camera's optical axis and across it, by error band; and on every N-th wrong frame whose
+re-detection is right (within --wrong-mm), how much better the aligned re-detection and the aligned true pose fit
+than the lock (the rule takes a re-detection only if it fits better by the margin).
 """
 from __future__ import annotations
 
@@ -28,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from gabl_core.prior.build import surface_samples  # noqa: E402
 from gabl_core.prior.bundle import PriorBundle  # noqa: E402
-from gabl_core.runtime.wall_align import WallAlign  # noqa: E402
+from gabl_core.runtime.wall_align import WallAlign, WallAlignConfig, WallTracker  # noqa: E402
 from scripts.probes.depth_icp import cached_run  # noqa: E402
 
 
@@ -64,6 +68,7 @@ def main(argv: list[str]) -> int:
     a = p.parse_args(argv)
     judges = ("icp", "render", "far")
     pooled = {j: [] for j in judges}
+    slide, missed = [], []   # [(error, along, across)] per frame; [(lock, re-detection, true pose) RMS] per pair
     for case in a.cases:
         b = PriorBundle.load(case / "prior.npz")
         wall = WallAlign(*surface_samples(trimesh.load(case / "airway.ply", process=False)), b.intrinsics)
@@ -86,12 +91,38 @@ def main(argv: list[str]) -> int:
             rows["icp"].append((rms_r, rms_w, margin))
             rows["render"].append((score["r"][0], score["w"][0], 0.0))
             rows["far"].append((score["r"][1], score["w"][1], 0.0))
+        tracker = WallTracker(wall)
+        for i, (T_r, D, gt) in enumerate(zip(d["T_fused"], d["net"], d["T_gt"])):
+            T, rms, _ = tracker.update(T_r, D)
+            dv = T[:3, 3] - gt[:3, 3]
+            along = float(dv @ gt[:3, 2])
+            slide.append((np.linalg.norm(dv), abs(along), np.linalg.norm(dv - along * gt[:3, 2])))
+            if (i % a.every == 0 and slide[-1][0] >= a.wrong_mm and np.isfinite(rms)
+                    and np.linalg.norm(T_r[:3, 3] - gt[:3, 3]) < a.wrong_mm):
+                pts = wall.points(D)
+                missed.append((rms, wall.align(T_r, pts)[1], wall.align(gt, pts)[1]))
         line = [f"{case}: {len(rows['icp'])} pairs"]
         for j in judges:
             pooled[j] += rows[j]
             line.append(summary(j, rows[j]))
         print(*line, sep="\n  ", flush=True)
     print(f"pooled over {len(a.cases)} cases", *(summary(j, pooled[j]) for j in judges), sep="\n  ")
+    e = np.array(slide)
+    print(f"the shipped rule's output, {len(e)} frames: error along the true optical axis and across it (mean mm)")
+    for lo, hi in ((0, 5), (5, 10), (10, 20), (20, 50), (50, np.inf)):
+        m = (e[:, 0] >= lo) & (e[:, 0] < hi)
+        if not m.any():
+            continue
+        print(f"  {lo:3g}-{hi:<4g} mm  {100 * m.mean():5.1f}% of frames  along {e[m, 1].mean():5.1f}  across "
+              f"{e[m, 2].mean():5.1f}")
+    r = np.array(missed, float).reshape(-1, 3)
+    r = r[np.isfinite(r).all(1)]
+    if len(r):
+        margin = WallAlignConfig().switch_margin_mm
+        print(f"wrong output, right re-detection ({len(r)} frames): the lock's RMS minus the aligned re-detection's, "
+              f"median {np.median(r[:, 0] - r[:, 1]):+.2f} mm (by the margin {margin} in "
+              f"{100 * (r[:, 1] < r[:, 0] - margin).mean():.1f}%); minus the aligned true pose's, median "
+              f"{np.median(r[:, 0] - r[:, 2]):+.2f} mm (by the margin in {100 * (r[:, 2] < r[:, 0] - margin).mean():.1f}%)")
     return 0
 
 
