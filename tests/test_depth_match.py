@@ -13,7 +13,7 @@ import runtime_fixtures as fx  # noqa: E402
 
 from gabl_core.errors import GablError, ModelError  # noqa: E402
 from gabl_core.model.depth_conf import DepthNetConf, depth_target  # noqa: E402
-from gabl_core.runtime import AnchorFilterConfig, Localizer, PhotometricConfig, prepare_image  # noqa: E402
+from gabl_core.runtime import AnchorFilterConfig, FusionConfig, Localizer, PhotometricConfig, prepare_image  # noqa: E402
 from gabl_core.runtime.depth_match import DepthMatch, DepthMatchConfig  # noqa: E402
 from gabl_core.runtime.onnx_model import DEPTH_NET  # noqa: E402
 from gabl_core.runtime.preprocess import to_model_input  # noqa: E402
@@ -584,3 +584,50 @@ def test_the_localizer_gives_the_wall_tracker_the_pose_trackers_offset(depth_mod
     replay, still = WallTracker(loc.wall_tracker.wall), WallTracker(loc.wall_tracker.wall)
     np.testing.assert_allclose(np.stack([replay.update(*args)[0] for args in calls]), T_out, atol=1e-9)
     assert not np.allclose(np.stack([still.update(T, D)[0] for T, D, _ in calls]), T_out, atol=1e-3)
+
+
+def test_set_pose_starts_the_tracking_from_a_given_pose_and_refuses_a_bad_one(depth_model):
+    """Localizer.set_pose (a registration; the node's /initialpose): the next frame tracks from the given pose, the
+    paper's tracker with no offset for that frame (its tracked pose is the given one) and the wall alignment from
+    it (the tiny network's depth is untrained: where its fit lands is not checked); with the alignment off, the output is the given pose where the fusion tracks. A non-rigid or misshapen
+    pose, or a bad covariance, is refused with the fix and changes nothing."""
+    from gabl_core.runtime.wall_align import WallAlignConfig
+    bundle = _tube_bundle()
+    given = np.eye(4)
+    given[:3, 3] = [1.0, -1.0, 30.0]   # in the tube, 30 mm up
+    rgb = frames(1, seed=9)[0]
+    on = Localizer(depth_model, bundle, depth_match=ANY, wall_align=_wide())
+    on.set_pose(given)
+    assert np.array_equal(on.wall_tracker.previous, given)
+    a = on.step(rgb)
+    assert np.allclose(a.T_track, given) and a.position == 0
+    # The wall alignment fitted the given pose (the first frame's output is otherwise the re-detection's fit).
+    assert a.aligned == "previous" and Localizer(depth_model, bundle, depth_match=ANY,
+                                                 wall_align=_wide()).step(rgb).aligned == "detect"
+    off = Localizer(depth_model, bundle, depth_match=ANY, wall_align=WallAlignConfig(enabled=False),
+                    fusion=FusionConfig(base_mm=0.0))   # tau 0: the fusion tracks whenever the two differ
+    off.set_pose(given)
+    b = off.step(rgb)
+    assert b.mode == "track" and np.allclose(b.T_ct_cam, given)
+    assert not np.allclose(Localizer(depth_model, bundle, depth_match=ANY, wall_align=WallAlignConfig(
+        enabled=False)).step(rgb).T_ct_cam, given)   # without it, the first frame is the detection
+    shear = given.copy()
+    shear[0, 1] = 0.5
+    for bad, kw in ((np.eye(3), {}), (shear, {}), (np.full((4, 4), np.nan), {}), (given, {"covariance": np.eye(3)})):
+        before = (off.T_prev.copy(), off.fusion.started)
+        with pytest.raises(GablError, match="set_pose") as e:
+            off.set_pose(bad, **kw)
+        assert e.value.fix and np.array_equal(off.T_prev, before[0]) and off.fusion.started == before[1]
+
+
+def test_evaluate_start_from_truth_gives_the_first_true_pose(depth_model, tmp_path, capsys):
+    """gabl evaluate --start-from-truth: the JSON says so, and the first frame is tracked from the true pose."""
+    from training.evaluate import main, run_case
+    fx.write_case(tmp_path / "set", _tube_bundle(), n=3, size=fx.INPUT)
+    assert main(["--data", str(tmp_path / "set"), "--model", str(depth_model), "--json", "--start-from-truth"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["start_from_truth"] is True
+    case = tmp_path / "set" / "case_0000"
+    from gabl_core.runtime.wall_align import WallAlignConfig
+    run = run_case(case, depth_model, wall_align=WallAlignConfig(enabled=False), start_from_truth=True,
+                   fusion=FusionConfig(base_mm=0.0))
+    assert np.allclose(run.T_fused[0], run.T_gt[0])

@@ -53,9 +53,10 @@ class CaseRun:
 
 def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_frames: int | None = None,
              oracle: bool = False, anchor_filter=None, photometric=None, roll_filter=None, depth_match=None,
-             wall_align: "WallAlignConfig | None" = None) -> CaseRun:
+             wall_align: "WallAlignConfig | None" = None, start_from_truth: bool = False) -> CaseRun:
     """Run the Localizer over one case's rgb.npy, frame by frame (and, with oracle, the depth-oracle
-    reference over its depth.npy)."""
+    reference over its depth.npy; with start_from_truth, the true first pose given by `Localizer.set_pose`
+    first, as a registration at the start would)."""
     from gabl_core.prior.bundle import PriorBundle
     from gabl_core.runtime import AnchorFilterConfig, FusionConfig, Localizer, PhotometricConfig, RollFilterConfig, prepare_image
     from gabl_core.runtime.depth_match import DepthMatchConfig
@@ -72,6 +73,8 @@ def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_
                     anchor_filter=anchor_filter or AnchorFilterConfig(), photometric=photometric or PhotometricConfig(),
                     roll_filter=roll_filter or RollFilterConfig(), depth_match=depth_match or DepthMatchConfig(),
                     wall_align=wall_align or WallAlignConfig())
+    if start_from_truth:
+        loc.set_pose(T_gt[0])
     n = len(rgb) if max_frames is None else min(len(rgb), max_frames)
     fused, det, det_model, trk, tracked, unaligned = [], [], [], [], [], []
     seconds = 0.0
@@ -307,6 +310,9 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
                    help=f"wall alignment: a kept lock moves along its optical axis by this share of the "
                         f"re-detection's offset along it, where that lies in the same tube (0: off; default "
                         f"{dw.axis_gain})")
+    p.add_argument("--start-from-truth", action="store_true",
+                   help="give each case's true first pose to the localizer before its first frame (Localizer.set_pose, "
+                        "the node's /initialpose): what a registration at the start gives")
     p.add_argument("--pose-topic", default="/bronchoscope/pose")
     p.add_argument("--gt-topic", default="/bronchoscope/pose_gt")
     p.add_argument("--prior", type=Path, default=None, help="with --bag: the prior bundle, for branch accuracy")
@@ -365,7 +371,7 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     runs, rows = [], []
     for case in find_cases(a.data):
         run = run_case(case, a.model, a.threads, fusion, a.frames, a.oracle, anchor_filter, photometric, roll_filter,
-                       depth_match, wall_align)
+                       depth_match, wall_align, a.start_from_truth)
         runs.append(run)
         rows += case_rows(run)
         if a.plots is not None:
@@ -373,11 +379,12 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     rows += mean_rows(runs)
     from gabl_core.runtime.onnx_model import default_model_dir
     model = str(a.model or default_model_dir())
-    title = f"gabl evaluate: {model} on {a.data} ({len(runs)} cases; mm, deg, %)"
+    title = (f"gabl evaluate: {model} on {a.data} ({len(runs)} cases; mm, deg, %"
+             f"{'; started from the true first pose' if a.start_from_truth else ''})")
     if a.plots is not None:
         print(f"plots: {a.plots}/<case>_trajectory.png, <case>_error.png")
     emit({"model": model, "data": str(a.data), "fusion": asdict(fusion), "anchor_filter": asdict(anchor_filter),
           "photometric": asdict(photometric), "roll_filter": asdict(roll_filter), "depth_match": {**asdict(depth_match), "active": bool(runs) and all(r.depth_active for r in runs)},
           "wall_align": {**asdict(wall_align), "active": bool(runs) and all(r.T_unaligned is not None for r in runs)},
-          "rows": rows}, table(rows, title=title, columns=COLUMNS), a.json)
+          "start_from_truth": a.start_from_truth, "rows": rows}, table(rows, title=title, columns=COLUMNS), a.json)
     return 0

@@ -5,6 +5,7 @@ Used by the ROS node and by `gabl evaluate`. numpy + onnxruntime only (no torch)
     loc = Localizer(model_dir, bundle, threads=2)
     out = loc.step(prepare_image(frame, loc.input_size))   # -> StepResult
     loc.reset()                                             # new video / time jumped back
+    loc.set_pose(T_ct_cam)                                  # a registration: track from this pose
 """
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from ..camera import Intrinsics
-from ..errors import ModelError
+from ..errors import GablError, ModelError
 from ..model.depth_conf import decode_depth
 from ..model.posevec import pose_from_offset_vector, pose_vector   # numpy only: the 9-d vectors of the contract
 from ..prior.anchors import fine_frames
@@ -182,6 +183,32 @@ class Localizer:
             self.wall_tracker.reset()
         self.T_prev: np.ndarray | None = None
         self.cov_prev: np.ndarray | None = None
+        self._given = False   # T_prev was given by set_pose: the next frame tracks from it without an offset
+
+    def set_pose(self, T_ct_cam: np.ndarray, covariance: np.ndarray | None = None) -> None:
+        """A known pose of the scope now (a registration: the node's /initialpose, e.g. RViz's 2D Pose Estimate, or
+        a video known to start at a place): the next frame is tracked from it, as from the last output, by the
+        paper's tracker (with no offset for that frame) and by the wall alignment (which fits it to that frame's
+        depth and keeps it unless a re-detection fits better by the margin). The model's causal state is kept.
+        T_ct_cam: [4, 4] (mm, CT frame); covariance: [6, 6] (x y z mm^2, rx ry rz rad^2; default 1 mm and 1 deg
+        per axis, squared). Not valid: GablError, nothing changed (docs/model.md, "Wall alignment": what a true
+        start gives)."""
+        T = np.asarray(T_ct_cam, np.float64)
+        R = T[:3, :3] if T.shape == (4, 4) else None
+        if (R is None or not np.all(np.isfinite(T)) or not np.allclose(T[3], [0, 0, 0, 1])
+                or not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0):
+            raise GablError(f"set_pose takes a [4, 4] rigid transform T_ct_cam, got {np.shape(T_ct_cam)} "
+                            f"{'with a rotation that is not one' if R is not None else ''}".strip(),
+                            "pass a rotation (orthonormal, det +1) and a translation in mm, last row 0 0 0 1")
+        cov = (np.diag([1.0] * 3 + [np.radians(1.0) ** 2] * 3) if covariance is None
+               else np.asarray(covariance, np.float64))
+        if cov.shape != (6, 6) or not np.all(np.isfinite(cov)):
+            raise GablError(f"set_pose's covariance must be a finite [6, 6] matrix, got {list(cov.shape)}",
+                            "pass x y z (mm^2) and rx ry rz (rad^2), or none")
+        self.T_prev, self.cov_prev, self._given = T.copy(), cov, True
+        self.fusion.started, self.fusion.threshold_mm = True, self.fusion.conf.base_mm
+        if self.wall_tracker is not None:
+            self.wall_tracker.start_from(T)
 
     def step(self, rgb: np.ndarray) -> StepResult:
         """rgb: [H, W, 3] uint8 RGB at input_size, FoV-masked (see prepare_image) -> StepResult."""
@@ -255,8 +282,8 @@ class Localizer:
         if self.anchor_filter is not None and self.covariance.spread:   # where else the scope could be
             cov_detect[:3, :3] += self.anchor_filter.spread(self.bundle.anchor_positions, T_detect[:3, 3])
         cov_offset = covariance_from_logvar(out["track_logvar"], info.track_scale_mm)
-        offset = None if self.T_prev is None else pose_from_offset_vector(out["track_pose"].reshape(9),
-                                                                          info.track_scale_mm)
+        offset = None if self.T_prev is None else np.eye(4) if self._given else pose_from_offset_vector(
+            out["track_pose"].reshape(9), info.track_scale_mm)
         T_track = T_detect if offset is None else self.T_prev @ offset
         T_fused, mode, tau = self.fusion.update(T_detect, None if self.T_prev is None else T_track)
         T_out, aligned, wall_rms = T_fused, "off", float("nan")
@@ -272,7 +299,7 @@ class Localizer:
         self.position += 1
         # cov_prev stays unscaled: the published c (C_prev + Q) is what the calibration measured.
         # The paper's fusion goes on from its own output: the wall tracker keeps the aligned one.
-        self.T_prev, self.cov_prev = T_fused.copy(), cov
+        self.T_prev, self.cov_prev, self._given = T_fused.copy(), cov, False
         return StepResult(T_ct_cam=T_out, mode=mode, threshold_mm=float(tau), T_fused=T_fused, aligned=aligned,
                           wall_rms_mm=wall_rms,
                           covariance=scale_blocks(cov, self.covariance.translation_scale,

@@ -233,6 +233,11 @@ class WallTracker:
         self._last_redetect: np.ndarray | None = None   # [3] that re-detection's centre
         self.evidence = (np.inf, np.inf)          # with evidence_frames: (lock, challenger) mean squared residual, mm^2
 
+    def start_from(self, T: np.ndarray) -> None:
+        """T: [4, 4] a known pose (a registration): the next frame tracks from it as from the last output."""
+        self.reset()
+        self.previous = np.array(T, np.float64)
+
     def state(self) -> tuple:
         """What `update` changes, for the Localizer to put back when a frame fails."""
         return self.previous, self.persisted, self._last_redetect, self.challenger, self.evidence
