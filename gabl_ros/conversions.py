@@ -109,6 +109,12 @@ def covariance_to_si(cov_mm: np.ndarray) -> np.ndarray:
     return np.asarray(cov_mm, dtype=np.float64) * s[:, None] * s[None, :]
 
 
+def covariance_to_mm(cov_si: np.ndarray) -> np.ndarray:
+    """covariance_to_si's inverse: m^2 / m*rad / rad^2 -> mm^2 / mm*rad / rad^2."""
+    s = np.array([MM_PER_M] * 3 + [1.0] * 3)
+    return np.asarray(cov_si, dtype=np.float64) * s[:, None] * s[None, :]
+
+
 def pose_with_covariance(T_mm: np.ndarray, cov_mm: np.ndarray, stamp_ns: int, frame_id: str):
     from geometry_msgs.msg import PoseWithCovarianceStamped
     msg = PoseWithCovarianceStamped()

@@ -50,6 +50,9 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
     "camera_info_topic": ("/bronchoscope/camera_info", "sensor_msgs/CameraInfo (checked against the model's camera)", None),
     "pose_topic": ("/bronchoscope/pose", "geometry_msgs/PoseStamped output (metres)", None),
     "pose_covariance_topic": ("/bronchoscope/pose_with_covariance", "PoseWithCovarianceStamped output", None),
+    "initial_pose_topic": ("/initialpose", "PoseWithCovarianceStamped input: a known pose of the scope in frame_id (a "
+                                           "registration; RViz's 2D Pose Estimate publishes here): the next frame "
+                                           "tracks from it ('' = none)", None),
     "path_topic": ("/bronchoscope/path", "nav_msgs/Path output (the last path_length poses)", None),
     "branch_topic": ("/bronchoscope/branch", "std_msgs/String output: the airway branch the scope is in", None),
     "markers_topic": ("/bronchoscope/markers", "latched MarkerArray: centerline and anchors (once)", None),
@@ -172,6 +175,7 @@ def _load_node_class():
             self._pending: collections.deque = collections.deque()
             self._queue_len = int(p["frame_queue"])
             self._reset_requested = False
+            self._initial_pose = None   # (T mm [4, 4], covariance mm^2 / rad^2 [6, 6] or None) for the worker
             self._last_stamp: int | None = None
             self._running = True
             self._warned_info = False
@@ -272,6 +276,9 @@ def _load_node_class():
             if p["image_transport"] != "raw":
                 self._subscribe_images(CompressedImage, p["compressed_topic"], "compressed", image_qos)
             self.create_subscription(CameraInfo, p["camera_info_topic"], self._on_info, cv.qos("best_effort", 1))
+            if p["initial_pose_topic"]:
+                self.create_subscription(PoseWithCovarianceStamped, p["initial_pose_topic"], self._on_initial_pose,
+                                         cv.qos("reliable", 1))
             # Deep enough that a slow reliable subscriber does not lose poses to KEEP_LAST overwrites.
             out = cv.qos("reliable", 100)
             self.pub_pose = self.create_publisher(PoseStamped, p["pose_topic"], out)
@@ -361,6 +368,23 @@ def _load_node_class():
                     f"{self.loc.intrinsics}; poses will be less accurate. Calibrate the scope or use a model "
                     f"trained for this camera")
 
+        def _on_initial_pose(self, msg) -> None:
+            """Kept for the worker, which gives it to the Localizer before its next frame (Localizer.set_pose)."""
+            fid = self.p["frame_id"]
+            if msg.header.frame_id not in ("", fid):
+                self.get_logger().warning(f"ignoring an initial pose in frame '{msg.header.frame_id}': poses are in "
+                                          f"'{fid}'. Fix: publish it in frame '{fid}' (RViz: Fixed Frame '{fid}')")
+                return
+            from bags.io import pose_from_msg_m_to_mm
+            try:
+                T = pose_from_msg_m_to_mm(msg.pose.pose)
+            except ValueError as e:   # a zero quaternion
+                self.get_logger().warning(f"ignoring an initial pose: {e}. Fix: send a unit quaternion")
+                return
+            cov = np.asarray(msg.pose.covariance, np.float64).reshape(6, 6)
+            with self._lock:
+                self._initial_pose = (T, cv.covariance_to_mm(cov) if np.any(cov) else None)
+
         def _on_reset(self, request, response):
             with self._lock:
                 self._reset_requested = True
@@ -378,6 +402,7 @@ def _load_node_class():
                         return
                     msg, t_recv = self._pending.popleft()
                     reset, self._reset_requested = self._reset_requested, False
+                    given, self._initial_pose = self._initial_pose, None
                 stamp = cv.stamp_to_ns(msg.header.stamp)
                 if stamp == 0:   # a driver that does not stamp: outputs, path and TF need a time
                     stamp = self.get_clock().now().nanoseconds
@@ -387,6 +412,8 @@ def _load_node_class():
                                                   "receipt; set the camera driver to stamp its frames")
                 if reset or (self._last_stamp is not None and stamp < self._last_stamp):
                     self._reset(("time jumped back" if not reset else "~/reset called"))
+                if given is not None:
+                    self._set_pose(*given)
                 try:
                     rgb = prepare_image(cv.image_to_rgb(msg), self.input_size)
                     res = self.loc.step(rgb)
@@ -408,6 +435,15 @@ def _load_node_class():
                     continue
                 self.stats.done.append(time.monotonic())
                 self.stats.latency_ms.append(1e3 * (time.monotonic() - t_recv))
+
+        def _set_pose(self, T: np.ndarray, cov: np.ndarray | None) -> None:
+            from gabl_core.errors import GablError
+            try:
+                self.loc.set_pose(T, cov)
+            except GablError as e:
+                self.get_logger().warning(f"ignoring an initial pose: {e}")
+                return
+            self.get_logger().info(f"tracking from the initial pose at {np.round(T[:3, 3], 1).tolist()} mm")
 
         def _reset(self, why: str) -> None:
             self.loc.reset()

@@ -309,6 +309,37 @@ def test_time_going_back_resets_state_and_reset_service(node, client, assets):
     assert node.alive()
 
 
+def test_an_initial_pose_is_tracked_from_and_one_in_another_frame_is_ignored(node, client, assets):
+    """/initialpose (geometry_msgs/PoseWithCovarianceStamped, as RViz's 2D Pose Estimate sends it) in frame 'ct':
+    the next frame's pose is what Localizer.set_pose with that pose, then step, gives offline. One in another frame
+    is ignored with the fix, and the node goes on."""
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+
+    from gabl_ros.conversions import pose_msg, qos
+    model, prior = assets
+    pub = client.node.create_publisher(PoseWithCovarianceStamped, "/initialpose", qos("reliable", 1))
+    assert client.wait(lambda: pub.get_subscription_count() > 0, 10)
+    bundle = PriorBundle.load(prior)
+    given = bundle.anchor_poses[len(bundle.anchor_poses) // 2].copy()
+    msg = PoseWithCovarianceStamped()
+    msg.header.frame_id, msg.pose.pose = "ct", pose_msg(given)
+    rgbs = rf.frames(2, seed=11)
+    client.reset_state()
+    pub.publish(msg)
+    time.sleep(0.5)   # reliable, matched, on this machine: delivered before the frame
+    n0 = len(client.poses)
+    send_in_step(client, rgbs, STAMP0 + 70_000 * DT + np.arange(2) * DT)
+    assert node.wait_for("tracking from the initial pose", 5), node.output[-2000:]
+    loc = Localizer(model, bundle)
+    loc.set_pose(pose_mm(msg.pose))
+    want = np.stack([loc.step(prepare_image(f, loc.input_size)).T_ct_cam for f in rgbs])
+    np.testing.assert_allclose(np.stack([pose_mm(m) for m in client.poses[n0:n0 + 2]]), want, atol=1e-3)
+    msg.header.frame_id = "map"
+    pub.publish(msg)
+    assert node.wait_for("ignoring an initial pose in frame 'map'", 5) and node.alive()
+    client.node.destroy_publisher(pub)
+
+
 def test_a_frame_sent_on_both_inputs_is_localized_once(node, client):
     """A driver publishing image_raw and image_raw/compressed sends each frame twice; under
     image_transport:=auto the node takes one input, so each frame is one step of the causal model."""
