@@ -18,7 +18,7 @@
     pose_topic: "/bronchoscope/pose"
     # PoseWithCovarianceStamped output
     pose_covariance_topic: "/bronchoscope/pose_with_covariance"
-    # PoseWithCovarianceStamped input: a known pose of the scope in frame_id (a registration; RViz's 2D Pose Estimate publishes here): the next frame tracks from it ('' = none)
+    # PoseWithCovarianceStamped input: a known pose of the scope in frame_id (a registration, with its covariance; all zeros: 1 mm and 1 deg): the next frame tracks from it ('' = none)
     initial_pose_topic: "/initialpose"
     # nav_msgs/Path output (the last path_length poses)
     path_topic: "/bronchoscope/path"

@@ -51,8 +51,8 @@ PARAMS: dict[str, tuple[object, str, tuple | None]] = {
     "pose_topic": ("/bronchoscope/pose", "geometry_msgs/PoseStamped output (metres)", None),
     "pose_covariance_topic": ("/bronchoscope/pose_with_covariance", "PoseWithCovarianceStamped output", None),
     "initial_pose_topic": ("/initialpose", "PoseWithCovarianceStamped input: a known pose of the scope in frame_id (a "
-                                           "registration; RViz's 2D Pose Estimate publishes here): the next frame "
-                                           "tracks from it ('' = none)", None),
+                                           "registration, with its covariance; all zeros: 1 mm and 1 deg): the next "
+                                           "frame tracks from it ('' = none)", None),
     "path_topic": ("/bronchoscope/path", "nav_msgs/Path output (the last path_length poses)", None),
     "branch_topic": ("/bronchoscope/branch", "std_msgs/String output: the airway branch the scope is in", None),
     "markers_topic": ("/bronchoscope/markers", "latched MarkerArray: centerline and anchors (once)", None),
@@ -378,12 +378,14 @@ def _load_node_class():
             from bags.io import pose_from_msg_m_to_mm
             try:
                 T = pose_from_msg_m_to_mm(msg.pose.pose)
-            except ValueError as e:   # a zero quaternion
-                self.get_logger().warning(f"ignoring an initial pose: {e}. Fix: send a unit quaternion")
+            except ValueError as e:   # a zero or non-finite quaternion (scipy normalises any other)
+                self.get_logger().warning(f"ignoring an initial pose: {str(e).rstrip('.')}. Fix: send a unit "
+                                          f"quaternion")
                 return
             cov = np.asarray(msg.pose.covariance, np.float64).reshape(6, 6)
-            with self._lock:
+            with self._lock:   # a ~/reset before the next frame runs first, then this pose
                 self._initial_pose = (T, cv.covariance_to_mm(cov) if np.any(cov) else None)
+            self.get_logger().info("initial pose received: taken before the next frame")
 
         def _on_reset(self, request, response):
             with self._lock:

@@ -8,8 +8,8 @@
 #   val3:  data/val3_ct_20s (+ _views, 9-view priors): 8 CT-surface airways, 20 s each
 #   val4:  data/val4_size_20s (+ _views): 8 CT-surface airways of adult sizes (--size-scale 0.8,1.3), 20 s each
 #   val5:  data/val5_ct_20s (+ _views): 8 more CT-surface airways as val3's, other seeds (the twenty-ninth session)
-#   val6:  data/val6_ct_20s (+ _views): 8 more as val3's, and 8 more as val4's, other seeds (the thirty-first
-#          session); data/val6_views holds both, as links
+#   val6:  data/val6_ct_20s (+ _views): 8 more as val3's, and data/val6_size_20s (+ _views): 8 more as val4's,
+#          other seeds (the thirty-first session); data/val6_views holds both _views sets, as links
 #   train_size: data/depthnet/train_size_{start,deep}: 100 CT-surface airways of adult sizes, 8 s each
 #   train: data/depthnet/train_{g6,g6b,deep,deepb,ct_g6,ct_deep,start,ct_start}: 540 airways, 8 s each
 #   val2:  data/val2_{procedural,deep}_60s (+ _views): 24 airways, 30 s each

@@ -503,11 +503,15 @@ def test_evaluate_passes_the_wall_alignments_options(depth_model, tmp_path, caps
     fx.write_case(tmp_path / "set", _tube_bundle(), n=3, size=fx.INPUT)
     args = ["--data", str(tmp_path / "set"), "--model", str(depth_model), "--json", "--wall-max-depth-mm", "1000"]
     assert main(args + ["--wall-predict", "--wall-redetect-iterations", "20", "--wall-challenger",
-                        "--wall-outlier-mm", "4", "--wall-evidence-frames", "15", "--wall-free-space-mm", "3",
-                        "--wall-axis-gain", "0.1"]) == 0
+                        "--wall-outlier-mm", "4", "--wall-evidence-frames", "15", "--wall-free-space-mm", "3"]) == 0
     conf = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["wall_align"]
     assert (conf["predict_motion"], conf["redetect_iterations"], conf["challenger"], conf["outlier_mm"],
-            conf["evidence_frames"], conf["free_space_mm"], conf["axis_gain"]) == (True, 20, True, 4.0, 15, 3.0, 0.1)
+            conf["evidence_frames"], conf["free_space_mm"]) == (True, 20, True, 4.0, 15, 3.0)
+    assert main(args + ["--wall-axis-gain", "0.1"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["wall_align"]["axis_gain"] == 0.1
+    with pytest.raises(GablError, match="evidence_frames") as e:   # the two rules do not run together
+        main(args + ["--wall-axis-gain", "0.1", "--wall-evidence-frames", "15"])
+    assert "not with --wall-evidence-frames" in e.value.fix
     for flag, field in (("--wall-redetect-iterations", "redetect_iterations"), ("--wall-outlier-mm", "outlier_mm"),
                         ("--wall-evidence-frames", "evidence_frames"), ("--wall-free-space-mm", "free_space_mm"),
                         ("--wall-axis-gain", "axis_gain")):
@@ -613,7 +617,13 @@ def test_set_pose_starts_the_tracking_from_a_given_pose_and_refuses_a_bad_one(de
         enabled=False)).step(rgb).T_ct_cam, given)   # without it, the first frame is the detection
     shear = given.copy()
     shear[0, 1] = 0.5
-    for bad, kw in ((np.eye(3), {}), (shear, {}), (np.full((4, 4), np.nan), {}), (given, {"covariance": np.eye(3)})):
+    flip, row = np.diag([1.0, 1.0, -1.0, 1.0]), given.copy()
+    row[3, 0] = 1.0
+    asym = np.eye(6)
+    asym[0, 1] = 0.5
+    for bad, kw in ((np.eye(3), {}), (shear, {}), (np.full((4, 4), np.nan), {}), (flip, {}), (row, {}),
+                    ("abc", {}), (given, {"covariance": np.eye(3)}), (given, {"covariance": asym}),
+                    (given, {"covariance": -np.eye(6)})):
         before = (off.T_prev.copy(), off.fusion.started)
         with pytest.raises(GablError, match="set_pose") as e:
             off.set_pose(bad, **kw)

@@ -315,7 +315,7 @@ def test_an_initial_pose_is_tracked_from_and_one_in_another_frame_is_ignored(nod
     is ignored with the fix, and the node goes on."""
     from geometry_msgs.msg import PoseWithCovarianceStamped
 
-    from gabl_ros.conversions import pose_msg, qos
+    from gabl_ros.conversions import covariance_to_si, pose_msg, qos
     model, prior = assets
     pub = client.node.create_publisher(PoseWithCovarianceStamped, "/initialpose", qos("reliable", 1))
     assert client.wait(lambda: pub.get_subscription_count() > 0, 10)
@@ -323,17 +323,26 @@ def test_an_initial_pose_is_tracked_from_and_one_in_another_frame_is_ignored(nod
     given = bundle.anchor_poses[len(bundle.anchor_poses) // 2].copy()
     msg = PoseWithCovarianceStamped()
     msg.header.frame_id, msg.pose.pose = "ct", pose_msg(given)
+    cov_mm = np.diag([4.0, 4.0, 9.0, 1e-3, 1e-3, 2e-3])
+    msg.pose.covariance = [float(v) for v in covariance_to_si(cov_mm).reshape(-1)]
     rgbs = rf.frames(2, seed=11)
     client.reset_state()
+    n_seen = node.output.count("initial pose received")
     pub.publish(msg)
-    time.sleep(0.5)   # reliable, matched, on this machine: delivered before the frame
+    assert client.wait(lambda: node.output.count("initial pose received") > n_seen, 5), node.output[-2000:]
     n0 = len(client.poses)
     send_in_step(client, rgbs, STAMP0 + 70_000 * DT + np.arange(2) * DT)
     assert node.wait_for("tracking from the initial pose", 5), node.output[-2000:]
     loc = Localizer(model, bundle)
-    loc.set_pose(pose_mm(msg.pose))
-    want = np.stack([loc.step(prepare_image(f, loc.input_size)).T_ct_cam for f in rgbs])
-    np.testing.assert_allclose(np.stack([pose_mm(m) for m in client.poses[n0:n0 + 2]]), want, atol=1e-3)
+    loc.set_pose(pose_mm(msg.pose), cov_mm)
+    want = [loc.step(prepare_image(f, loc.input_size)) for f in rgbs]
+    np.testing.assert_allclose(np.stack([pose_mm(m) for m in client.poses[n0:n0 + 2]]),
+                               np.stack([w.T_ct_cam for w in want]), atol=1e-3)
+    # The given covariance came through in mm^2: the first frame's published one is what set_pose's gives offline.
+    cov = next(m for m in client.covs if pose_stamp_ns(m) == int(STAMP0 + 70_000 * DT))
+    assert want[0].mode == "track"   # so its covariance is the given one plus the tracker's offset variance
+    np.testing.assert_allclose(np.asarray(cov.pose.covariance).reshape(6, 6), covariance_to_si(want[0].covariance),
+                               rtol=1e-6, atol=1e-12)
     msg.header.frame_id = "map"
     pub.publish(msg)
     assert node.wait_for("ignoring an initial pose in frame 'map'", 5) and node.alive()

@@ -286,7 +286,7 @@ def test_the_config_refuses_bad_numbers():
     for bad in ({"switch_margin_mm": -1.0}, {"max_depth_mm": 0.0}, {"stride": 0}, {"huber_mm": float("nan")},
                 {"iterations": 0}, {"redetect_iterations": -1}, {"outlier_mm": -1.0},
                 {"evidence_frames": -1}, {"free_space_mm": -1.0}, {"axis_gain": -0.1}, {"axis_gain": 1.5},
-                {"axis_lateral_mm": -1.0}):
+                {"axis_lateral_mm": -1.0}, {"axis_gain": 0.1, "evidence_frames": 5}):
         with pytest.raises(ValueError, match="WallAlignConfig"):
             WallAlignConfig(**bad)
 

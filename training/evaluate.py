@@ -85,7 +85,8 @@ def run_case(case: Path, model: Path | None, threads: int = 2, fusion=None, max_
         # The tracker alone: its offset (T_prev_output^-1 @ T_track) chained onto its own previous pose.
         # (T_track is the paper's fused pose before it moved on, T_fused; the output differs where the wall
         # alignment ran.)
-        trk.append(out.T_detect if i == 0 else trk[-1] @ np.linalg.solve(unaligned[-1], out.T_track))
+        # On the first frame T_track is the detection, or the pose set_pose gave (start_from_truth).
+        trk.append(out.T_track if i == 0 else trk[-1] @ np.linalg.solve(unaligned[-1], out.T_track))
         fused.append(out.T_ct_cam), det.append(out.T_detect), det_model.append(out.T_detect_model)
         unaligned.append(out.T_fused)
         tracked.append(out.mode == "track")
@@ -360,7 +361,8 @@ def main(argv: list[str], prog: str = "gabl evaluate") -> int:
     except ValueError as e:
         raise GablError(str(e), "pass --wall-margin-mm >= 0, --wall-max-depth-mm > 0, "
                         "--wall-redetect-iterations >= 0, --wall-outlier-mm >= 0, --wall-evidence-frames >= 0, "
-                        "--wall-free-space-mm >= 0 and --wall-axis-gain in [0, 1]") from None
+                        "--wall-free-space-mm >= 0 and --wall-axis-gain in [0, 1] (not with "
+                        "--wall-evidence-frames)") from None
     if roll_filter.enabled and (depth_match.roll or not (photometric.weight > 0 and photometric.roll)):
         raise GablError("--roll-filter filters the photometric match's roll, which is off here (or replaced by "
                         "--depth-roll)", "drop --no-photometric-roll, --photometric-weight 0 and --depth-roll, or "

@@ -186,25 +186,33 @@ class Localizer:
         self._given = False   # T_prev was given by set_pose: the next frame tracks from it without an offset
 
     def set_pose(self, T_ct_cam: np.ndarray, covariance: np.ndarray | None = None) -> None:
-        """A known pose of the scope now (a registration: the node's /initialpose, e.g. RViz's 2D Pose Estimate, or
-        a video known to start at a place): the next frame is tracked from it, as from the last output, by the
+        """A known pose of the scope now (a registration: the node's /initialpose, or a video known to start at a
+        place): the next frame is tracked from it, as from the last output, by the
         paper's tracker (with no offset for that frame) and by the wall alignment (which fits it to that frame's
         depth and keeps it unless a re-detection fits better by the margin). The model's causal state is kept.
         T_ct_cam: [4, 4] (mm, CT frame); covariance: [6, 6] (x y z mm^2, rx ry rz rad^2; default 1 mm and 1 deg
-        per axis, squared). Not valid: GablError, nothing changed (docs/model.md, "Wall alignment": what a true
-        start gives)."""
-        T = np.asarray(T_ct_cam, np.float64)
-        R = T[:3, :3] if T.shape == (4, 4) else None
-        if (R is None or not np.all(np.isfinite(T)) or not np.allclose(T[3], [0, 0, 0, 1])
-                or not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0):
-            raise GablError(f"set_pose takes a [4, 4] rigid transform T_ct_cam, got {np.shape(T_ct_cam)} "
-                            f"{'with a rotation that is not one' if R is not None else ''}".strip(),
-                            "pass a rotation (orthonormal, det +1) and a translation in mm, last row 0 0 0 1")
-        cov = (np.diag([1.0] * 3 + [np.radians(1.0) ** 2] * 3) if covariance is None
-               else np.asarray(covariance, np.float64))
-        if cov.shape != (6, 6) or not np.all(np.isfinite(cov)):
-            raise GablError(f"set_pose's covariance must be a finite [6, 6] matrix, got {list(cov.shape)}",
-                            "pass x y z (mm^2) and rx ry rz (rad^2), or none")
+        per axis, squared; the tracker's offset variance is added on that frame as on any). Not valid: GablError,
+        nothing changed (docs/model.md, "Wall alignment": what a true start gives)."""
+        fix = "pass a rotation (orthonormal, det +1) and a translation in mm, last row 0 0 0 1"
+        try:
+            T = np.asarray(T_ct_cam, np.float64)
+            cov = (np.diag([1.0] * 3 + [np.radians(1.0) ** 2] * 3) if covariance is None
+                   else np.asarray(covariance, np.float64))
+        except (TypeError, ValueError) as e:
+            raise GablError(f"set_pose takes numbers: {e}", fix) from None
+        if T.shape != (4, 4):
+            raise GablError(f"set_pose takes a [4, 4] T_ct_cam, got {list(T.shape)}", fix)
+        R = T[:3, :3]
+        problem = ("is not finite" if not np.all(np.isfinite(T)) else
+                   "has a last row other than 0 0 0 1" if not np.allclose(T[3], [0, 0, 0, 1]) else
+                   "has a rotation that is not orthonormal" if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) else
+                   "has a reflection (det -1), not a rotation" if np.linalg.det(R) < 0 else None)
+        if problem:
+            raise GablError(f"set_pose's T_ct_cam {problem}", fix)
+        if (cov.shape != (6, 6) or not np.all(np.isfinite(cov)) or not np.allclose(cov, cov.T)
+                or np.linalg.eigvalsh(cov).min() < -1e-9):
+            raise GablError(f"set_pose's covariance must be a finite, symmetric, positive semi-definite [6, 6] "
+                            f"matrix, got {list(cov.shape)}", "pass x y z (mm^2) and rx ry rz (rad^2), or none")
         self.T_prev, self.cov_prev, self._given = T.copy(), cov, True
         self.fusion.started, self.fusion.threshold_mm = True, self.fusion.conf.base_mm
         if self.wall_tracker is not None:

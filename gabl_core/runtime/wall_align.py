@@ -94,7 +94,8 @@ class WallAlignConfig:
                                     # of it fits (0: such points left out of the judge, as of the fit; 2 equal
                                     # on val3 + val4: selection_val2.md, thirtieth session's rule)
     axis_gain: float = 0.0          # on a frame the lock is kept, it moves along its optical axis by this share of the
-                                    # aligned re-detection's offset along that axis, where the re-detection lies
+                                    # re-detection's offset along that axis (aligned where it was fitted: beyond
+                                    # redetect_beyond_mm; not with evidence_frames), where the re-detection lies
                                     # within axis_lateral_mm of the axis (the same tube): the wall does not fix the
                                     # place along a tube, the detections do, noisily, so the lock follows their
                                     # running mean there (0: off; 0.1 on val6: -0.55 mm, 90% interval [-1.73,
@@ -116,6 +117,9 @@ class WallAlignConfig:
                              f"{self.evidence_frames}")
         if self.axis_gain > 1:
             raise ValueError(f"WallAlignConfig.axis_gain is a share of the offset, 0 to 1, got {self.axis_gain}")
+        if self.axis_gain > 0 and self.evidence_frames > 0:
+            raise ValueError("WallAlignConfig.axis_gain does not run with evidence_frames (its rule keeps its own "
+                             "lock); set one of them to 0")
         if self.max_depth_mm <= 0 or self.huber_mm <= 0:
             raise ValueError(f"WallAlignConfig.max_depth_mm and huber_mm must be > 0, got {self.max_depth_mm}, "
                              f"{self.huber_mm}")
@@ -249,7 +253,8 @@ class WallTracker:
                motion: np.ndarray | None = None) -> tuple[np.ndarray, float, str]:
         """T_redetect: [4, 4] this frame's re-detection; depth_mm: [h, w]; motion: [4, 4] the pose tracker's
         offset from the frame before (T_fused_prev^-1 T_track, in the camera frame), used with `predict_motion`
-        (None: none) -> (T_out [4, 4], its RMS residual mm, "detect" | "previous" | "off"). "detect": the
+        (None: none) -> (T_out [4, 4], its RMS residual mm (with axis_gain, the kept fit's before its move along
+        the axis), "detect" | "previous" | "off"). "detect": the
         re-detection aligned (or the challenger, with `challenger`); "off": too few depth points; T_out is
         T_redetect as given and the state does not move (the next frame tracks from the last aligned output, and
         with `predict_motion` moves it by that frame's offset only)."""
