@@ -103,16 +103,21 @@ def pose_stamped(T_mm: np.ndarray, stamp_ns: int, frame_id: str):
     return msg
 
 
+def _scale_translation(cov: np.ndarray, factor: float) -> np.ndarray:
+    """cov: [6, 6] over (x y z rx ry rz) -> the same with lengths multiplied by factor (mm -> m: 1e-3): the
+    translation block by factor^2, the cross terms by factor."""
+    s = np.array([factor] * 3 + [1.0] * 3)
+    return np.asarray(cov, dtype=np.float64) * s[:, None] * s[None, :]
+
+
 def covariance_to_si(cov_mm: np.ndarray) -> np.ndarray:
     """cov: [6, 6] over (x y z rx ry rz) in mm^2 / mm*rad / rad^2 -> m^2 / m*rad / rad^2."""
-    s = np.array([1 / MM_PER_M] * 3 + [1.0] * 3)
-    return np.asarray(cov_mm, dtype=np.float64) * s[:, None] * s[None, :]
+    return _scale_translation(cov_mm, 1 / MM_PER_M)
 
 
 def covariance_to_mm(cov_si: np.ndarray) -> np.ndarray:
     """covariance_to_si's inverse: m^2 / m*rad / rad^2 -> mm^2 / mm*rad / rad^2."""
-    s = np.array([MM_PER_M] * 3 + [1.0] * 3)
-    return np.asarray(cov_si, dtype=np.float64) * s[:, None] * s[None, :]
+    return _scale_translation(cov_si, MM_PER_M)
 
 
 def pose_with_covariance(T_mm: np.ndarray, cov_mm: np.ndarray, stamp_ns: int, frame_id: str):

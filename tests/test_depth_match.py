@@ -631,7 +631,8 @@ def test_set_pose_starts_the_tracking_from_a_given_pose_and_refuses_a_bad_one(de
 
 
 def test_evaluate_start_from_truth_gives_the_first_true_pose(depth_model, tmp_path, capsys):
-    """gabl evaluate --start-from-truth: the JSON says so, and the first frame is tracked from the true pose."""
+    """gabl evaluate --start-from-truth: the JSON says so, and the first frame is tracked from the true pose (the
+    output and the tracker-only row both start there)."""
     from training.evaluate import main, run_case
     fx.write_case(tmp_path / "set", _tube_bundle(), n=3, size=fx.INPUT)
     assert main(["--data", str(tmp_path / "set"), "--model", str(depth_model), "--json", "--start-from-truth"]) == 0
@@ -640,4 +641,4 @@ def test_evaluate_start_from_truth_gives_the_first_true_pose(depth_model, tmp_pa
     from gabl_core.runtime.wall_align import WallAlignConfig
     run = run_case(case, depth_model, wall_align=WallAlignConfig(enabled=False), start_from_truth=True,
                    fusion=FusionConfig(base_mm=0.0))
-    assert np.allclose(run.T_fused[0], run.T_gt[0])
+    assert np.allclose(run.T_fused[0], run.T_gt[0]) and np.allclose(run.T_track_only[0], run.T_gt[0])
